@@ -1,0 +1,118 @@
+"""Moving obstacles: people and AGVs walking back and forth along lanes, moved kinematically.
+
+They are mocap bodies with no contacts; the LiDAR sees them. Each walks its lane at its own speed
+and turns back when its next position would come within ``yield_gap`` of the forklift, so a
+collision with an obstacle is always the forklift driving into it. Their position along the lane
+lives in ``data.userdata`` and so is part of the saved physics state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from hmer_data.envs import scene
+from hmer_data.envs.layout import WarehouseLayout
+from hmer_data.envs.physics import ForkliftPhysics
+
+PARK_Z = -10.0  # inactive obstacles wait under the floor, out of every ray's reach
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    """One moving obstacle of a scenario."""
+
+    lane: int
+    kind: str  # "person" or "agv"
+    radius: float  # [m]
+    height: float  # [m]
+    speed: float  # [m/s]
+    s0: float  # initial position on the ping-pong cycle [0, 2 * lane length) [m]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+KINDS = {  # radius, height, speed range
+    "person": (0.3, 1.7, (0.3, 1.2)),
+    "agv": (0.5, 0.6, (0.3, 1.0)),
+}
+
+
+def sample_obstacles(rng: np.random.Generator, layout: WarehouseLayout, count_range: tuple[int, int]) -> list[ObstacleSpec]:
+    n = int(rng.integers(count_range[0], count_range[1] + 1))
+    lanes = rng.choice(len(layout.lanes), size=n, replace=False)
+    out = []
+    for lane in lanes:
+        kind = "person" if rng.random() < 0.5 else "agv"
+        radius, height, (lo, hi) = KINDS[kind]
+        length = layout.lanes[int(lane)].length
+        out.append(ObstacleSpec(int(lane), kind, radius, height, float(rng.uniform(lo, hi)), float(rng.uniform(0, 2 * length))))
+    return out
+
+
+class ObstacleSet:
+    """Places and advances the obstacles of one scenario."""
+
+    def __init__(self, physics: ForkliftPhysics, layout: WarehouseLayout, yield_gap: float):
+        self.ph = physics
+        self.layout = layout
+        self.yield_gap = yield_gap
+        self.specs: list[ObstacleSpec] = []
+        self.radii = np.zeros(0)
+
+    def configure(self, specs: list[ObstacleSpec]) -> None:
+        """Write sizes into the model and park the unused bodies."""
+        m = self.ph.model
+        self.specs = list(specs)
+        self.radii = np.array([s.radius for s in specs])
+        for i in range(scene.MAX_OBSTACLES):
+            g = self.ph.geom_obstacles[i]
+            if i < len(specs):
+                s = specs[i]
+                m.geom_size[g] = (s.radius, s.height / 2, 0.0)
+                m.geom_pos[g] = (0.0, 0.0, s.height / 2)
+                m.geom_rbound[g] = float(np.hypot(s.radius, s.height / 2))
+                m.geom_rgba[g] = (0.85, 0.15, 0.15, 1.0) if s.kind == "person" else (0.95, 0.5, 0.1, 1.0)
+            else:
+                self.ph.data.mocap_pos[self.ph.mocap_obstacles[i]] = (0.0, 0.0, PARK_Z)
+
+    def reset_positions(self) -> None:
+        for i, s in enumerate(self.specs):
+            self.ph.data.userdata[i] = s.s0
+            self._place(i, s.s0)
+
+    def _point(self, i: int, s_along: float) -> np.ndarray:
+        lane = self.layout.lanes[self.specs[i].lane]
+        length = lane.length
+        s_along %= 2 * length
+        t = s_along / length if s_along <= length else 2 - s_along / length
+        a, b = np.asarray(lane.start), np.asarray(lane.end)
+        return a + t * (b - a)
+
+    def _place(self, i: int, s_along: float) -> None:
+        p = self._point(i, s_along)
+        self.ph.data.mocap_pos[self.ph.mocap_obstacles[i]] = (p[0], p[1], 0.0)
+
+    def advance(self, dt: float, gap_fn) -> None:
+        """Move each obstacle by speed * dt, turning back where it would crowd the forklift.
+
+        ``gap_fn(points, radii)`` returns the gap between circles and the forklift footprint.
+        """
+        if not self.specs:
+            return
+        ud = self.ph.data.userdata
+        n = len(self.specs)
+        s_now = ud[:n].copy()
+        lengths = np.array([self.layout.lanes[s.lane].length for s in self.specs])
+        speeds = np.array([s.speed for s in self.specs])
+        s_next = (s_now + speeds * dt) % (2 * lengths)
+        nxt = np.array([self._point(i, s_next[i]) for i in range(n)])
+        gaps = gap_fn(nxt, self.radii)
+        for i in range(n):
+            if gaps[i] < self.yield_gap:
+                # Turn back: the mirrored cycle position is the same point, walking the other way.
+                s_next[i] = (2 * lengths[i] - s_now[i]) % (2 * lengths[i])
+            ud[i] = s_next[i]
+            self._place(i, s_next[i])

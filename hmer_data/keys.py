@@ -1,0 +1,90 @@
+"""One vocabulary for the whole platform: feature keys, named vector indices, phases, stages.
+
+Envs, planner, collectors, policies and viz import these names; none of them spells a key
+or an index by hand.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+
+# ---------------------------------------------------------------------------------------------
+# Feature keys (LeRobot naming).
+OBS_LIDAR = "observation.lidar"
+OBS_IMAGE_FRONT = "observation.images.front"
+OBS_STATE = "observation.state"
+OBS_GOAL = "observation.goal"
+OBS_POSE_ERROR = "observation.pose_error"
+ACTION = "action"
+
+# Named indices of the vectors above. Units in brackets.
+ACTION_NAMES = ("v", "omega", "h_dot", "clamp")  # all in [-1, 1], scaled by the env
+STATE_NAMES = (
+    "v",  # forward speed of the drive axle [m/s]
+    "omega",  # yaw rate [rad/s]
+    "fork_height",  # carriage height above its lowest position [m]
+    "fork_velocity",  # carriage vertical speed [m/s]
+    "clamp",  # clamp latched: 1.0, else 0.0
+    "load_kg",  # load on the forks from the lift cylinder force [kg]
+)
+GOAL_NAMES = (
+    "dx",  # goal position in the body frame, forward [m]
+    "dy",  # goal position in the body frame, left [m]
+    "distance",  # polar distance to the goal [m]
+    "bearing",  # polar bearing of the goal, CCW from forward [rad]
+    "sin_dyaw",  # heading error to the goal heading
+    "cos_dyaw",
+)
+POSE_ERROR_NAMES = (
+    "dx",  # carried load position minus slot position, in the slot frame [m]
+    "dy",
+    "dz",
+    "droll",  # load orientation relative to the slot, roll-pitch-yaw [rad]
+    "dpitch",
+    "dyaw",
+    "valid",  # 1.0 while a load is on the forks, else 0.0 (and the rest zeros)
+)
+
+LIDAR_BEAMS = 360
+IMAGE_SHAPE = (84, 84, 3)
+
+
+def index(names: tuple[str, ...], name: str) -> int:
+    """Index of ``name`` in one of the name tuples above, with a clear error."""
+    try:
+        return names.index(name)
+    except ValueError:
+        raise KeyError(f"{name!r} is not one of {names}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Experts (= phases of the datasets) and the task stage derived from physics.
+class Expert(str, Enum):
+    """The three heterogeneous experts; also the names of the phase datasets."""
+
+    NAV = "nav"
+    PICK = "pick"
+    PLACE = "place"
+
+
+EXPERTS: tuple[str, ...] = tuple(e.value for e in Expert)
+
+
+class Stage(str, Enum):
+    """Canonical task stage, derived from physics only (never from who is acting)."""
+
+    UNLOADED = "unloaded"  # the load rests on the floor, not in the slot
+    CARRYING = "carrying"  # the load is off the floor, held by the forks
+    PLACED = "placed"  # the load rests in the slot, forks still engaged
+    RELEASED = "released"  # the load rests in the slot, forks withdrawn and clamp open
+
+
+class FailureReason(str, Enum):
+    """Why an episode ended without success (``NONE`` while running or on success)."""
+
+    NONE = "none"
+    COLLISION_STATIC = "collision_static"  # vehicle or carried load touched a wall or rack
+    COLLISION_OBSTACLE = "collision_obstacle"  # footprint overlapped a moving obstacle
+    CARGO_TIPPED = "cargo_tipped"  # the pallet tilted past the limit (fell off, toppled)
+    PHYSICS_UNSTABLE = "physics_unstable"  # NaN or a MuJoCo warning: the step is not trusted
+    TIMEOUT = "timeout"  # ran out of time (truncation)
