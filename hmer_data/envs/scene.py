@@ -144,7 +144,7 @@ def build_mjcf(layout: L.WarehouseLayout = L.V0_LAYOUT, offscreen: tuple[int, in
     w, h = offscreen
     return f"""<mujoco model="hmer_forklift_warehouse_v0">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.001" integrator="implicitfast" cone="pyramidal"/>
+  <option timestep="0.001" integrator="implicitfast" cone="elliptic"/>
   <size nuserdata="{2 * MAX_OBSTACLES}"/>
   <visual>
     <global offwidth="{w}" offheight="{h}"/>
