@@ -88,3 +88,8 @@ class FailureReason(str, Enum):
     CARGO_TIPPED = "cargo_tipped"  # the pallet tilted past the limit (fell off, toppled)
     PHYSICS_UNSTABLE = "physics_unstable"  # NaN or a MuJoCo warning: the step is not trusted
     TIMEOUT = "timeout"  # ran out of time (truncation)
+    ABANDONED = "abandoned"  # the planner gave up (retries exhausted, or a sequence ran out)
+
+# The vehicle's own pose from localisation against the static map (x, y, yaw). Rule-based skills
+# may read it (a real forklift localises); it is not part of any learned expert's input.
+LOCALISATION_POSE = "localisation.base_pose"
