@@ -73,7 +73,13 @@ class FrontCamera:
 
     def render(self) -> np.ndarray:
         if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.ph.model, self.shape[0], self.shape[1])
+            try:
+                self._renderer = mujoco.Renderer(self.ph.model, self.shape[0], self.shape[1])
+            except mujoco.FatalError as e:
+                raise RuntimeError(
+                    "MuJoCo could not create an offscreen OpenGL context. Headless machines need "
+                    "MUJOCO_GL=egl set before mujoco is first imported (importing hmer_data first does it)."
+                ) from e
             flags = self._renderer.scene.flags
             for f in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
                 flags[f] = 0

@@ -98,6 +98,7 @@ class PlannerConfig:
     mode: str = "fsm"  # "fsm" (recovery) or "sequential" (fixed order, no recovery)
     max_retries: int = 5  # recoveries of all kinds per episode, then the planner gives up
     backoff_m: float = 1.2
+    backoff_from_slot_m: float = 2.3  # a misaligned load must leave the bay before turning
 
     def __post_init__(self) -> None:
         if self.mode not in ("fsm", "sequential"):
@@ -165,14 +166,14 @@ class SemanticTaskPlanner:
         if expert is not None:
             self.skills[expert].reset(self._goal(state))
 
-    def _recover(self, kind: str, next_state: FsmState, expert: Expert, keep_load: bool) -> None:
+    def _recover(self, kind: str, next_state: FsmState, expert: Expert, keep_load: bool, distance: float | None = None) -> None:
         self.log.retries[kind] += 1
         self.log.add(self.t, f"retry:{kind}")
         if sum(self.log.retries.values()) > self.cfg.max_retries:
             self.state = FsmState.ABANDONED
             self.log.add(self.t, "abandoned:retries_exhausted")
             return
-        self.backoff = BackOff(self.env_cfg, expert, self.cfg.backoff_m, keep_load)
+        self.backoff = BackOff(self.env_cfg, expert, distance or self.cfg.backoff_m, keep_load)
         self.after_backoff = next_state
         self.state = FsmState.BACKOFF
         self.log.add(self.t, "enter:backoff")
@@ -260,7 +261,7 @@ class SemanticTaskPlanner:
                 self._recover("dropped_load", FsmState.PICK, Expert.PLACE, keep_load=False)
             elif st.failed:
                 if loaded:
-                    self._recover("misaligned_placement", FsmState.NAV_TO_SLOT, Expert.PLACE, keep_load=True)
+                    self._recover("misaligned_placement", FsmState.NAV_TO_SLOT, Expert.PLACE, keep_load=True, distance=self.cfg.backoff_from_slot_m)
                 else:
                     self._recover("placement_lost_load", FsmState.PICK, Expert.PLACE, keep_load=False)
 

@@ -35,7 +35,9 @@ class NavConfig:
     static_tol: float = 0.3  # returns this close to the static map are the map, not obstacles
     corridor_half_width: float = 1.0  # stop for obstacles in this corridor ahead [m]
     front_extent: float = 1.75  # axle to the front of forks or load [m]
-    sweep_radius: float = 2.3  # clearance an in-place turn needs around the axle [m]
+    sweep_radius: float = 2.3  # room an in-place turn needs from moving obstacles [m]
+    turn_clearance: float = 2.0  # and from the static map: the rear corner sweeps 1.84 m [m]
+    reverse_within: float = 2.5  # a goal this close and behind is reached in reverse [m]
     stop_margin: float = 0.8  # beyond the braking distance [m]
     replan_after_s: float = 6.0  # waiting this long makes the blocker part of the map
     give_up_s: float = 60.0
@@ -98,7 +100,11 @@ class RuleNavigator:
         target = self._lookahead(axle, goal_axle)
         lx, ly = to_frame((axle[0], axle[1], pose[2]), *target)
         alpha = math.atan2(ly, lx)
+        if dist < c.reverse_within and abs(alpha) > math.radians(120):
+            return self._reverse(lx, ly, dist, dyn)
         if abs(alpha) > math.radians(c.turn_in_place_deg):
+            if self.grid.clearance_at(*axle) < c.turn_clearance:
+                return self._make_room(pose, axle, dyn)
             if self._sweep_blocked(dyn):
                 return self._wait(pose, dyn)
             self.waited = 0.0
@@ -113,6 +119,27 @@ class RuleNavigator:
         return motion.action(self.env_cfg, v=v, omega=omega)
 
     # -- internals --------------------------------------------------------------------------------------
+    def _reverse(self, lx: float, ly: float, dist: float, dyn: np.ndarray) -> np.ndarray:
+        """Back onto a close goal behind: pure pursuit works unchanged with a negative speed."""
+        from hmer_data.envs.layout import DRIVE_AXLE_X
+
+        if len(dyn) and np.any((dyn[:, 0] < DRIVE_AXLE_X) & (dyn[:, 0] > DRIVE_AXLE_X - 3.0) & (np.abs(dyn[:, 1]) < self.cfg.corridor_half_width)):
+            return motion.action(self.env_cfg)
+        v = -min(0.4, 0.1 + 0.4 * dist)
+        return motion.action(self.env_cfg, v=v, omega=2.0 * v * ly / max(lx * lx + ly * ly, 0.09))
+
+    def _make_room(self, pose: Pose2D, axle, dyn: np.ndarray) -> np.ndarray:
+        """Too close to racks or walls to turn on the spot: move straight towards more room."""
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        ahead = self.grid.clearance_at(axle[0] + 0.6 * c, axle[1] + 0.6 * s)
+        behind = self.grid.clearance_at(axle[0] - 0.6 * c, axle[1] - 0.6 * s)
+        self.path = None  # re-plan from where there is room
+        if behind >= ahead:
+            return self._reverse(-1.0, 0.0, 1.0, dyn)
+        if self._corridor_blocked(dyn, 0.0):
+            return self._wait(pose, dyn)
+        return motion.action(self.env_cfg, v=0.3)
+
     def _plan(self, axle, goal_axle) -> bool:
         c = self.cfg
         for min_clear in (c.min_clearance, c.min_clearance * 0.75):

@@ -101,6 +101,8 @@ class PickConfig:
     seat_margin: float = 0.015  # stop when the face is this close to the seated position [m]
     lift_height: float = 0.15
     stall_s: float = 1.5
+    moved_tol_m: float = 0.05  # during insertion: the pallet moved, start over
+    moved_tol_deg: float = 3.0
     give_up_s: float = 60.0
 
 
@@ -127,6 +129,7 @@ class RulePicker:
         self.estimates: list[Pose2D] = []
         self.pallet: Pose2D | None = None
         self.target: Pose2D | None = None
+        self.recent: list[Pose2D] = []
 
     def _to(self, phase: str) -> None:
         self.phase, self.phase_t = phase, 0.0
@@ -262,6 +265,9 @@ class RulePicker:
         along, lateral = to_frame(seated, *pose[:2])
         yaw_err = wrap_angle(pose[2] - psi)
         face = self._face_distance(obs)
+        if face is not None and face > 0.6 and self._pallet_moved(obs, pose):
+            self.status = SkillStatus(failed=True, reason="pallet_moved")
+            return motion.action(self.env_cfg)
         remaining = -along if face is None else min(-along, face - (SEATED_BASE_OFFSET - L.BALE_HALF[0] - L.LIDAR_POS[0]))
         if remaining <= self.cfg.seat_margin:
             self._to("clamp")
@@ -275,6 +281,19 @@ class RulePicker:
             self.stalled = 0.0
         omega = -1.2 * yaw_err - 1.5 * lateral * (1.0 if v > 0 else 0.0)
         return motion.action(self.env_cfg, v=v, omega=max(-0.15, min(0.15, omega)))
+
+    def _pallet_moved(self, obs, pose) -> bool:
+        """Has the pallet moved since it was measured? (averaged over the last three scans)"""
+        assert self.pallet is not None
+        est = self._measure(obs, pose, 0.0)
+        if est is None:
+            return False
+        self.recent = (self.recent + [est])[-3:]
+        if len(self.recent) < 3:
+            return False
+        x, y, yaw = self._average(self.recent)
+        px, py, pyaw = self.pallet
+        return math.hypot(x - px, y - py) > self.cfg.moved_tol_m or abs(wrap_angle(yaw - pyaw)) > math.radians(self.cfg.moved_tol_deg)
 
     def _face_distance(self, obs) -> float | None:
         """Distance from the LiDAR to the bale face straight ahead (median of the central beams)."""

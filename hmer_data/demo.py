@@ -1,0 +1,60 @@
+"""``hmer-demo``: the end-to-end demo on a small default, of every stage that exists so far.
+
+Today: pictures rendered by the env -> the rule-based demonstrator, sequential and under the
+Semantic Task Planner, evaluated on the same seeded scenarios -> Table II rows, placement CDF.
+Each run writes a new folder under ``reports/demo/`` and overwrites nothing.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from hmer_data.envs.pictures import render_pictures
+from hmer_data.eval.cli import EvalConfig
+from hmer_data.eval.cli import run as run_eval
+
+logger = logging.getLogger("hmer-demo")
+
+
+@dataclass
+class DemoConfig:
+    """The end-to-end demo."""
+
+    out: Path = Path("reports/demo")
+    """Parent folder; each run writes a new time-stamped folder inside it."""
+    episodes: int = 10
+    """Evaluation scenarios per method."""
+    workers: int = 2
+    """Processes for the evaluation."""
+
+
+def run(cfg: DemoConfig) -> Path:
+    run_dir = cfg.out / time.strftime("%Y%m%d-%H%M%S")
+    run_dir.mkdir(parents=True, exist_ok=False)
+    logger.info("demo output: %s", run_dir)
+    logger.info("[1/2] rendering the warehouse and the fork camera")
+    pics = render_pictures(run_dir / "pictures")
+    logger.info("[2/2] evaluating rule-based (sequential) and rule-based-fsm on %d scenarios", cfg.episodes)
+    run_eval(EvalConfig(method=["rule-based", "rule-based-fsm"], episodes=cfg.episodes, out=run_dir / "eval", workers=cfg.workers))
+    print(f"\nDemo done. Pictures: {', '.join(str(p) for p in pics.values())}")
+    print(f"Evaluation: {run_dir / 'eval'}/table.md, metrics.json, placement_cdf.png")
+    return run_dir
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        run(tyro.cli(DemoConfig))
+    except (ValueError, FileExistsError) as e:
+        print(f"hmer-demo: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,97 @@
+"""``hmer-eval``: methods x seeded scenarios -> metrics.json, table.md, placement CDF, config."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from hmer_data.eval import evaluate, report
+from hmer_data.eval.methods import AVAILABLE
+from hmer_data.eval.seeds import evaluation_seeds
+from hmer_data.provenance import provenance
+
+logger = logging.getLogger("hmer-eval")
+
+
+@dataclass
+class EvalConfig:
+    """Evaluate methods on the same seeded evaluation scenarios (full task, v0 defaults)."""
+
+    method: Annotated[list[str], tyro.conf.arg(aliases=["-m"])] = field(default_factory=lambda: ["rule-based-fsm"])
+    """One or more methods: rule-based (sequential heuristics, the paper's row), rule-based-fsm (heuristics under the planner)."""
+    episodes: int = 500
+    """Scenarios per method (the paper uses 500)."""
+    seed: int = 0
+    """Offset into the shipped evaluation scenario list (disjoint from collection and tuning seeds)."""
+    out: Path = Path("reports/eval")
+    """Output folder; refused if it exists and is not empty, unless --force."""
+    workers: int = max(1, min(2, os.cpu_count() or 1))
+    """Processes running episodes in parallel."""
+    force: bool = False
+    """Allow writing into a non-empty output folder (existing files with the same names are replaced)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        for m in self.method:
+            if m not in AVAILABLE:
+                raise ValueError(f"unknown method {m!r}; available: {', '.join(AVAILABLE)}")
+        if len(set(self.method)) != len(self.method):
+            raise ValueError("each method once")
+        if self.episodes <= 0:
+            raise ValueError("--episodes must be positive")
+        if self.workers <= 0:
+            raise ValueError("--workers must be positive")
+
+
+def run(cfg: EvalConfig) -> dict:
+    out = cfg.out
+    if out.exists() and any(out.iterdir()) and not cfg.force:
+        raise FileExistsError(f"{out} exists and is not empty; choose another --out or pass --force")
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = evaluation_seeds(cfg.episodes, cfg.seed)
+    (out / "config.json").write_text(json.dumps({"config": asdict(cfg) | {"out": str(cfg.out)}, "seeds": [seeds[0], seeds[-1]], "provenance": provenance()}, indent=2))
+
+    results = {m: evaluate.run_method(m, seeds, cfg.workers, progress=cfg.progress) for m in cfg.method}
+    metrics = {m: evaluate.aggregate(r) for m, r in results.items()}
+    paired = []
+    for i, a in enumerate(cfg.method):
+        for b in cfg.method[i + 1 :]:
+            p = evaluate.paired_comparison(results[a], results[b])
+            p.update(first=a, second=b, second_fixed=evaluate.fixed_by_second(results[a], results[b]), first_fixed=evaluate.fixed_by_second(results[b], results[a]))
+            paired.append(p)
+
+    for m, rs in results.items():
+        with open(out / f"episodes_{m}.jsonl", "w") as f:
+            for r in rs:
+                f.write(json.dumps(r.to_dict()) + "\n")
+    doc = metrics[cfg.method[0]] if len(cfg.method) == 1 else {"methods": metrics, "paired": paired}
+    if len(cfg.method) == 1:
+        doc = {"method": cfg.method[0], **doc}
+    (out / "metrics.json").write_text(json.dumps(doc, indent=2))
+    (out / "table.md").write_text(report.table_markdown(metrics, paired))
+    report.placement_cdf({m: [rel[0] for r in rs for rel in r.releases] for m, rs in results.items()}, out / "placement_cdf.png")
+    logger.info("wrote %s", out)
+    print(report.table_markdown(metrics, paired))
+    return doc
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = tyro.cli(EvalConfig)
+        run(cfg)
+    except (ValueError, FileExistsError, FileNotFoundError) as e:
+        print(f"hmer-eval: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,32 @@
+"""Disjoint seed ranges for collection, tuning and evaluation, and the shipped scenario list.
+
+Every scenario is the env's ``reset(seed)``: the seed fixes the start, cargo and slot poses, cargo
+mass, floor friction and the moving obstacles. The ranges never overlap, so a demonstrator tuned on
+tuning seeds and a policy trained on collection seeds are evaluated on scenarios neither has seen.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+
+COLLECTION = range(0, 1_000_000)
+TUNING = range(1_000_000, 2_000_000)
+EVALUATION = range(2_000_000, 3_000_000)
+
+
+def evaluation_seeds(episodes: int, offset: int = 0) -> list[int]:
+    """The evaluation scenarios: ``episodes`` seeds starting ``offset`` into the shipped list.
+
+    The first 500 are listed in ``scenarios_v0.json`` (the paper's 500 evaluation trials); beyond
+    that the range continues in order.
+    """
+    if episodes <= 0:
+        raise ValueError(f"episodes must be positive, got {episodes}")
+    if offset < 0:
+        raise ValueError(f"seed offset must be >= 0, got {offset}")
+    shipped = json.loads(resources.files("hmer_data.eval").joinpath("scenarios_v0.json").read_text())["seeds"]
+    seeds = [shipped[i] if i < len(shipped) else EVALUATION.start + i for i in range(offset, offset + episodes)]
+    if seeds[-1] >= EVALUATION.stop:
+        raise ValueError("the evaluation seed range is exhausted")
+    return seeds

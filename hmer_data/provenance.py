@@ -1,0 +1,60 @@
+"""Provenance records written beside every output: what made it, with which code and packages."""
+
+from __future__ import annotations
+
+import hashlib
+import platform
+import subprocess
+import sys
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+PACKAGES = ("hmer-data", "mujoco", "gymnasium", "numpy", "lerobot", "torch", "rerun-sdk", "opencv-python-headless")
+
+
+def git_commit() -> str | None:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True)
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def package_versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def model_hash() -> str:
+    """SHA-256 of the env's compiled MJCF: changes with any change of the physics model."""
+    from hmer_data.envs.scene import build_mjcf
+
+    return hashlib.sha256(build_mjcf().encode()).hexdigest()[:16]
+
+
+def provenance(extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    from hmer_data.envs.forklift_env import ENV_ID, ENV_VERSION
+
+    rec = {
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "env_id": ENV_ID,
+        "env_version": ENV_VERSION,
+        "model_hash": model_hash(),
+        "physics_timestep_s": 0.001,
+        "git_commit": git_commit(),
+        "python": sys.version.split()[0],
+        "platform": platform.platform(),
+        "packages": package_versions(),
+    }
+    if extra:
+        rec.update(extra)
+    return rec

@@ -1,0 +1,298 @@
+"""The Semantic Task Planner's transition table, recovery under injected faults, and each
+rule-based skill alone on its sub-task."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import hmer_data.envs  # noqa: F401
+from hmer_data.envs.forklift_env import EnvConfig
+from hmer_data.eval.seeds import TUNING
+from hmer_data.keys import Expert, Stage
+from hmer_data.planner.fsm import FsmState, PlannerConfig, SemanticTaskPlanner
+from hmer_data.planner.nav import RuleNavigator
+from hmer_data.planner.pick import RulePicker
+from hmer_data.planner.place import RulePlacer
+from hmer_data.planner.rule_based import rule_based_planner
+from hmer_data.planner.runner import run_episode, skill_obs
+from hmer_data.planner.skill import SkillStatus
+
+ENV_CFG = EnvConfig()
+
+
+class ScriptedSkill:
+    """A skill whose status the test sets; records the goals it was reset with."""
+
+    def __init__(self, expert: Expert):
+        self.expert = expert
+        self.status = SkillStatus()
+        self.goals: list = []
+
+    def reset(self, goal):
+        self.status = SkillStatus()
+        self.goals.append(goal)
+
+    def act(self, obs):
+        return np.zeros(4, dtype=np.float32)
+
+
+TARGETS = {"pick_approach": [3.5, -6.0, 0.0], "slot_approach": [0.8, 5.0, math.pi / 2], "slot": [0.8, 8.6, math.pi / 2]}
+OBS = {"observation.state": np.zeros(6, dtype=np.float32)}
+
+
+def info(stage=Stage.UNLOADED, lifted=False, clamp=False, in_slot=False, success=False):
+    return {
+        "stage": stage.value,
+        "targets": TARGETS,
+        "is_success": success,
+        "cycle_time_s": 0.0,
+        "predicates": {"lifted": lifted, "clamp": clamp, "in_slot": in_slot},
+    }
+
+
+def make(mode="fsm"):
+    skills = {e: ScriptedSkill(e) for e in Expert}
+    planner = SemanticTaskPlanner(skills, ENV_CFG, PlannerConfig(mode=mode, max_retries=3))
+    planner.reset(info())
+    return planner, skills
+
+
+def finish_backoff(planner, inf):
+    """Run the recovery motion to its end (it backs off by odometry: feed a reversing speed)."""
+    assert planner.state == FsmState.BACKOFF
+    obs = {"observation.state": np.array([-0.4, 0, 0, 0, 0, 0], dtype=np.float32)}
+    for _ in range(200):
+        planner.act(obs, inf)
+        if planner.state != FsmState.BACKOFF:
+            return
+    raise AssertionError("backoff never finished")
+
+
+def test_nominal_sequence_of_experts_and_goals():
+    planner, skills = make()
+    assert planner.state == FsmState.NAV_TO_PICK and planner.active_expert == Expert.NAV
+    assert skills[Expert.NAV].goals[-1] == tuple(TARGETS["pick_approach"])
+    skills[Expert.NAV].status = SkillStatus(done=True)
+    _, expert = planner.act(OBS, info())
+    assert planner.state == FsmState.PICK and expert == Expert.PICK and planner.wants_camera
+    skills[Expert.PICK].status = SkillStatus(done=True)
+    _, expert = planner.act(OBS, info(Stage.CARRYING, lifted=True, clamp=True))
+    assert planner.state == FsmState.NAV_TO_SLOT and expert == Expert.NAV and not planner.wants_camera
+    assert skills[Expert.NAV].goals[-1] == tuple(TARGETS["slot_approach"])
+    skills[Expert.NAV].status = SkillStatus(done=True)
+    _, expert = planner.act(OBS, info(Stage.CARRYING, lifted=True, clamp=True))
+    assert planner.state == FsmState.PLACE and expert == Expert.PLACE
+    skills[Expert.PLACE].status = SkillStatus(done=True)
+    _, expert = planner.act(OBS, info(Stage.RELEASED, in_slot=True, success=True))
+    assert planner.state == FsmState.DONE and expert is None
+    assert not planner.log.retries
+
+
+def test_pick_done_without_load_is_a_failed_pick():
+    planner, skills = make()
+    skills[Expert.NAV].status = SkillStatus(done=True)
+    planner.act(OBS, info())
+    skills[Expert.PICK].status = SkillStatus(done=True)  # says done, but nothing is lifted
+    planner.act(OBS, info())
+    assert planner.state == FsmState.BACKOFF and planner.active_expert == Expert.PICK
+    finish_backoff(planner, info())
+    assert planner.state == FsmState.PICK and planner.log.retries["pick"] == 1
+
+
+def test_failed_pick_backs_off_and_re_approaches():
+    planner, skills = make()
+    skills[Expert.NAV].status = SkillStatus(done=True)
+    planner.act(OBS, info())
+    skills[Expert.PICK].status = SkillStatus(failed=True, reason="insertion_jammed")
+    planner.act(OBS, info())
+    assert planner.state == FsmState.BACKOFF
+    finish_backoff(planner, info())
+    assert planner.state == FsmState.PICK and len(skills[Expert.PICK].goals) == 2
+
+
+def test_dropped_load_in_transport_returns_to_pick():
+    planner, skills = make()
+    planner.reset(info(Stage.CARRYING, lifted=True, clamp=True))
+    assert planner.state == FsmState.NAV_TO_SLOT
+    planner.act(OBS, info(Stage.UNLOADED))
+    assert planner.state == FsmState.BACKOFF and planner.log.retries["dropped_load"] == 1
+    finish_backoff(planner, info())
+    assert planner.state == FsmState.PICK
+
+
+def test_misaligned_placement_lifts_backs_off_and_retries():
+    planner, skills = make()
+    planner.reset(info(Stage.CARRYING, lifted=True, clamp=True))
+    skills[Expert.NAV].status = SkillStatus(done=True)
+    planner.act(OBS, info(Stage.CARRYING, lifted=True, clamp=True))
+    assert planner.state == FsmState.PLACE
+    skills[Expert.PLACE].status = SkillStatus(failed=True, reason="misaligned")
+    planner.act(OBS, info(Stage.CARRYING, lifted=True, clamp=True))
+    assert planner.state == FsmState.BACKOFF and planner.backoff.keep_load
+    finish_backoff(planner, info(Stage.CARRYING, lifted=True, clamp=True))
+    assert planner.state == FsmState.NAV_TO_SLOT and planner.log.retries["misaligned_placement"] == 1
+
+
+def test_release_out_of_tolerance_picks_again():
+    planner, skills = make()
+    planner.reset(info(Stage.CARRYING, lifted=True, clamp=True))
+    skills[Expert.NAV].status = SkillStatus(done=True)
+    planner.act(OBS, info(Stage.CARRYING, lifted=True, clamp=True))
+    skills[Expert.PLACE].status = SkillStatus(done=True)
+    planner.act(OBS, info(Stage.RELEASED, in_slot=True, success=False))
+    assert planner.state == FsmState.BACKOFF
+    finish_backoff(planner, info(Stage.RELEASED, in_slot=True))
+    assert planner.state == FsmState.PICK
+
+
+def test_blocked_navigation_replans():
+    planner, skills = make()
+    skills[Expert.NAV].status = SkillStatus(failed=True, reason="nav_timeout")
+    planner.act(OBS, info())
+    finish_backoff(planner, info())
+    assert planner.state == FsmState.NAV_TO_PICK and planner.log.retries["replan"] == 1
+
+
+def test_retries_are_bounded():
+    planner, skills = make()
+    skills[Expert.NAV].status = SkillStatus(done=True)
+    planner.act(OBS, info())
+    for _ in range(10):
+        if planner.state == FsmState.ABANDONED:
+            break
+        skills[Expert.PICK].status = SkillStatus(failed=True, reason="x")
+        planner.act(OBS, info())
+        if planner.state == FsmState.BACKOFF:
+            finish_backoff(planner, info())
+    assert planner.state == FsmState.ABANDONED
+    assert sum(planner.log.retries.values()) == planner.cfg.max_retries + 1
+    _, expert = planner.act(OBS, info())
+    assert expert is None
+
+
+def test_sequential_mode_moves_on_without_recovery():
+    planner, skills = make("sequential")
+    skills[Expert.NAV].status = SkillStatus(done=True)
+    planner.act(OBS, info())
+    skills[Expert.PICK].status = SkillStatus(failed=True, reason="insertion_jammed")
+    planner.act(OBS, info())
+    assert planner.state == FsmState.NAV_TO_SLOT  # no back-off, no retry
+    skills[Expert.NAV].status = SkillStatus(done=True)
+    planner.act(OBS, info())
+    skills[Expert.PLACE].status = SkillStatus(failed=True, reason="no_load")
+    _, expert = planner.act(OBS, info())
+    assert planner.state == FsmState.ABANDONED and expert is None and not planner.log.retries
+
+
+# -- the real skills in the real env ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
+    yield e
+    e.close()
+
+
+def run_skill(env, skill, seed, task, goal_key, max_steps=900):
+    obs, inf = env.reset(seed=seed, options={"task": task})
+    env.unwrapped.request_camera(task == "pick")
+    skill.reset(tuple(inf["targets"][goal_key]) if goal_key else None)
+    for _ in range(max_steps):
+        a = skill.act(skill_obs(obs, inf))
+        if skill.status.done or skill.status.failed:
+            break
+        obs, _, term, trunc, inf = env.step(a)
+        if term or trunc:
+            break
+    return inf
+
+
+@pytest.mark.parametrize("seed", [TUNING.start + i for i in range(3)])
+def test_navigator_reaches_the_pick_approach_from_nav_resets(env, seed):
+    nav = RuleNavigator(ENV_CFG)
+    inf = run_skill(env, nav, seed, "nav", "pick_approach")
+    assert nav.status.done, nav.status
+    x, y, yaw = inf["privileged"]["base_pose"]
+    gx, gy, gyaw = inf["targets"]["pick_approach"]
+    assert math.hypot(x - gx, y - gy) < 0.25 and abs(math.remainder(yaw - gyaw, 2 * math.pi)) < math.radians(3)
+    assert not inf["collision"]
+
+
+@pytest.mark.parametrize("seed", [TUNING.start + i for i in range(3)])
+def test_picker_lifts_the_load_from_pick_resets(env, seed):
+    pick = RulePicker(ENV_CFG)
+    inf = run_skill(env, pick, seed, "pick", None)
+    assert pick.status.done, pick.status
+    assert inf["stage"] == Stage.CARRYING.value and inf["predicates"]["lifted"] and inf["predicates"]["clamp"]
+
+
+@pytest.mark.parametrize("seed", [TUNING.start + i for i in range(3)])
+def test_placer_places_within_tolerance_from_place_resets(env, seed):
+    place = RulePlacer(ENV_CFG)
+    obs, inf = env.reset(seed=seed, options={"task": "place"})
+    place.reset(None)
+    for _ in range(900):
+        a = place.act(skill_obs(obs, inf))
+        obs, _, term, trunc, inf = env.step(a)
+        if term or trunc or place.status.failed:
+            break
+    assert inf["is_success"], (place.status, inf["failure_reason"])
+
+
+# -- recovery under injected faults --------------------------------------------------------------------
+
+
+def run_with_fault(env, seed, fault):
+    """Full-task episode under the FSM; ``fault(env, planner)`` is called every step."""
+    planner = rule_based_planner(ENV_CFG, "rule-based-fsm")
+    base = env.unwrapped
+
+    def hook(obs, action, expert, inf):
+        fault(base, planner)
+
+    return run_episode(env, planner, seed, on_step=hook), planner
+
+
+def test_pallet_displaced_during_pick_is_recovered(env):
+    """Shift the pallet sideways once the picker has measured it and started to insert."""
+    state = {"done": False}
+
+    def displace(base, planner):
+        pick = planner.skills[Expert.PICK]
+        if not state["done"] and planner.state == FsmState.PICK and pick.phase == "insert" and pick.phase_t > 1.0:
+            x, y, yaw = base.physics.pallet_pose2d()
+            base.physics.set_pallet_pose2d((x + 0.15, y + 0.25, yaw + math.radians(8)))
+            base.physics.forward()
+            state["done"] = True
+
+    result, planner = run_with_fault(env, TUNING.start + 11, displace)
+    assert state["done"], "the fault was never injected"
+    assert result.retries.get("pick", 0) >= 1, result.events
+    assert result.success, (result.failure_reason, result.events)
+
+
+def test_load_knocked_off_in_transport_is_recovered(env):
+    """Knock the load off the forks halfway to the slot: put it on the floor ahead of the vehicle."""
+    state = {"done": False}
+
+    def knock_off(base, planner):
+        if state["done"] or planner.state != FsmState.NAV_TO_SLOT or base.physics.sim_time() < 1.0:
+            return
+        x, y, yaw = base.physics.base_pose()
+        if y < -2.5:  # wait until the vehicle is well on its way north
+            return
+        base.physics.release_clamp()
+        ahead = 3.6
+        base.physics.set_pallet_pose2d((x + ahead * math.cos(yaw), y + ahead * math.sin(yaw), yaw + math.radians(5)))
+        base.physics.forward()
+        state["done"] = True
+
+    result, planner = run_with_fault(env, TUNING.start + 12, knock_off)
+    assert state["done"], "the fault was never injected"
+    assert result.retries.get("dropped_load", 0) >= 1, result.events
+    assert result.success, (result.failure_reason, result.events)
