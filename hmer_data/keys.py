@@ -6,7 +6,7 @@ or an index by hand.
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 
 # ---------------------------------------------------------------------------------------------
 # Feature keys (LeRobot naming).
@@ -59,7 +59,7 @@ def index(names: tuple[str, ...], name: str) -> int:
 
 # ---------------------------------------------------------------------------------------------
 # Experts (= phases of the datasets) and the task stage derived from physics.
-class Expert(str, Enum):
+class Expert(StrEnum):
     """The three heterogeneous experts; also the names of the phase datasets."""
 
     NAV = "nav"
@@ -70,7 +70,7 @@ class Expert(str, Enum):
 EXPERTS: tuple[str, ...] = tuple(e.value for e in Expert)
 
 
-class Stage(str, Enum):
+class Stage(StrEnum):
     """Canonical task stage, derived from physics only (never from who is acting)."""
 
     UNLOADED = "unloaded"  # the load rests on the floor, not in the slot
@@ -79,7 +79,7 @@ class Stage(str, Enum):
     RELEASED = "released"  # the load rests in the slot, forks withdrawn and clamp open
 
 
-class FailureReason(str, Enum):
+class FailureReason(StrEnum):
     """Why an episode ended without success (``NONE`` while running or on success)."""
 
     NONE = "none"
@@ -89,6 +89,7 @@ class FailureReason(str, Enum):
     PHYSICS_UNSTABLE = "physics_unstable"  # NaN or a MuJoCo warning: the step is not trusted
     TIMEOUT = "timeout"  # ran out of time (truncation)
     ABANDONED = "abandoned"  # the planner gave up (retries exhausted, or a sequence ran out)
+
 
 # The vehicle's own pose from localisation against the static map (x, y, yaw). Rule-based skills
 # may read it (a real forklift localises); it is not part of any learned expert's input.

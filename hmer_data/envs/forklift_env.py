@@ -248,11 +248,19 @@ class ForkliftWarehouseEnv(gym.Env):
         rng, dr, lay = self.np_random, self.cfg.randomization, self.layout
         u = rng.uniform
         cx, cy = lay.pick_zone_center
-        cargo = (cx + u(-dr.cargo_xy_m, dr.cargo_xy_m), cy + u(-dr.cargo_xy_m, dr.cargo_xy_m), math.radians(u(-dr.cargo_yaw_deg, dr.cargo_yaw_deg)))
+        cargo = (
+            cx + u(-dr.cargo_xy_m, dr.cargo_xy_m),
+            cy + u(-dr.cargo_xy_m, dr.cargo_xy_m),
+            math.radians(u(-dr.cargo_yaw_deg, dr.cargo_yaw_deg)),
+        )
         bay = int(rng.integers(lay.n_bays))
         if task == "full":
             dx, dy, dyaw = lay.dock_pose
-            start = (dx + u(-dr.start_xy_m, dr.start_xy_m), dy + u(-dr.start_xy_m, dr.start_xy_m), dyaw + math.radians(u(-dr.start_yaw_deg, dr.start_yaw_deg)))
+            start = (
+                dx + u(-dr.start_xy_m, dr.start_xy_m),
+                dy + u(-dr.start_xy_m, dr.start_xy_m),
+                dyaw + math.radians(u(-dr.start_yaw_deg, dr.start_yaw_deg)),
+            )
         elif task == "nav":
             start = self._free_pose(rng)
         elif task == "pick":
@@ -271,7 +279,7 @@ class ForkliftWarehouseEnv(gym.Env):
             obstacles=sample_obstacles(rng, lay, dr.obstacles),
         )
 
-    # Aisle points with room for the forklift at any heading, for navigation sub-task resets.
+    # Aisle points for navigation sub-task resets; a start that touches anything is drawn again.
     _NAV_STARTS = ((-6.0, -5.0), (-2.0, -5.5), (1.5, -7.0), (-6.5, 4.5), (-1.0, 4.8), (6.5, 4.5), (7.0, -1.5), (-6.8, -1.8), (0.0, -2.0))
 
     def _free_pose(self, rng: np.random.Generator) -> L.Pose2D:
@@ -316,27 +324,42 @@ class ForkliftWarehouseEnv(gym.Env):
         super().reset(seed=seed)
         options = options or {}
         if "state" in options:
-            self._restore(options["state"])
-        else:
-            task = options.get("task", "full")
-            if task not in SUBTASKS:
-                raise ValueError(f"options['task'] must be one of {SUBTASKS}, got {task!r}")
+            return self._restore(options["state"])
+        task = options.get("task", "full")
+        if task not in SUBTASKS:
+            raise ValueError(f"options['task'] must be one of {SUBTASKS}, got {task!r}")
+        for _ in range(50):  # a draw whose start touches anything is drawn again
             self.scenario = self._sample_scenario(task)
             self._apply_scenario(self.scenario)
-            self._steps = 0
-            if task == "place":
-                for _ in range(3):  # let the mounted load settle on the tines
-                    self.physics.set_controls(0.0, 0.0, 0.0)
-                    self.physics.step(self.cfg.substeps)
+            if self._start_is_clear(carrying=task == "place"):
+                break
+        else:
+            raise RuntimeError(f"could not draw a collision-free start for task {task!r}")
+        self._steps = 0
+        if task == "place":
+            for _ in range(3):  # let the mounted load settle on the tines
+                self.physics.set_controls(0.0, 0.0, 0.0)
+                self.physics.step(self.cfg.substeps)
         self._done = False
-        self._camera_requested = self.cfg.camera_always or (self.scenario is not None and self.scenario.task == "pick")
+        self._camera_requested = self.cfg.camera_always or task == "pick"
         self.physics.new_warnings()
         p = self.task.predicates()
         stage = self.task.stage_of(p)
         self.task.tracker.stage = stage.value
         obs = self._observation(p, stage)
         info = self._info(p, stage, None, False, FailureReason.NONE, release=None)
+        self._last = (obs, info)
         return obs, info
+
+    def _start_is_clear(self, carrying: bool, margin: float = 0.5) -> bool:
+        """No contact with static geometry, and every moving obstacle ``margin`` away."""
+        p = self.task.predicates()
+        if p.collision_static:
+            return False
+        if len(self.obstacles.radii) == 0:
+            return True
+        gaps = self.task.footprint_gap(self.physics.obstacle_xy()[: len(self.obstacles.radii)], self.obstacles.radii, carrying=carrying)
+        return bool(np.all(gaps > margin))
 
     def step(self, action):
         if self._done:
@@ -354,9 +377,11 @@ class ForkliftWarehouseEnv(gym.Env):
             ph.release_clamp()
 
         ph.set_controls(a[0] * cfg.v_max, a[1] * cfg.omega_max, a[2] * cfg.h_dot_max)
+        # Obstacles take their positions for this control step first, so the physics, the scan
+        # and the collision check all see the same ones.
+        self.obstacles.advance(1.0 / cfg.control_hz, task.footprint_gap)
         ph.step(cfg.substeps)
         self._steps += 1
-        self.obstacles.advance(1.0 / cfg.control_hz, task.footprint_gap)
 
         warnings = ph.new_warnings()
         unstable = warnings > 0 or not ph.is_finite()
@@ -387,15 +412,14 @@ class ForkliftWarehouseEnv(gym.Env):
         terms = task.reward_terms(p, stage, a, success)
         obs = self._observation(p, stage)
         info = self._info(p, stage, terms, success, failure, release)
+        self._last = (obs, info)
         return obs, (1.0 if success else 0.0), terminated, truncated, info
 
     # -- observation and info -----------------------------------------------------------------------
     def _observation(self, p, stage: Stage) -> dict[str, np.ndarray]:
         ph, task, rng = self.physics, self.task, self.np_random
         v, omega = ph.base_velocity()
-        state = np.array(
-            [v, omega, ph.fork_height(), ph.fork_velocity(), float(p.clamp), ph.lift_load_kg()], dtype=np.float32
-        )
+        state = np.array([v, omega, ph.fork_height(), ph.fork_velocity(), float(p.clamp), ph.lift_load_kg()], dtype=np.float32)
         holding = p.forks_inserted and stage in (Stage.CARRYING, Stage.PLACED)
         pose_err = np.zeros(len(POSE_ERROR_NAMES), dtype=np.float32)
         if holding:
@@ -448,27 +472,47 @@ class ForkliftWarehouseEnv(gym.Env):
 
     # -- handover states ----------------------------------------------------------------------------
     def get_handover_state(self) -> dict[str, Any]:
-        """Everything needed to resume this exact situation later, e.g. as a sub-task reset."""
+        """Everything needed to resume this exact situation later, e.g. as a sub-task reset.
+
+        Restoring it with ``reset(options={"state": ...})`` returns the observation and info of the
+        moment it was saved, and every later step equals the original's (noise included).
+        """
         assert self.scenario is not None, "reset() first"
+        obs, info = self._last
         return {
             "env_version": ENV_VERSION,
             "scenario": copy.deepcopy(self.scenario),
             "physics": self.physics.get_state(),
+            "clamp_relpose": self.physics.model.eq_data[self.physics.eq_clamp].copy(),
             "tracker": copy.deepcopy(self.task.tracker),
             "steps": self._steps,
+            "done": self._done,
+            "camera_requested": self._camera_requested,
             "rng": copy.deepcopy(self.np_random.bit_generator.state),
+            "observation": {k: v.copy() for k, v in obs.items()},
+            "info": copy.deepcopy(info),
         }
 
-    def _restore(self, state: dict[str, Any]) -> None:
-        if state.get("env_version") != ENV_VERSION:
-            raise ValueError(f"handover state is for env version {state.get('env_version')}, this is v{ENV_VERSION}")
+    def _restore(self, state: dict[str, Any]):
+        if not isinstance(state, dict) or state.get("env_version") != ENV_VERSION:
+            found = state.get("env_version") if isinstance(state, dict) else type(state).__name__
+            raise ValueError(f"handover state is for env version {found}, this is v{ENV_VERSION}")
         sc: Scenario = copy.deepcopy(state["scenario"])
         self.scenario = sc
         self._apply_scenario(sc)
+        # The clamp's relative pose lives in the model, not in the physics state.
+        self.physics.model.eq_data[self.physics.eq_clamp] = state["clamp_relpose"]
         self.physics.set_state(state["physics"])
+        self.physics.new_warnings()
         self.task.tracker = copy.deepcopy(state["tracker"])
         self._steps = int(state["steps"])
+        self._done = bool(state["done"])
+        self._camera_requested = bool(state["camera_requested"])
         self.np_random.bit_generator.state = copy.deepcopy(state["rng"])
+        obs = {k: v.copy() for k, v in state["observation"].items()}
+        info = copy.deepcopy(state["info"])
+        self._last = (obs, info)
+        return obs, info
 
     # -- rendering ----------------------------------------------------------------------------------
     def render(self):

@@ -130,7 +130,13 @@ class WarehouseLayout:
         x0, x1 = edges[0], edges[-1]
         # Top beams tie the posts together (high above the mast) and a back panel closes the bays.
         boxes.append(Box("rack_beam_front", ((x0 + x1) / 2, self.bay_front_y + p, self.rack_height - p), ((x1 - x0) / 2, p, p)))
-        boxes.append(Box("rack_back_panel", ((x0 + x1) / 2, self.bay_back_y + 0.02, self.rack_height / 2), ((x1 - x0) / 2, 0.02, self.rack_height / 2)))
+        boxes.append(
+            Box(
+                "rack_back_panel",
+                ((x0 + x1) / 2, self.bay_back_y + 0.02, self.rack_height / 2),
+                ((x1 - x0) / 2, 0.02, self.rack_height / 2),
+            )
+        )
         return boxes
 
 

@@ -30,8 +30,7 @@ def _box(name: str, pos, half, rgba: str, cls: int, aff: int, group: int, extra:
     p = " ".join(f"{v:.4f}" for v in pos)
     s = " ".join(f"{v:.4f}" for v in half)
     return (
-        f'<geom name="{name}" type="box" pos="{p}" size="{s}" rgba="{rgba}" '
-        f'contype="{cls}" conaffinity="{aff}" group="{group}" {extra}/>'
+        f'<geom name="{name}" type="box" pos="{p}" size="{s}" rgba="{rgba}" contype="{cls}" conaffinity="{aff}" group="{group}" {extra}/>'
     )
 
 

@@ -14,7 +14,7 @@ import tyro
 
 from hmer_data.eval import evaluate, report
 from hmer_data.eval.methods import AVAILABLE
-from hmer_data.eval.seeds import evaluation_seeds
+from hmer_data.eval.seeds import evaluation_seeds, tuning_seeds
 from hmer_data.provenance import provenance
 
 logger = logging.getLogger("hmer-eval")
@@ -30,6 +30,8 @@ class EvalConfig:
     """Scenarios per method (the paper uses 500)."""
     seed: int = 0
     """Offset into the shipped evaluation scenario list (disjoint from collection and tuning seeds)."""
+    split: str = "evaluation"
+    """Which scenarios: "evaluation" (report these) or "tuning" (for tuning skills and hyper-parameters)."""
     out: Path = Path("reports/eval")
     """Output folder; refused if it exists and is not empty, unless --force."""
     workers: int = max(1, min(2, os.cpu_count() or 1))
@@ -45,6 +47,8 @@ class EvalConfig:
                 raise ValueError(f"unknown method {m!r}; available: {', '.join(AVAILABLE)}")
         if len(set(self.method)) != len(self.method):
             raise ValueError("each method once")
+        if self.split not in ("evaluation", "tuning"):
+            raise ValueError(f"--split must be 'evaluation' or 'tuning', got {self.split!r}")
         if self.episodes <= 0:
             raise ValueError("--episodes must be positive")
         if self.workers <= 0:
@@ -56,8 +60,10 @@ def run(cfg: EvalConfig) -> dict:
     if out.exists() and any(out.iterdir()) and not cfg.force:
         raise FileExistsError(f"{out} exists and is not empty; choose another --out or pass --force")
     out.mkdir(parents=True, exist_ok=True)
-    seeds = evaluation_seeds(cfg.episodes, cfg.seed)
-    (out / "config.json").write_text(json.dumps({"config": asdict(cfg) | {"out": str(cfg.out)}, "seeds": [seeds[0], seeds[-1]], "provenance": provenance()}, indent=2))
+    seeds = (evaluation_seeds if cfg.split == "evaluation" else tuning_seeds)(cfg.episodes, cfg.seed)
+    (out / "config.json").write_text(
+        json.dumps({"config": asdict(cfg) | {"out": str(cfg.out)}, "seeds": [seeds[0], seeds[-1]], "provenance": provenance()}, indent=2)
+    )
 
     results = {m: evaluate.run_method(m, seeds, cfg.workers, progress=cfg.progress) for m in cfg.method}
     metrics = {m: evaluate.aggregate(r) for m, r in results.items()}
@@ -65,7 +71,12 @@ def run(cfg: EvalConfig) -> dict:
     for i, a in enumerate(cfg.method):
         for b in cfg.method[i + 1 :]:
             p = evaluate.paired_comparison(results[a], results[b])
-            p.update(first=a, second=b, second_fixed=evaluate.fixed_by_second(results[a], results[b]), first_fixed=evaluate.fixed_by_second(results[b], results[a]))
+            p.update(
+                first=a,
+                second=b,
+                second_fixed=evaluate.fixed_by_second(results[a], results[b]),
+                first_fixed=evaluate.fixed_by_second(results[b], results[a]),
+            )
             paired.append(p)
 
     for m, rs in results.items():

@@ -39,7 +39,9 @@ def _run_one(seed: int) -> dict[str, Any]:
     return run_episode(_worker["env"], _worker["planner"], seed).to_dict()
 
 
-def run_method(method: str, seeds: list[int], workers: int, env_kwargs: dict[str, Any] | None = None, progress: bool = True) -> list[EpisodeResult]:
+def run_method(
+    method: str, seeds: list[int], workers: int, env_kwargs: dict[str, Any] | None = None, progress: bool = True
+) -> list[EpisodeResult]:
     """Episodes of ``method`` on ``seeds`` over ``workers`` processes, in seed order."""
     env_kwargs = env_kwargs or {}
     results: list[dict[str, Any]] = []

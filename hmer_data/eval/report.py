@@ -49,7 +49,10 @@ def table_markdown(metrics: dict[str, dict[str, Any]], paired: list[dict[str, An
             name, sr, ct, pe, cr = PAPER_TABLE_II[method]
             fmt = lambda v, u: "N/A" if v is None else f"{v} {u}".strip()  # noqa: E731
             lines.append(f"| *paper: {name}* | *{fmt(sr, '%')}* | *{fmt(ct, 's')}* | *{fmt(pe, 'cm')}* | | *{fmt(cr, '%')}* | *500* |")
-    out = "\n".join(lines) + "\n\nBrackets: 95% confidence intervals (Wilson for rates, normal for means). Cycle time over successes; placement error over every set-down in the slot.\n"
+    out = (
+        "\n".join(lines)
+        + "\n\nBrackets: 95% confidence intervals (Wilson for rates, normal for means). Cycle time over successes; placement error over every set-down in the slot.\n"
+    )
     for p in paired or []:
         out += (
             f"\nPaired on {p['scenarios']} scenarios, {label(p['first'])} vs {label(p['second'])}: both succeed {p['both_succeed']}, "

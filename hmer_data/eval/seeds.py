@@ -15,6 +15,13 @@ TUNING = range(1_000_000, 2_000_000)
 EVALUATION = range(2_000_000, 3_000_000)
 
 
+def tuning_seeds(episodes: int, offset: int = 0) -> list[int]:
+    """Scenarios for tuning the demonstrator and hyper-parameters: never used to report results."""
+    if episodes <= 0 or offset < 0:
+        raise ValueError("episodes must be positive and offset >= 0")
+    return [TUNING.start + offset + i for i in range(episodes)]
+
+
 def evaluation_seeds(episodes: int, offset: int = 0) -> list[int]:
     """The evaluation scenarios: ``episodes`` seeds starting ``offset`` into the shipped list.
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 
@@ -43,7 +43,7 @@ _V = index(STATE_NAMES, "v")
 _H = index(STATE_NAMES, "fork_height")
 
 
-class FsmState(str, Enum):
+class FsmState(StrEnum):
     NAV_TO_PICK = "nav_to_pick"
     PICK = "pick"
     NAV_TO_SLOT = "nav_to_slot"
@@ -63,8 +63,7 @@ SEQUENCE = (FsmState.NAV_TO_PICK, FsmState.PICK, FsmState.NAV_TO_SLOT, FsmState.
 
 
 class BackOff:
-    """Recovery motion: open the clamp (unless keeping the load), back up a distance, lower or
-    keep the forks."""
+    """Recovery motion: back up a distance, with the load kept on raised forks or left behind."""
 
     def __init__(self, env_cfg: EnvConfig, expert: Expert, distance: float, keep_load: bool):
         self.env_cfg, self.expert, self.distance, self.keep_load = env_cfg, expert, distance, keep_load
@@ -261,7 +260,9 @@ class SemanticTaskPlanner:
                 self._recover("dropped_load", FsmState.PICK, Expert.PLACE, keep_load=False)
             elif st.failed:
                 if loaded:
-                    self._recover("misaligned_placement", FsmState.NAV_TO_SLOT, Expert.PLACE, keep_load=True, distance=self.cfg.backoff_from_slot_m)
+                    self._recover(
+                        "misaligned_placement", FsmState.NAV_TO_SLOT, Expert.PLACE, keep_load=True, distance=self.cfg.backoff_from_slot_m
+                    )
                 else:
                     self._recover("placement_lost_load", FsmState.PICK, Expert.PLACE, keep_load=False)
 

@@ -54,7 +54,7 @@ class OccupancyGrid:
         return float(self.clearance[i, j])
 
     def is_static(self, xy: np.ndarray, tol: float) -> np.ndarray:
-        """For world points (N, 2): does each lie within ``tol`` of the static map?"""
+        """Whether each world point (N, 2) lies within ``tol`` of the static map."""
         ij = ((xy - self.origin) / self.res).astype(int)
         inside = (ij >= 0).all(axis=1) & (ij < self.n).all(axis=1)
         out = np.ones(len(xy), dtype=bool)
@@ -84,7 +84,9 @@ class OccupancyGrid:
             self.blocked[:] = 0
             self._update()
 
-    def astar(self, start: tuple[float, float], goal: tuple[float, float], min_clear: float, pref_clear: float) -> list[tuple[float, float]] | None:
+    def astar(
+        self, start: tuple[float, float], goal: tuple[float, float], min_clear: float, pref_clear: float
+    ) -> list[tuple[float, float]] | None:
         """Shortest path keeping ``min_clear`` from obstacles, penalising less than ``pref_clear``.
 
         Start and goal cells are allowed below ``min_clear`` (the vehicle may already be there).

@@ -48,7 +48,9 @@ class RuleNavigator:
 
     expert = Expert.NAV
 
-    def __init__(self, env_cfg: EnvConfig, layout: WarehouseLayout = V0_LAYOUT, cfg: NavConfig | None = None, grid: OccupancyGrid | None = None):
+    def __init__(
+        self, env_cfg: EnvConfig, layout: WarehouseLayout = V0_LAYOUT, cfg: NavConfig | None = None, grid: OccupancyGrid | None = None
+    ):
         self.env_cfg = env_cfg
         self.cfg = cfg or NavConfig()
         self.layout = layout
@@ -123,7 +125,9 @@ class RuleNavigator:
         """Back onto a close goal behind: pure pursuit works unchanged with a negative speed."""
         from hmer_data.envs.layout import DRIVE_AXLE_X
 
-        if len(dyn) and np.any((dyn[:, 0] < DRIVE_AXLE_X) & (dyn[:, 0] > DRIVE_AXLE_X - 3.0) & (np.abs(dyn[:, 1]) < self.cfg.corridor_half_width)):
+        if len(dyn) and np.any(
+            (dyn[:, 0] < DRIVE_AXLE_X) & (dyn[:, 0] > DRIVE_AXLE_X - 3.0) & (np.abs(dyn[:, 1]) < self.cfg.corridor_half_width)
+        ):
             return motion.action(self.env_cfg)
         v = -min(0.4, 0.1 + 0.4 * dist)
         return motion.action(self.env_cfg, v=v, omega=2.0 * v * ly / max(lx * lx + ly * ly, 0.09))

@@ -1,5 +1,4 @@
-"""Rule-based picking: find the load in the fork camera, fit its face in the LiDAR, servo, insert,
-clamp, lift.
+"""Rule-based picking: find the load in the fork camera, fit its face in the LiDAR, insert, lift.
 
 The camera finds the bale and gives its bearing (OpenCV colour segmentation); the LiDAR returns in
 that bearing window give the face line of the bale, hence the pallet's position and heading. The
@@ -283,7 +282,7 @@ class RulePicker:
         return motion.action(self.env_cfg, v=v, omega=max(-0.15, min(0.15, omega)))
 
     def _pallet_moved(self, obs, pose) -> bool:
-        """Has the pallet moved since it was measured? (averaged over the last three scans)"""
+        """Whether the pallet moved since it was measured (averaged over the last three scans)."""
         assert self.pallet is not None
         est = self._measure(obs, pose, 0.0)
         if est is None:

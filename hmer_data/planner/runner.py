@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -41,7 +42,9 @@ def skill_obs(obs: dict[str, np.ndarray], info: dict[str, Any]) -> dict[str, np.
     return out
 
 
-def run_episode(env: gym.Env, planner: SemanticTaskPlanner, seed: int, options: dict | None = None, on_step: StepHook | None = None) -> EpisodeResult:
+def run_episode(
+    env: gym.Env, planner: SemanticTaskPlanner, seed: int, options: dict | None = None, on_step: StepHook | None = None
+) -> EpisodeResult:
     """Reset with ``seed`` and run the planner until the env ends the episode or the planner gives up."""
     base = env.unwrapped
     obs, info = env.reset(seed=seed, options=options)

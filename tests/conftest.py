@@ -1,0 +1,106 @@
+"""Shared fixtures for the env test suite."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before mujoco is imported
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import hmer_data.envs  # noqa: F401  (registers the env id)
+from hmer_data.envs import ENV_ID
+from hmer_data.envs import layout as L
+from hmer_data.keys import ACTION_NAMES
+
+NOISE_OFF = {"lidar_noise_std": 0.0, "lidar_dropout": 0.0}
+"""Env overrides that make the LiDAR exact."""
+
+ALL_NOISE_OFF = {**NOISE_OFF, "pose_noise_m": 0.0, "pose_noise_rad": 0.0}
+"""Env overrides that remove every source of observation noise."""
+
+
+@pytest.fixture
+def mujoco_log_in_tmp(tmp_path, monkeypatch):
+    """Run in a temporary directory: MuJoCo appends its warnings to ./MUJOCO_LOG.TXT."""
+    monkeypatch.chdir(tmp_path)
+
+
+@pytest.fixture
+def make_env():
+    """``make_env(**overrides)`` -> a ``gym.make`` env, closed at teardown."""
+    envs: list[gym.Env] = []
+
+    def _make(**overrides):
+        env = gym.make(ENV_ID, **overrides)
+        envs.append(env)
+        return env
+
+    yield _make
+    for env in envs:
+        env.close()
+
+
+def total_mujoco_warnings(data) -> int:
+    """Sum of MuJoCo's own warning counters (independent of ForkliftPhysics.new_warnings)."""
+    return int(sum(w.number for w in data.warning))
+
+
+def obs_equal(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
+    """Exact equality of two observation dicts (same keys, same dtypes, same values)."""
+    return a.keys() == b.keys() and all(a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]) for k in a)
+
+
+def obs_max_abs_diff(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, float]:
+    """Per-key largest absolute difference (for failure messages)."""
+    return {k: float(np.max(np.abs(a[k].astype(np.float64) - b[k].astype(np.float64)))) for k in a}
+
+
+# -- scripted manoeuvres shared by the physics and contract tests ------------------------------------
+REACH = L.CARRIAGE_X + L.BACKREST_FACE_X + L.TINE_LENGTH
+"""How far the tine tips reach ahead of the base origin [m]."""
+
+
+def act(v: float = 0.0, omega: float = 0.0, h_dot: float = 0.0, clamp: float = 0.0) -> np.ndarray:
+    """An action vector by name (normalised units)."""
+    a = np.zeros(len(ACTION_NAMES))
+    for name, value in (("v", v), ("omega", omega), ("h_dot", h_dot), ("clamp", clamp)):
+        a[ACTION_NAMES.index(name)] = value
+    return a
+
+
+def step_ok(env, a):
+    """``env.step`` that fails the test if the episode ends."""
+    obs, _, term, trunc, info = env.step(a)
+    assert not (term or trunc), f"episode ended unexpectedly: {info['failure_reason']}"
+    return obs, info
+
+
+def square_up_pallet(env, gap: float = 0.3) -> None:
+    """Put the pallet squarely in front of the tines, its entry face ``gap`` beyond the tine tips."""
+    ph = env.unwrapped.physics
+    x, y, yaw = ph.base_pose()
+    d = REACH + L.PALLET_HALF[0] + gap
+    ph.set_pallet_pose2d((x + d * math.cos(yaw), y + d * math.sin(yaw), yaw))
+    ph.forward()
+
+
+def insert_forks(env, seed: int) -> dict:
+    """Pick reset, pallet squared up, drive in slowly until seated, then stop (clamp never touched)."""
+    u = env.unwrapped
+    env.reset(seed=seed, options={"task": "pick"})
+    square_up_pallet(env)
+    assert u.task.insertion()[0] < 0.0
+    for _ in range(100):
+        if u.task.insertion()[0] >= u.cfg.tolerances.seated_depth:
+            break
+        step_ok(env, act(v=0.15))
+    for _ in range(10):
+        _, info = step_ok(env, act())
+    p = info["predicates"]
+    assert p["load_seated"] and p["load_on_floor"] and not p["lifted"] and not p["clamp"], p
+    return info
