@@ -297,6 +297,7 @@ class ForkliftWarehouseEnv(gym.Env):
         self.obstacles.configure(sc.obstacles)
         self.obstacles.reset_positions()
         self.task.targets = self._targets(sc)
+        self._targets_dict = self.task.targets.to_dict()
         self.task.obstacle_radii = self.obstacles.radii
         self.task.tracker = Tracker()
         if sc.task == "place":
@@ -451,7 +452,7 @@ class ForkliftWarehouseEnv(gym.Env):
         info = {
             "stage": stage.value,
             "predicates": p.to_dict(),
-            "targets": task.targets.to_dict() if task.targets else {},
+            "targets": {k: list(v) for k, v in self._targets_dict.items()},
             "reward_terms": terms,
             "rewards": {e: float(sum(t.values())) for e, t in terms.items()},
             "is_success": success,

@@ -44,20 +44,21 @@ def to_frame(pose: tuple[float, float, float], x: float, y: float) -> tuple[floa
     return c * dx + s * dy, -s * dx + c * dy
 
 
-def rect_circle_distance(
-    pose: tuple[float, float, float], x_range: tuple[float, float], half_width: float, centers: np.ndarray, radii: np.ndarray
-) -> np.ndarray:
-    """Signed-ish distance from circles to a rectangle given in the frame ``pose``.
+def rect_circle_gaps(rects: list[tuple[float, float, float, float, float, float]], centers: list[tuple[float, float]], radii: list[float]) -> list[float]:
+    """Smallest gap from each circle to any of ``rects`` (negative on overlap), in plain Python.
 
-    The rectangle spans ``x_range`` along the frame's x axis and +-``half_width`` along y. Returns,
-    per circle, the Euclidean gap between the rectangle and the circle's rim (negative when they
-    overlap; inside the rectangle the value is -radius or less).
+    Each rect is (px, py, yaw, x_min, x_max, half_width) in its own frame. For the handful of
+    obstacles and rectangles of the forklift footprint this beats numpy's per-call overhead.
     """
-    px, py, yaw = pose
-    c, s = math.cos(yaw), math.sin(yaw)
-    d = centers - np.array([px, py])
-    lx = c * d[:, 0] + s * d[:, 1]
-    ly = -s * d[:, 0] + c * d[:, 1]
-    ex = np.maximum(np.maximum(x_range[0] - lx, lx - x_range[1]), 0.0)
-    ey = np.maximum(np.abs(ly) - half_width, 0.0)
-    return np.hypot(ex, ey) - radii
+    out = []
+    for (cx, cy), r in zip(centers, radii, strict=True):
+        best = math.inf
+        for px, py, yaw, x0, x1, hw in rects:
+            c, s = math.cos(yaw), math.sin(yaw)
+            dx, dy = cx - px, cy - py
+            lx, ly = c * dx + s * dy, -s * dx + c * dy
+            ex = max(x0 - lx, lx - x1, 0.0)
+            ey = max(abs(ly) - hw, 0.0)
+            best = min(best, math.hypot(ex, ey) - r)
+        out.append(best)
+    return out

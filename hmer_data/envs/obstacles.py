@@ -67,6 +67,11 @@ class ObstacleSet:
         m = self.ph.model
         self.specs = list(specs)
         self.radii = np.array([s.radius for s in specs])
+        lanes = [self.layout.lanes[s.lane] for s in specs]
+        self._start = np.array([ln.start for ln in lanes]).reshape(-1, 2)
+        self._delta = np.array([ln.end for ln in lanes]).reshape(-1, 2) - self._start
+        self._length = np.array([ln.length for ln in lanes])
+        self._speed = np.array([s.speed for s in specs])
         for i in range(scene.MAX_OBSTACLES):
             g = self.ph.geom_obstacles[i]
             if i < len(specs):
@@ -79,21 +84,21 @@ class ObstacleSet:
                 self.ph.data.mocap_pos[self.ph.mocap_obstacles[i]] = (0.0, 0.0, PARK_Z)
 
     def reset_positions(self) -> None:
-        for i, s in enumerate(self.specs):
-            self.ph.data.userdata[i] = s.s0
-            self._place(i, s.s0)
+        n = len(self.specs)
+        if n:
+            self.ph.data.userdata[:n] = [s.s0 for s in self.specs]
+            self._place_all(self.ph.data.userdata[:n])
 
-    def _point(self, i: int, s_along: float) -> np.ndarray:
-        lane = self.layout.lanes[self.specs[i].lane]
-        length = lane.length
-        s_along %= 2 * length
-        t = s_along / length if s_along <= length else 2 - s_along / length
-        a, b = np.asarray(lane.start), np.asarray(lane.end)
-        return a + t * (b - a)
+    def _points(self, s_along: np.ndarray) -> np.ndarray:
+        """Positions (n, 2) at ping-pong cycle positions ``s_along`` (one per obstacle)."""
+        s = np.mod(s_along, 2 * self._length)
+        t = np.where(s <= self._length, s / self._length, 2 - s / self._length)
+        return self._start + t[:, None] * self._delta
 
-    def _place(self, i: int, s_along: float) -> None:
-        p = self._point(i, s_along)
-        self.ph.data.mocap_pos[self.ph.mocap_obstacles[i]] = (p[0], p[1], 0.0)
+    def _place_all(self, s_along: np.ndarray) -> None:
+        n = len(self.specs)
+        self.ph.data.mocap_pos[self.ph.mocap_obstacles[:n], :2] = self._points(s_along)
+        self.ph.data.mocap_pos[self.ph.mocap_obstacles[:n], 2] = 0.0
 
     def advance(self, dt: float, gap_fn) -> None:
         """Move each obstacle by speed * dt, turning back where it would crowd the forklift.
@@ -105,14 +110,10 @@ class ObstacleSet:
         ud = self.ph.data.userdata
         n = len(self.specs)
         s_now = ud[:n].copy()
-        lengths = np.array([self.layout.lanes[s.lane].length for s in self.specs])
-        speeds = np.array([s.speed for s in self.specs])
-        s_next = (s_now + speeds * dt) % (2 * lengths)
-        nxt = np.array([self._point(i, s_next[i]) for i in range(n)])
-        gaps = gap_fn(nxt, self.radii)
-        for i in range(n):
-            if gaps[i] < self.yield_gap:
-                # Turn back: the mirrored cycle position is the same point, walking the other way.
-                s_next[i] = (2 * lengths[i] - s_now[i]) % (2 * lengths[i])
-            ud[i] = s_next[i]
-            self._place(i, s_next[i])
+        cycle = 2 * self._length
+        s_next = np.mod(s_now + self._speed * dt, cycle)
+        gaps = gap_fn(self._points(s_next), self.radii)
+        # Turn back: the mirrored cycle position is the same point, walking the other way.
+        s_next = np.where(gaps < self.yield_gap, np.mod(cycle - s_now, cycle), s_next)
+        ud[:n] = s_next
+        self._place_all(s_next)

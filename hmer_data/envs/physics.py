@@ -54,6 +54,8 @@ class ForkliftPhysics:
         self.nominal_pallet_mass = float(m.body_mass[self.body_pallet])
         self.nominal_pallet_inertia = m.body_inertia[self.body_pallet].copy()
         self.warning_total = 0
+        self._pallet_contype = m.geom_contype[self.pallet_geoms].copy()
+        self._pallet_conaffinity = m.geom_conaffinity[self.pallet_geoms].copy()
 
     # -- randomised parameters --------------------------------------------------------------
     def set_cargo_mass(self, cargo_kg: float) -> None:
@@ -147,7 +149,7 @@ class ForkliftPhysics:
 
     def new_warnings(self) -> int:
         """How many MuJoCo warnings were raised since the last call."""
-        total = int(sum(w.number for w in self.data.warning))
+        total = int(self.data.warning.number.sum())
         fresh, self.warning_total = total - self.warning_total, total
         return fresh
 
@@ -159,6 +161,7 @@ class ForkliftPhysics:
     def reset(self) -> None:
         mujoco.mj_resetData(self.model, self.data)
         self.warning_total = 0
+        self.sync_clamp_contacts()
 
     def set_base_pose(self, pose: tuple[float, float, float]) -> None:
         q = self.data.qpos
@@ -197,9 +200,21 @@ class ForkliftPhysics:
         eq[6:10] = q
         eq[10] = 1.0
         self.data.eq_active[self.eq_clamp] = 1
+        self.sync_clamp_contacts()
 
     def release_clamp(self) -> None:
         self.data.eq_active[self.eq_clamp] = 0
+        self.sync_clamp_contacts()
+
+    def sync_clamp_contacts(self) -> None:
+        """While welded, the load needs no contacts with the vehicle: switch them off (and back on)."""
+        m, g = self.model, self.pallet_geoms
+        if self.clamp_engaged():
+            m.geom_contype[g] = scene.CARRIED
+            m.geom_conaffinity[g] = self._pallet_conaffinity & ~scene.VEHICLE
+        else:
+            m.geom_contype[g] = self._pallet_contype
+            m.geom_conaffinity[g] = self._pallet_conaffinity
 
     def step(self, nstep: int) -> None:
         mujoco.mj_step(self.model, self.data, nstep)
@@ -218,4 +233,5 @@ class ForkliftPhysics:
 
     def set_state(self, state: np.ndarray) -> None:
         mujoco.mj_setState(self.model, self.data, np.asarray(state, dtype=np.float64), self.STATE_SPEC)
+        self.sync_clamp_contacts()
         mujoco.mj_forward(self.model, self.data)

@@ -2,8 +2,12 @@
 
 Collision classes (contype / conaffinity bits) keep the contact search to the pairs that matter:
 the pallet touches everything, the vehicle touches static geometry and the pallet, the floor only
-touches the pallet. Moving obstacles take part in no contact at all: they are moved kinematically
-and collisions with them are detected geometrically by the task (no infinite-mass shoves).
+touches the pallet. The pallet stands on the floor on four small feet under its outer stringers (four
+cheap sphere-plane contacts instead of twelve box-plane ones); its other geoms meet the floor only if
+it topples. While the clamp's weld holds the load, its contacts with the vehicle are switched off (the
+weld already fixes the relative pose) and it keeps colliding with the world. Moving obstacles take
+part in no contact at all: they are moved kinematically and collisions with them are detected
+geometrically by the task (no infinite-mass shoves).
 
 Geom groups (for LiDAR filtering and rendering): 0 static world, 1 forklift, 2 moving obstacles,
 3 pallet and bale, 4 floor markings.
@@ -15,9 +19,10 @@ import math
 
 from hmer_data.envs import layout as L
 
-FLOOR, STATIC, VEHICLE, PALLET = 1, 2, 4, 8
+FLOOR, STATIC, VEHICLE, PALLET, CARRIED = 1, 2, 4, 8, 16
 GROUP_STATIC, GROUP_VEHICLE, GROUP_OBSTACLE, GROUP_PALLET, GROUP_MARKING = 0, 1, 2, 3, 4
 MAX_OBSTACLES = 4
+FOOT_RADIUS = 0.01  # the pallet's feet: spheres whose bottoms are the stringers' bottoms
 
 # Nominal values written into the model; the env overrides the randomised ones at every reset.
 VEHICLE_MASS = 3000.0  # chassis 2700 kg (with counterweight) + carriage 150 + mast 150
@@ -104,12 +109,19 @@ def _forklift(pose: L.Pose2D) -> str:
 def _pallet(pose: L.Pose2D) -> str:
     x, y, yaw = pose
     p = f'contype="{PALLET}" conaffinity="{FLOOR | STATIC | VEHICLE}" group="{GROUP_PALLET}"'
+    above_floor = f'contype="{PALLET}" conaffinity="{STATIC | VEHICLE}" group="{GROUP_PALLET}"'
     hx, hy = L.PALLET_HALF
     z0, z1 = L.PALLET_DECK_Z
     wood = "0.6 0.42 0.22 1"
     stringers = "\n".join(
-        f'<geom name="stringer_{i}" type="box" pos="0 {sy} {z0 / 2}" size="{hx} {L.STRINGER_HALF_WIDTH} {z0 / 2}" rgba="{wood}" {p}/>'
+        f'<geom name="stringer_{i}" type="box" pos="0 {sy} {z0 / 2}" size="{hx} {L.STRINGER_HALF_WIDTH} {z0 / 2}" rgba="{wood}" {above_floor}/>'
         for i, sy in enumerate(L.STRINGER_Y)
+    )
+    r = FOOT_RADIUS
+    feet = "\n".join(
+        f'<geom name="foot_{i}" type="sphere" pos="{sx * (hx - r):.4f} {sy * L.STRINGER_Y[2]:.4f} {r}" size="{r}" rgba="{wood}" '
+        f'contype="{PALLET}" conaffinity="{FLOOR}" group="{GROUP_PALLET}"/>'
+        for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1)))
     )
     bx, by, bz = L.BALE_HALF
     return f"""
@@ -118,6 +130,7 @@ def _pallet(pose: L.Pose2D) -> str:
       <inertial pos="0 0 0.45" mass="425" diaginertia="80 95 120"/>
       <geom name="deck" type="box" pos="0 0 {(z0 + z1) / 2}" size="{hx} {hy} {(z1 - z0) / 2}" rgba="{wood}" {p}/>
       {stringers}
+      {feet}
       <geom name="bale" type="box" pos="0 0 {z1 + bz}" size="{bx} {by} {bz}" rgba="0.93 0.9 0.8 1" {p}/>
     </body>"""
 

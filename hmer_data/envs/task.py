@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from hmer_data.envs import layout as L
-from hmer_data.envs.geometry import quat_angle, rect_circle_distance, rpy_of_mat, to_frame, wrap_angle
+from hmer_data.envs.geometry import quat_angle, rect_circle_gaps, rpy_of_mat, to_frame, wrap_angle
 from hmer_data.envs.physics import ForkliftPhysics
 from hmer_data.keys import Expert, FailureReason, Stage
 
@@ -82,7 +82,7 @@ class Predicates:
         return self.collision_static or self.collision_obstacle
 
     def to_dict(self) -> dict[str, bool]:
-        return asdict(self)
+        return dict(self.__dict__)
 
 
 @dataclass
@@ -137,13 +137,11 @@ class Task:
 
     def footprint_gap(self, centers: np.ndarray, radii: np.ndarray, carrying: bool | None = None) -> np.ndarray:
         """Gap between circles and the forklift footprint (chassis, forks, carried load)."""
-        pose = self.ph.base_pose()
-        gap = rect_circle_distance(pose, L.CHASSIS_X, L.CHASSIS_HALF_WIDTH, centers, radii)
-        gap = np.minimum(gap, rect_circle_distance(pose, _FORK_FOOTPRINT_X, _FORK_HALF_WIDTH, centers, radii))
+        x, y, yaw = self.ph.base_pose()
+        rects = [(x, y, yaw, *L.CHASSIS_X, L.CHASSIS_HALF_WIDTH), (x, y, yaw, *_FORK_FOOTPRINT_X, _FORK_HALF_WIDTH)]
         if carrying if carrying is not None else self.tracker.stage == Stage.CARRYING.value:
-            pp = self.ph.pallet_pose2d()
-            gap = np.minimum(gap, rect_circle_distance(pp, (-L.PALLET_HALF[0], L.PALLET_HALF[0]), L.PALLET_HALF[1], centers, radii))
-        return gap
+            rects.append((*self.ph.pallet_pose2d(), -L.PALLET_HALF[0], L.PALLET_HALF[0], L.PALLET_HALF[1]))
+        return np.array(rect_circle_gaps(rects, [tuple(c) for c in np.asarray(centers).tolist()], list(np.asarray(radii).tolist())))
 
     def slot_error(self) -> tuple[float, float]:
         """Planar distance [m] and absolute heading error [rad] of the load to the slot."""
