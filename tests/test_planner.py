@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import hmer_data.envs  # noqa: F401
-from hmer_data.envs.forklift_env import EnvConfig
+from hmer_data.envs.forklift_env import DomainRandomization, EnvConfig
 from hmer_data.eval.seeds import TUNING
 from hmer_data.keys import Expert, Stage
 from hmer_data.planner.fsm import FsmState, PlannerConfig, SemanticTaskPlanner
@@ -247,6 +247,14 @@ def test_placer_places_within_tolerance_from_place_resets(env, seed):
 # -- recovery under injected faults --------------------------------------------------------------------
 
 
+@pytest.fixture(scope="module")
+def quiet_env():
+    """The full task without moving obstacles: fault-injection tests isolate the recovery itself."""
+    e = gym.make("hmer/ForkliftWarehouse-v0", camera=True, randomization=DomainRandomization(obstacles=(0, 0)))
+    yield e
+    e.close()
+
+
 def run_with_fault(env, seed, fault):
     """Full-task episode under the FSM; ``fault(env, planner)`` is called every step."""
     planner = rule_based_planner(ENV_CFG, "rule-based-fsm")
@@ -258,7 +266,7 @@ def run_with_fault(env, seed, fault):
     return run_episode(env, planner, seed, on_step=hook), planner
 
 
-def test_pallet_displaced_during_pick_is_recovered(env):
+def test_pallet_displaced_during_pick_is_recovered(quiet_env):
     """Shift the pallet sideways once the picker has measured it and started to insert."""
     state = {"done": False}
 
@@ -270,13 +278,13 @@ def test_pallet_displaced_during_pick_is_recovered(env):
             base.physics.forward()
             state["done"] = True
 
-    result, planner = run_with_fault(env, TUNING.start + 11, displace)
+    result, planner = run_with_fault(quiet_env, TUNING.start + 11, displace)
     assert state["done"], "the fault was never injected"
     assert result.retries.get("pick", 0) >= 1, result.events
     assert result.success, (result.failure_reason, result.events)
 
 
-def test_load_knocked_off_in_transport_is_recovered(env):
+def test_load_knocked_off_in_transport_is_recovered(quiet_env):
     """Knock the load off the forks halfway to the slot: put it on the floor ahead of the vehicle."""
     state = {"done": False}
 
@@ -292,7 +300,7 @@ def test_load_knocked_off_in_transport_is_recovered(env):
         base.physics.forward()
         state["done"] = True
 
-    result, planner = run_with_fault(env, TUNING.start + 12, knock_off)
+    result, planner = run_with_fault(quiet_env, TUNING.start + 12, knock_off)
     assert state["done"], "the fault was never injected"
     assert result.retries.get("dropped_load", 0) >= 1, result.events
     assert result.success, (result.failure_reason, result.events)

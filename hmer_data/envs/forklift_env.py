@@ -82,11 +82,11 @@ class EnvConfig:
     camera_always: bool = False
     """Render the camera at every step (otherwise only on request; a zero frame when not rendered)."""
     lidar_max_range: float = 12.0
-    lidar_noise_std: float = 0.01
+    lidar_noise_std: float = 0.02
     lidar_dropout: float = 0.005
-    pose_noise_m: float = 0.005
+    pose_noise_m: float = 0.01
     """Std of the perceived load position error [m]."""
-    pose_noise_rad: float = 0.005
+    pose_noise_rad: float = 0.01
     """Std of the perceived load orientation error [rad]."""
     obstacle_yield_gap: float = 0.3
     """Obstacles turn back rather than come closer than this to the forklift [m]."""
@@ -225,6 +225,7 @@ class ForkliftWarehouseEnv(gym.Env):
         self.observation_space = spaces.Dict(obs)
         self.action_space = spaces.Box(-1.0, 1.0, (len(ACTION_NAMES),), np.float32)
 
+        self._pose_noise = np.array([cfg.pose_noise_m] * 3 + [cfg.pose_noise_rad] * 3)
         self.scenario: Scenario | None = None
         self._camera_requested = cfg.camera_always
         self._steps = 0
@@ -359,8 +360,9 @@ class ForkliftWarehouseEnv(gym.Env):
             return False
         if len(self.obstacles.radii) == 0:
             return True
-        gaps = self.task.footprint_gap(self.physics.obstacle_xy()[: len(self.obstacles.radii)], self.obstacles.radii, carrying=carrying)
-        return bool(np.all(gaps > margin))
+        n = len(self.obstacles.radii)
+        gaps = self.task.footprint_gap(self.physics.obstacle_xy()[:n].tolist(), self.obstacles.radii.tolist(), carrying=carrying)
+        return min(gaps) > margin
 
     def step(self, action):
         if self._done:
@@ -424,10 +426,7 @@ class ForkliftWarehouseEnv(gym.Env):
         holding = p.forks_inserted and stage in (Stage.CARRYING, Stage.PLACED)
         pose_err = np.zeros(len(POSE_ERROR_NAMES), dtype=np.float32)
         if holding:
-            err = task.pose_error()
-            err[:3] += rng.normal(0.0, self.cfg.pose_noise_m, 3)
-            err[3:] += rng.normal(0.0, self.cfg.pose_noise_rad, 3)
-            pose_err[:6] = err
+            pose_err[:6] = task.pose_error() + rng.normal(0.0, 1.0, 6) * self._pose_noise
             pose_err[6] = 1.0
         obs = {
             OBS_LIDAR: self.lidar.scan(ph.base_pose()[2], stage == Stage.CARRYING, rng),

@@ -44,17 +44,19 @@ def to_frame(pose: tuple[float, float, float], x: float, y: float) -> tuple[floa
     return c * dx + s * dy, -s * dx + c * dy
 
 
-def rect_circle_gaps(rects: list[tuple[float, float, float, float, float, float]], centers: list[tuple[float, float]], radii: list[float]) -> list[float]:
+def rect_circle_gaps(
+    rects: list[tuple[float, float, float, float, float, float]], centers: list[list[float]], radii: list[float]
+) -> list[float]:
     """Smallest gap from each circle to any of ``rects`` (negative on overlap), in plain Python.
 
     Each rect is (px, py, yaw, x_min, x_max, half_width) in its own frame. For the handful of
     obstacles and rectangles of the forklift footprint this beats numpy's per-call overhead.
     """
+    frames = [(px, py, math.cos(yaw), math.sin(yaw), x0, x1, hw) for px, py, yaw, x0, x1, hw in rects]
     out = []
     for (cx, cy), r in zip(centers, radii, strict=True):
         best = math.inf
-        for px, py, yaw, x0, x1, hw in rects:
-            c, s = math.cos(yaw), math.sin(yaw)
+        for px, py, c, s, x0, x1, hw in frames:
             dx, dy = cx - px, cy - py
             lx, ly = c * dx + s * dy, -s * dx + c * dy
             ex = max(x0 - lx, lx - x1, 0.0)

@@ -72,6 +72,12 @@ class ObstacleSet:
         self._delta = np.array([ln.end for ln in lanes]).reshape(-1, 2) - self._start
         self._length = np.array([ln.length for ln in lanes])
         self._speed = np.array([s.speed for s in specs])
+        # Per obstacle: start x, y, direction x, y, length, speed (plain floats for the hot path).
+        self._lanes = [
+            (ln.start[0], ln.start[1], ln.end[0] - ln.start[0], ln.end[1] - ln.start[1], ln.length, sp.speed)
+            for ln, sp in zip(lanes, specs, strict=True)
+        ]
+        self._radii_list = [s.radius for s in specs]
         for i in range(scene.MAX_OBSTACLES):
             g = self.ph.geom_obstacles[i]
             if i < len(specs):
@@ -104,16 +110,27 @@ class ObstacleSet:
         """Move each obstacle by speed * dt, turning back where it would crowd the forklift.
 
         ``gap_fn(points, radii)`` returns the gap between circles and the forklift footprint.
+        Plain Python: for two to four obstacles it is several times cheaper than numpy.
         """
-        if not self.specs:
+        n = len(self.specs)
+        if not n:
             return
         ud = self.ph.data.userdata
-        n = len(self.specs)
-        s_now = ud[:n].copy()
-        cycle = 2 * self._length
-        s_next = np.mod(s_now + self._speed * dt, cycle)
-        gaps = gap_fn(self._points(s_next), self.radii)
-        # Turn back: the mirrored cycle position is the same point, walking the other way.
-        s_next = np.where(gaps < self.yield_gap, np.mod(cycle - s_now, cycle), s_next)
-        ud[:n] = s_next
-        self._place_all(s_next)
+        lanes = self._lanes
+        s_now = [float(ud[i]) for i in range(n)]
+        s_next = [(s_now[i] + lanes[i][5] * dt) % (2 * lanes[i][4]) for i in range(n)]
+        gaps = gap_fn([self._point(i, s_next[i]) for i in range(n)], self._radii_list)
+        mocap = self.ph.data.mocap_pos
+        for i in range(n):
+            if gaps[i] < self.yield_gap:
+                # Turn back: the mirrored cycle position is the same point, walking the other way.
+                s_next[i] = (2 * lanes[i][4] - s_now[i]) % (2 * lanes[i][4])
+            ud[i] = s_next[i]
+            x, y = self._point(i, s_next[i])
+            mocap[self.ph.mocap_obstacles[i]] = (x, y, 0.0)
+
+    def _point(self, i: int, s_along: float) -> list[float]:
+        ax, ay, dx, dy, length, _ = self._lanes[i]
+        s = s_along % (2 * length)
+        t = s / length if s <= length else 2 - s / length
+        return [ax + t * dx, ay + t * dy]

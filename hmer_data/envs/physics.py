@@ -155,7 +155,8 @@ class ForkliftPhysics:
 
     def is_finite(self) -> bool:
         d = self.data
-        return bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() and np.isfinite(d.qacc).all())
+        # A sum is NaN or inf whenever any term is: one reduction per array instead of a mask.
+        return math.isfinite(float(d.qpos.sum()) + float(d.qvel.sum()) + float(d.qacc.sum()))
 
     # -- writers ----------------------------------------------------------------------------
     def reset(self) -> None:

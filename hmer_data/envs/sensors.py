@@ -26,6 +26,7 @@ class Lidar:
         self.noise_std = noise_std
         self.dropout = dropout
         self.angles = np.arange(LIDAR_BEAMS) * (2 * math.pi / LIDAR_BEAMS)
+        self._cos, self._sin = np.cos(self.angles), np.sin(self.angles)
         self._vec = np.zeros((LIDAR_BEAMS, 3))
         self._dist = np.zeros(LIDAR_BEAMS)
         self._geomid = np.zeros(LIDAR_BEAMS, dtype=np.int32)
@@ -35,9 +36,9 @@ class Lidar:
         self._groups_carrying[scene.GROUP_PALLET] = 0
 
     def scan(self, yaw: float, carrying: bool, rng: np.random.Generator | None) -> np.ndarray:
-        a = self.angles + yaw
-        self._vec[:, 0] = np.cos(a)
-        self._vec[:, 1] = np.sin(a)
+        c, s = math.cos(yaw), math.sin(yaw)
+        self._vec[:, 0] = self._cos * c - self._sin * s
+        self._vec[:, 1] = self._sin * c + self._cos * s
         groups = self._groups_carrying if carrying else self._groups_free
         mujoco.mj_multiRay(
             self.ph.model, self.ph.data, self.ph.lidar_origin(), self._vec.reshape(-1), groups, True, -1,

@@ -122,6 +122,7 @@ class Task:
         self.targets: Targets | None = None
         self.obstacle_radii = np.zeros(0)
         self.tracker = Tracker()
+        self._rel = (np.zeros(3), np.eye(3))  # pallet in the carriage frame, refreshed by predicates()
 
     # -- geometry -----------------------------------------------------------------------------
     def insertion(self) -> tuple[float, float, float, float]:
@@ -130,18 +131,18 @@ class Task:
         Depth is how far the tine tips reach past the pallet's entry face; the height offset is the
         pallet origin's height in the carriage frame (tines are inside the pockets for [-0.06, 0.01]).
         """
-        p, r = self.ph.pallet_in_carriage()
+        p, r = self._rel = self.ph.pallet_in_carriage()
         yaw = math.atan2(r[1, 0], r[0, 0])
         depth = _TINE_TIP_X - (p[0] - L.PALLET_HALF[0])
         return float(depth), float(p[1]), float(yaw), float(p[2])
 
-    def footprint_gap(self, centers: np.ndarray, radii: np.ndarray, carrying: bool | None = None) -> np.ndarray:
+    def footprint_gap(self, centers: list[list[float]], radii: list[float], carrying: bool | None = None) -> list[float]:
         """Gap between circles and the forklift footprint (chassis, forks, carried load)."""
         x, y, yaw = self.ph.base_pose()
         rects = [(x, y, yaw, *L.CHASSIS_X, L.CHASSIS_HALF_WIDTH), (x, y, yaw, *_FORK_FOOTPRINT_X, _FORK_HALF_WIDTH)]
         if carrying if carrying is not None else self.tracker.stage == Stage.CARRYING.value:
             rects.append((*self.ph.pallet_pose2d(), -L.PALLET_HALF[0], L.PALLET_HALF[0], L.PALLET_HALF[1]))
-        return np.array(rect_circle_gaps(rects, [tuple(c) for c in np.asarray(centers).tolist()], list(np.asarray(radii).tolist())))
+        return rect_circle_gaps(rects, centers, radii)
 
     def slot_error(self) -> tuple[float, float]:
         """Planar distance [m] and absolute heading error [rad] of the load to the slot."""
@@ -164,12 +165,18 @@ class Task:
     # -- predicates and stage -----------------------------------------------------------------
     def predicates(self) -> Predicates:
         ph = self.ph
-        g1, g2 = ph.contact_pairs()
-        pal1, pal2 = ph.is_pallet_geom[g1], ph.is_pallet_geom[g2]
-        floor1, floor2 = g1 == ph.geom_floor, g2 == ph.geom_floor
-        load_on_floor = bool(np.any((pal1 & floor2) | (pal2 & floor1)))
-        tine_contact = bool(np.any((pal1 & ph.is_tine_geom[g2]) | (pal2 & ph.is_tine_geom[g1])))
         clamp = ph.clamp_engaged()
+        load_on_floor = tine_contact = False
+        hit_static = hit_static_pallet = False
+        if ph.data.ncon:
+            g1, g2 = ph.contact_pairs()
+            pal1, pal2 = ph.is_pallet_geom[g1], ph.is_pallet_geom[g2]
+            floor1, floor2 = g1 == ph.geom_floor, g2 == ph.geom_floor
+            load_on_floor = bool(np.any((pal1 & floor2) | (pal2 & floor1)))
+            tine_contact = bool(np.any((pal1 & ph.is_tine_geom[g2]) | (pal2 & ph.is_tine_geom[g1])))
+            st1, st2 = ph.is_static_geom[g1], ph.is_static_geom[g2]
+            hit_static = bool(np.any((ph.is_vehicle_geom[g1] & st2) | (ph.is_vehicle_geom[g2] & st1)))
+            hit_static_pallet = bool(np.any((pal1 & st2) | (pal2 & st1)))
 
         depth, lateral, yaw, height = self.insertion()
         t = self.tol
@@ -183,29 +190,28 @@ class Task:
         lifted = inserted and not load_on_floor and (tine_contact or clamp)
 
         assert self.targets is not None
-        ex, ey = to_frame(self.targets.slot, *self.ph.pallet_pos()[:2])
-        in_slot = bool(abs(ex) <= t.in_slot_m and abs(ey) <= t.in_slot_m)
+        px, py, pyaw = self.ph.pallet_pose2d()
+        ex, ey = to_frame(self.targets.slot, px, py)
+        in_slot = abs(ex) <= t.in_slot_m and abs(ey) <= t.in_slot_m
 
-        # Tine tips outside the pallet footprint, expanded by the clearance.
-        pc, rc = ph.carriage_pos(), ph.carriage_mat()
-        tips = pc + (rc @ np.array([[_TINE_TIP_X, L.TINE_Y, 0.0], [_TINE_TIP_X, -L.TINE_Y, 0.0]]).T).T
-        pp = self.ph.pallet_pose2d()
-        inside = [
-            abs(lx) < L.PALLET_HALF[0] + t.forks_clear_m and abs(ly) < L.PALLET_HALF[1] + t.forks_clear_m
-            for lx, ly in (to_frame(pp, tip[0], tip[1]) for tip in tips)
-        ]
-        forks_clear = not any(inside)
+        # Tine tips outside the pallet footprint, expanded by the clearance (the carriage only
+        # slides vertically, so its heading is the chassis heading).
+        cx, cy, _ = ph.carriage_pos()
+        byaw = ph.base_pose()[2]
+        c, s = math.cos(byaw), math.sin(byaw)
+        forks_clear = True
+        for side in (L.TINE_Y, -L.TINE_Y):
+            tx, ty = cx + c * _TINE_TIP_X - s * side, cy + s * _TINE_TIP_X + c * side
+            lx, ly = to_frame((px, py, pyaw), tx, ty)
+            if abs(lx) < L.PALLET_HALF[0] + t.forks_clear_m and abs(ly) < L.PALLET_HALF[1] + t.forks_clear_m:
+                forks_clear = False
 
-        veh1, veh2 = ph.is_vehicle_geom[g1], ph.is_vehicle_geom[g2]
-        st1, st2 = ph.is_static_geom[g1], ph.is_static_geom[g2]
-        hit = (veh1 & st2) | (veh2 & st1)
-        if lifted:
-            hit |= (pal1 & st2) | (pal2 & st1)
-        collision_static = bool(np.any(hit))
+        collision_static = hit_static or (lifted and hit_static_pallet)
         collision_obstacle = False
-        if len(self.obstacle_radii):
-            gaps = self.footprint_gap(ph.obstacle_xy()[: len(self.obstacle_radii)], self.obstacle_radii, carrying=lifted)
-            collision_obstacle = bool(np.any(gaps < 0.0))
+        n = len(self.obstacle_radii)
+        if n:
+            gaps = self.footprint_gap(ph.obstacle_xy()[:n].tolist(), self.obstacle_radii.tolist(), carrying=lifted)
+            collision_obstacle = min(gaps) < 0.0
         return Predicates(
             tine_contact, load_on_floor, inserted, seated, lifted, in_slot, forks_clear, clamp, collision_static, collision_obstacle
         )
@@ -265,8 +271,9 @@ class Task:
             "collision": collision,
         }
 
-        p_local, r_local = self.ph.pallet_in_carriage()
-        e_pos = float(np.linalg.norm(p_local - np.asarray(L.SEAT_IN_CARRIAGE)))
+        p_local, _ = self._rel  # from this step's predicates
+        sx, sy, sz = L.SEAT_IN_CARRIAGE
+        e_pos = math.sqrt((p_local[0] - sx) ** 2 + (p_local[1] - sy) ** 2 + (p_local[2] - sz) ** 2)
         e_ang = quat_angle(self.ph.carriage_quat(), self.ph.pallet_quat())
         pick = {
             "position": rw.pick_position * e_pos,
