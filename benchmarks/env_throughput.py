@@ -74,6 +74,9 @@ class Config:
     """Repeat r resets with seed ``seed + r`` (vector sub-env i with ``seed + r + i``)."""
     num_envs: int = 2
     """Workers of the vector-env rows."""
+    vec_info: str = "compact"
+    """EnvConfig.info of the vector-env workers: "compact" is how a vector env is meant to be run
+    (the planner reads the full info inside each worker); "full" ships every field to the parent."""
     speed: float = 0.1
     """|action[0]| of the benign drive pattern (fraction of v_max)."""
     period: int = 10
@@ -255,10 +258,10 @@ class PlaceResets(gym.Wrapper):
         return self.env.reset(seed=seed, options=dict(PLACE) if options is None else options)
 
 
-def make_place_env(camera: bool) -> gym.Env:
+def make_place_env(camera: bool, info: str = "full") -> gym.Env:
     """Worker-side factory (module level so that it pickles for ``spawn``)."""
     kw = {"camera": True, "camera_always": True} if camera else {}
-    return PlaceResets(gym.make(ENV_ID, **kw))
+    return PlaceResets(gym.make(ENV_ID, info=info, **kw))
 
 
 @contextmanager
@@ -291,10 +294,11 @@ def _workers_cpu_s(envs) -> float:
 
 def run_vector(cfg: Config, camera: bool, actions: np.ndarray, warm: np.ndarray) -> RowResult:
     n = cfg.num_envs
-    row = RowResult("vec_cam" if camera else "vec", f"{n}-env AsyncVectorEnv (spawn){', camera every step' if camera else ', no camera'}")
+    label = f"{n}-env AsyncVectorEnv (spawn, {cfg.vec_info} info){', camera every step' if camera else ', no camera'}"
+    row = RowResult("vec_cam" if camera else "vec", label)
     t_start = time.perf_counter()
     with worker_environment():
-        envs = gym.vector.AsyncVectorEnv([functools.partial(make_place_env, camera)] * n, context="spawn")
+        envs = gym.vector.AsyncVectorEnv([functools.partial(make_place_env, camera, cfg.vec_info)] * n, context="spawn")
     try:
         envs.reset(seed=cfg.seed, options=PLACE)
         row.extra["startup_s"] = time.perf_counter() - t_start

@@ -90,6 +90,10 @@ class EnvConfig:
     """Std of the perceived load orientation error [rad]."""
     obstacle_yield_gap: float = 0.3
     """Obstacles turn back rather than come closer than this to the forklift [m]."""
+    info: str = "full"
+    """"full": every field of the info dict; "compact": stage, per-expert rewards, outcome and
+    release fields only, for vector envs whose info crosses a process boundary each step (the
+    planner runs inside each worker and reads the full info there)."""
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
     tolerances: Tolerances = field(default_factory=Tolerances)
     rewards: RewardConfig = field(default_factory=RewardConfig)
@@ -101,6 +105,8 @@ class EnvConfig:
             raise ValueError(f"clamp_off ({self.clamp_off}) must be below clamp_on ({self.clamp_on})")
         if self.max_episode_steps <= 0:
             raise ValueError("max_episode_steps must be positive")
+        if self.info not in ("full", "compact"):
+            raise ValueError(f"info must be 'full' or 'compact', got {self.info!r}")
 
     @property
     def substeps(self) -> int:
@@ -184,7 +190,8 @@ class ForkliftWarehouseEnv(gym.Env):
     wall, rack or moving obstacle, the pallet tipped past ``tipped_deg``, or a physics instability
     (NaN or a MuJoCo warning). **Truncation**: ``max_episode_steps`` (failure reason ``timeout``).
 
-    **Info**: ``stage``, ``predicates``, ``targets``, ``rewards``, ``reward_terms``, ``is_success``,
+    **Info** (``info="full"``, the default; ``"compact"`` keeps stage, rewards, outcome and release
+    fields): ``stage``, ``predicates``, ``targets``, ``rewards``, ``reward_terms``, ``is_success``,
     ``collision``, ``failure_reason``, ``cycle_time_s``, ``release`` (True on a set-down in the
     slot), ``placement_error_cm`` / ``placement_error_deg`` (present only on a release step),
     ``image_rendered`` and ``privileged`` ground truth (``base_pose``, ``cargo_pose``).
@@ -450,9 +457,6 @@ class ForkliftWarehouseEnv(gym.Env):
         pos = ph.pallet_pos()
         info = {
             "stage": stage.value,
-            "predicates": p.to_dict(),
-            "targets": {k: list(v) for k, v in self._targets_dict.items()},
-            "reward_terms": terms,
             "rewards": {e: float(sum(t.values())) for e, t in terms.items()},
             "is_success": success,
             "collision": p.collision,
@@ -460,12 +464,16 @@ class ForkliftWarehouseEnv(gym.Env):
             "cycle_time_s": ph.sim_time(),
             "release": release is not None,
             "releases": len(task.tracker.releases),
-            "image_rendered": self._image_rendered,
-            "privileged": {
+        }
+        if self.cfg.info == "full":
+            info["predicates"] = p.to_dict()
+            info["targets"] = {k: list(v) for k, v in self._targets_dict.items()}
+            info["reward_terms"] = terms
+            info["image_rendered"] = self._image_rendered
+            info["privileged"] = {
                 "base_pose": np.array(ph.base_pose()),
                 "cargo_pose": np.concatenate([pos, ph.pallet_quat()]),
-            },
-        }
+            }
         if release is not None:
             info["placement_error_cm"], info["placement_error_deg"] = release
         return info

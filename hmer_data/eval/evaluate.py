@@ -111,6 +111,7 @@ def aggregate(results: list[EpisodeResult]) -> dict[str, Any]:
         "share_releases_under_2cm_ci95": _ci(wilson_interval(under, len(releases))) if releases else [None, None],
         "failures_by_reason": dict(Counter(r.failure_reason for r in failed).most_common()),
         "failures_by_phase": dict(Counter(r.failure_phase for r in failed).most_common()),
+        "failures_by_skill_failure": dict(Counter(r.skill_failure or "-" for r in failed).most_common()),
         "retries": dict(retries.most_common()),
         "episodes_with_retries": sum(bool(r.retries) for r in results),
         "successes_after_retries": sum(bool(r.retries) and r.success for r in results),
@@ -139,4 +140,6 @@ def paired_comparison(a: list[EpisodeResult], b: list[EpisodeResult]) -> dict[st
 def fixed_by_second(a: list[EpisodeResult], b: list[EpisodeResult]) -> dict[str, int]:
     """For scenarios the first method failed and the second solved: the first's failure reasons."""
     sb = {r.seed: r for r in b}
-    return dict(Counter(f"{r.failure_reason}@{r.failure_phase}" for r in a if not r.success and sb[r.seed].success).most_common())
+    return dict(
+        Counter(f"{r.failure_reason}@{r.failure_phase}({r.skill_failure or '-'})" for r in a if not r.success and sb[r.seed].success).most_common()
+    )

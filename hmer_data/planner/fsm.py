@@ -110,6 +110,8 @@ class PlannerLog:
 
     events: list[tuple[float, str]] = field(default_factory=list)
     retries: Counter = field(default_factory=Counter)
+    last_state: str = ""  # the last working state (not done/abandoned)
+    last_failure: str = ""  # "<state>:<reason>" of the last skill that failed
 
     def add(self, t: float, event: str) -> None:
         self.events.append((t, event))
@@ -185,6 +187,10 @@ class SemanticTaskPlanner:
             if self.finished:
                 return motion.action(self.env_cfg), None
             prev = self.state
+            self.log.last_state = prev.value
+            st = self._status()
+            if st.failed:
+                self.log.last_failure = f"{prev.value}:{st.reason}"
             if self.cfg.mode == "fsm":
                 self._transition_fsm(info)
             else:

@@ -24,7 +24,8 @@ class EpisodeResult:
     success: bool
     collision: bool
     failure_reason: str
-    failure_phase: str  # the planner state the episode ended in
+    failure_phase: str  # the planner's last working state (where it failed or gave up)
+    skill_failure: str  # "<state>:<reason>" of the last skill failure, "" if none
     cycle_time_s: float
     steps: int
     releases: list[list[float]]  # [cm, deg] per set-down in the slot
@@ -70,7 +71,8 @@ def run_episode(
         success=success,
         collision=bool(info.get("collision", False)),
         failure_reason=FailureReason.NONE.value if success else failure,
-        failure_phase=planner.state.value,
+        failure_phase=planner.log.last_state or planner.state.value,
+        skill_failure=planner.log.last_failure,
         cycle_time_s=float(info["cycle_time_s"]) if success else math.nan,
         steps=steps,
         releases=base.placement_errors,
