@@ -13,11 +13,11 @@ import numpy as np
 from gymnasium import spaces
 
 from hmer_data.envs import layout as L
-from hmer_data.envs.geometry import quat_of_yaw
 from hmer_data.envs.obstacles import ObstacleSet, ObstacleSpec, sample_obstacles
 from hmer_data.envs.physics import ForkliftPhysics
+from hmer_data.envs.scene import YAW_INERTIA
 from hmer_data.envs.sensors import FrontCamera, Lidar
-from hmer_data.envs.task import RewardConfig, Task, Tolerances, Tracker
+from hmer_data.envs.task import RewardConfig, Targets, Task, Tolerances, Tracker
 from hmer_data.keys import (
     ACTION_NAMES,
     EXPERTS,
@@ -241,10 +241,8 @@ class ForkliftWarehouseEnv(gym.Env):
     # -- configuration of the vehicle -------------------------------------------------------------
     def _set_vehicle_limits(self) -> None:
         m, a = self.physics.model, self.physics.act
-        mass = self.physics._vehicle_mass
+        mass = self.physics.vehicle_mass
         m.actuator_forcerange[a["drive"]] = (-mass * self.cfg.accel_max, mass * self.cfg.accel_max)
-        from hmer_data.envs.scene import YAW_INERTIA
-
         m.actuator_forcerange[a["steer"]] = (-YAW_INERTIA * self.cfg.yaw_accel_max, YAW_INERTIA * self.cfg.yaw_accel_max)
 
     def request_camera(self, enabled: bool) -> None:
@@ -312,9 +310,7 @@ class ForkliftWarehouseEnv(gym.Env):
             self._mount_load(lift=0.15)
         ph.forward()
 
-    def _targets(self, sc: Scenario):
-        from hmer_data.envs.task import Targets
-
+    def _targets(self, sc: Scenario) -> Targets:
         return Targets(self.layout.pick_approach, self.layout.slot_approach(sc.bay), self.layout.slot_pose(sc.bay))
 
     def _mount_load(self, lift: float) -> None:
@@ -538,7 +534,3 @@ class ForkliftWarehouseEnv(gym.Env):
     @property
     def placement_errors(self) -> list[list[float]]:
         return [list(r) for r in self.task.tracker.releases]
-
-    @staticmethod
-    def quat_of_yaw(yaw: float) -> np.ndarray:
-        return quat_of_yaw(yaw)

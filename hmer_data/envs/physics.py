@@ -50,7 +50,7 @@ class ForkliftPhysics:
         self.pallet_geoms = np.flatnonzero(self.is_pallet_geom)
         self.vehicle_geoms = np.flatnonzero(self.is_vehicle_geom)
         self._carriage_weight = scene.CARRIAGE_MASS * GRAVITY
-        self._vehicle_mass = float(m.body_subtreemass[self.body_forklift])
+        self.vehicle_mass = float(m.body_subtreemass[self.body_forklift])
         self.nominal_pallet_mass = float(m.body_mass[self.body_pallet])
         self.nominal_pallet_inertia = m.body_inertia[self.body_pallet].copy()
         self.warning_total = 0
@@ -67,7 +67,7 @@ class ForkliftPhysics:
     def set_floor_friction(self, mu: float) -> None:
         """Floor friction; the lateral tyre force is bounded by mu * m * g."""
         self.model.geom_friction[self.geom_floor, 0] = mu
-        limit = mu * self._vehicle_mass * GRAVITY
+        limit = mu * self.vehicle_mass * GRAVITY
         self.model.actuator_forcerange[self.act["tyre_lateral"]] = (-limit, limit)
 
     # -- readers ----------------------------------------------------------------------------

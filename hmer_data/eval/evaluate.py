@@ -141,5 +141,7 @@ def fixed_by_second(a: list[EpisodeResult], b: list[EpisodeResult]) -> dict[str,
     """For scenarios the first method failed and the second solved: the first's failure reasons."""
     sb = {r.seed: r for r in b}
     return dict(
-        Counter(f"{r.failure_reason}@{r.failure_phase}({r.skill_failure or '-'})" for r in a if not r.success and sb[r.seed].success).most_common()
+        Counter(
+            f"{r.failure_reason}@{r.failure_phase}({r.skill_failure or '-'})" for r in a if not r.success and sb[r.seed].success
+        ).most_common()
     )

@@ -9,7 +9,7 @@ import numpy as np
 
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.envs.geometry import to_frame, wrap_angle
-from hmer_data.envs.layout import V0_LAYOUT, Pose2D, WarehouseLayout
+from hmer_data.envs.layout import DRIVE_AXLE_X, V0_LAYOUT, Pose2D, WarehouseLayout
 from hmer_data.keys import LOCALISATION_POSE, OBS_LIDAR, OBS_STATE, STATE_NAMES, Expert, index
 from hmer_data.planner import motion
 from hmer_data.planner.grid import OccupancyGrid, simplify
@@ -123,8 +123,6 @@ class RuleNavigator:
     # -- internals --------------------------------------------------------------------------------------
     def _reverse(self, lx: float, ly: float, dist: float, dyn: np.ndarray) -> np.ndarray:
         """Back onto a close goal behind: pure pursuit works unchanged with a negative speed."""
-        from hmer_data.envs.layout import DRIVE_AXLE_X
-
         if len(dyn) and np.any(
             (dyn[:, 0] < DRIVE_AXLE_X) & (dyn[:, 0] > DRIVE_AXLE_X - 3.0) & (np.abs(dyn[:, 1]) < self.cfg.corridor_half_width)
         ):
@@ -185,8 +183,6 @@ class RuleNavigator:
         if len(dyn) == 0:
             return False
         c = self.cfg
-        from hmer_data.envs.layout import DRIVE_AXLE_X
-
         x = dyn[:, 0] - DRIVE_AXLE_X
         brake = v_now**2 / (2 * self.env_cfg.accel_max)
         reach = c.front_extent + brake + c.stop_margin
@@ -195,8 +191,6 @@ class RuleNavigator:
     def _sweep_blocked(self, dyn: np.ndarray) -> bool:
         if len(dyn) == 0:
             return False
-        from hmer_data.envs.layout import DRIVE_AXLE_X
-
         r = np.hypot(dyn[:, 0] - DRIVE_AXLE_X, dyn[:, 1])
         return bool(np.any(r < self.cfg.sweep_radius))
 
