@@ -15,7 +15,7 @@ PAPER_TABLE_II = {
     "seq-hybrid": ("Seq-Hybrid (w/o Planner)", 68.5, 41.8, 1.5, 28.4),
     "hmer": ("HMER (Ours)", 94.2, 42.5, 1.5, 2.1),
 }
-LABELS = {"rule-based-fsm": "Rule-Based + Semantic Planner (demonstrator)"}
+LABELS = {"rule-based": "Rule-Based (sequential heuristics)", "rule-based-fsm": "Rule-Based + Semantic Planner (demonstrator)"}
 
 AVAILABLE = tuple(RULE_BASED_METHODS)
 
