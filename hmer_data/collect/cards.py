@@ -1,0 +1,252 @@
+"""Dataset cards (README.md) and provenance records (meta/hmer_provenance.json) of collected datasets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from hmer_data.collect.features import (
+    ATTEMPT,
+    BASE_POSE_NAMES,
+    CARGO_POSE_NAMES,
+    DATASETS,
+    EXPERT_INDEX,
+    FPS,
+    FSM_STATE,
+    FSM_STATES,
+    FULL_FRAME_INDEX,
+    FULL_INDEX,
+    IMAGE_RENDERED,
+    NEXT_DONE,
+    NEXT_EXPERT_REWARDS,
+    NEXT_REWARD,
+    NEXT_SUCCESS,
+    PRIV_BASE_POSE,
+    PRIV_CARGO_POSE,
+    RECOVERY,
+    SEED,
+    SEGMENT_INDEX,
+    SEGMENT_OUTCOME,
+    SEGMENT_OUTCOMES,
+    TASKS,
+    TRAJECTORY_INDEX,
+    TRAJECTORY_SUCCESS,
+)
+from hmer_data.keys import (
+    ACTION,
+    ACTION_NAMES,
+    EXPERTS,
+    GOAL_NAMES,
+    OBS_GOAL,
+    OBS_IMAGE_FRONT,
+    OBS_LIDAR,
+    OBS_POSE_ERROR,
+    OBS_STATE,
+    POSE_ERROR_NAMES,
+    STATE_NAMES,
+)
+
+PROVENANCE_FILE = "hmer_provenance.json"
+
+# Units and meanings of the named indices of hmer_data.keys (the card's feature table).
+NAME_UNITS: dict[str, dict[str, str]] = {
+    OBS_STATE: {
+        "v": "forward speed of the drive axle [m/s]",
+        "omega": "yaw rate [rad/s]",
+        "fork_height": "carriage height above its lowest position [m]",
+        "fork_velocity": "carriage vertical speed [m/s]",
+        "clamp": "clamp latched: 1.0, else 0.0",
+        "load_kg": "load on the forks from the lift cylinder force [kg]",
+    },
+    OBS_GOAL: {
+        "dx": "goal position in the body frame, forward [m]",
+        "dy": "goal position in the body frame, left [m]",
+        "distance": "polar distance to the goal [m]",
+        "bearing": "polar bearing of the goal, CCW from forward [rad]",
+        "sin_dyaw": "sine of the heading error to the goal heading",
+        "cos_dyaw": "cosine of the heading error to the goal heading",
+    },
+    OBS_POSE_ERROR: {
+        "dx": "carried load position minus slot position, slot frame [m]",
+        "dy": "as dx, lateral [m]",
+        "dz": "as dx, vertical [m]",
+        "droll": "load roll relative to the slot [rad]",
+        "dpitch": "load pitch relative to the slot [rad]",
+        "dyaw": "load yaw relative to the slot [rad]",
+        "valid": "1.0 while a load is on the forks, else 0.0 (and the rest zeros)",
+    },
+    ACTION: {
+        "v": "forward speed command, in [-1, 1] x v_max (2 m/s)",
+        "omega": "yaw-rate command, in [-1, 1] x omega_max (0.8 rad/s)",
+        "h_dot": "fork lift speed command, in [-1, 1] x h_dot_max (0.3 m/s)",
+        "clamp": "> 0.5 latches (if seated), < -0.5 opens, between keeps the state",
+    },
+    PRIV_BASE_POSE: {"x": "world x [m]", "y": "world y [m]", "yaw": "world heading [rad]"},
+    PRIV_CARGO_POSE: {
+        "x": "pallet world x [m]",
+        "y": "pallet world y [m]",
+        "z": "pallet world z [m]",
+        "qw": "pallet orientation, unit quaternion (w, x, y, z)",
+        "qx": "",
+        "qy": "",
+        "qz": "",
+    },
+}
+assert tuple(NAME_UNITS[OBS_STATE]) == STATE_NAMES and tuple(NAME_UNITS[OBS_GOAL]) == GOAL_NAMES
+assert tuple(NAME_UNITS[OBS_POSE_ERROR]) == POSE_ERROR_NAMES and tuple(NAME_UNITS[ACTION]) == ACTION_NAMES
+assert tuple(NAME_UNITS[PRIV_BASE_POSE]) == BASE_POSE_NAMES and tuple(NAME_UNITS[PRIV_CARGO_POSE]) == CARGO_POSE_NAMES
+
+FEATURE_DOCS = {
+    OBS_LIDAR: "LiDAR ranges [m], beam k at k degrees CCW from forward; max range 12 m when nothing is hit",
+    OBS_IMAGE_FRONT: "fork camera RGB (uint8); all zeros on steps where the camera was not rendered (see camera_rendered)",
+    OBS_STATE: "ego state",
+    OBS_GOAL: "the current stage's target in the body frame (pick-zone approach pose, then the slot approach pose)",
+    OBS_POSE_ERROR: "perceived 6-DoF pose error of the carried load to the slot, plus a valid flag",
+    ACTION: "normalised action the env executed",
+    NEXT_REWARD: "reward of this step's result",
+    NEXT_EXPERT_REWARDS: "all three experts' rewards of this step's result (info['rewards'])",
+    NEXT_DONE: "last step of the episode",
+    NEXT_SUCCESS: "this step's result is a success",
+    TRAJECTORY_INDEX: "source trajectory = episode_index in full",
+    SEED: "env seed of the source trajectory: env.reset(seed=seed) + the recorded actions re-simulate it",
+    EXPERT_INDEX: f"acting expert: {dict(enumerate(EXPERTS))}",
+    SEGMENT_INDEX: "index of the expert segment within its trajectory",
+    SEGMENT_OUTCOME: f"segment outcome: {dict(enumerate(SEGMENT_OUTCOMES))}",
+    RECOVERY: "the step is a recovery motion of the planner (backing off before a retry)",
+    ATTEMPT: "recovery motions completed earlier in the same segment",
+    FSM_STATE: f"planner state that produced the action: {dict(enumerate(FSM_STATES))}",
+    TRAJECTORY_SUCCESS: "the source trajectory ended in task success",
+    FULL_INDEX: "global index of the same step in the full dataset",
+    FULL_FRAME_INDEX: "frame_index of the same step in its full episode",
+    IMAGE_RENDERED: "the fork camera was rendered for this observation (the planner asks for it only while picking)",
+    PRIV_BASE_POSE: "ground-truth vehicle pose (never an expert input)",
+    PRIV_CARGO_POSE: "ground-truth pallet pose (never an expert input)",
+}
+
+WHAT = {
+    "nav": "Navigation-expert demonstrations. One episode per navigation segment (to the pick zone, or to the "
+    "slot while carrying); inputs: LiDAR scan, goal in the body frame, ego state.",
+    "pick": "Picking-expert demonstrations. One episode per picking segment; inputs: the 84x84 fork-camera image and "
+    "fork height, v, omega, clamp.",
+    "place": "Placing-expert demonstrations. One episode per placing segment; inputs: the perceived pose error of the "
+    "load to the slot and the ego state.",
+    "full": "Whole task trajectories, one episode per trajectory: every step with all low-dimensional observations, "
+    "the action, all three experts' rewards, the acting expert and ground-truth poses for replay.",
+    "full_images": "Whole task trajectories with camera images added by re-simulation from seed and recorded actions.",
+}
+
+
+def _names_doc(key: str, names: list[str] | None) -> str:
+    if not names or key in (OBS_LIDAR, OBS_IMAGE_FRONT):
+        return ""
+    units = NAME_UNITS.get(key, {})
+    parts = []
+    for i, n in enumerate(names):
+        u = units.get(n, "")
+        parts.append(f"{i}: `{n}`" + (f" ({u})" if u else ""))
+    return "; ".join(parts)
+
+
+def feature_table(features: dict[str, dict[str, Any]]) -> str:
+    rows = ["| key | dtype | shape | meaning | named indices (units) |", "| --- | --- | --- | --- | --- |"]
+    for key, ft in features.items():
+        if key in ("timestamp", "frame_index", "episode_index", "index", "task_index"):
+            continue
+        doc = FEATURE_DOCS.get(key, "")
+        if key == OBS_STATE and ft.get("names") and len(ft["names"]) != len(STATE_NAMES):
+            doc = "ego entries the pick expert sees"
+        rows.append(f"| `{key}` | {ft['dtype']} | {tuple(ft['shape'])} | {doc} | {_names_doc(key, ft.get('names'))} |")
+    return "\n".join(rows)
+
+
+def card_body(name: str, repo_id: str, features: dict[str, dict[str, Any]], prov: dict[str, Any]) -> str:
+    s = prov.get("summary", {})
+    cfg = prov.get("config", {})
+    rate = s.get("success_rate")
+    reasons = ", ".join(f"{k}: {v}" for k, v in sorted(s.get("failure_reasons", {}).items())) or "none"
+    folder = name
+    lines = [
+        f"**{repo_id}** ({name}). " + WHAT.get(name, ""),
+        "",
+        "Part of one `hmer-collect` run: the sibling datasets `nav`, `pick`, `place` and `full` come from the same "
+        "trajectories. Every frame of `full` is in exactly one phase dataset (`full_index` links them).",
+        "",
+        "## How it was made",
+        "",
+        f"- Demonstrator: `{cfg.get('planner_method', '?')}` (rule-based skills: A* path tracking, visual servoing on the "
+        "pallet, a pose-error controller; under the Semantic Task Planner unless sequential), in "
+        f"`{prov.get('env_id')}` (env version {prov.get('env_version')}, model hash `{prov.get('model_hash')}`), "
+        f"MuJoCo timestep {prov.get('physics_timestep_s')} s, control at {FPS} Hz (fps = {FPS}).",
+        f"- Seeds: collection seeds [{s.get('seed_range', ['?', '?'])[0]}, {s.get('seed_range', ['?', '?'])[1]}) in order; "
+        f"{s.get('seeds_used')} trajectories run, {s.get('successes')} succeeded, {s.get('failures')} failed "
+        f"(success rate {rate:.1%}; failure reasons: {reasons})."
+        if rate is not None
+        else "- Seeds: see meta/hmer_provenance.json.",
+        f"- Kept: the first {cfg.get('trajectories')} successful trajectories in seed order"
+        + (
+            f", plus the {s.get('failures_kept')} failed ones among those seeds (trajectory_success = false)"
+            if cfg.get("keep_failures")
+            else ""
+        )
+        + f"; {s.get('trajectories_kept')} trajectories.",
+        f"- Code: hmer-data commit `{prov.get('git_commit')}`; packages: "
+        + ", ".join(f"{k} {v}" for k, v in (prov.get("packages") or {}).items() if v)
+        + ".",
+        f"- Full record (resolved config, seed lists, failures, shards): [meta/{PROVENANCE_FILE}](meta/{PROVENANCE_FILE}).",
+        "",
+        "## Features",
+        "",
+        f"Task string: `{TASKS.get(name if name in TASKS else 'full')}`.",
+        "",
+        feature_table(features),
+        "",
+        "Segment outcomes: `completed` = the expert's job was done (the planner moved on, or the task succeeded); "
+        "`recovery` = the segment ended in a recovery motion (the expert failed and the planner backed off); "
+        "`failed` = the trajectory ended without success during the segment. For behavioural cloning, a common "
+        "filter is `recovery == False` (the backing-off motions are the planner's, not the expert's).",
+        "",
+        "## Loading",
+        "",
+        "```python",
+        "from lerobot.datasets.lerobot_dataset import LeRobotDataset",
+        "",
+        f'ds = LeRobotDataset("{repo_id}", root="path/to/{folder}")  # no network needed',
+        "frame = ds[0]",
+        "```",
+        "",
+        "Named indices come from `hmer_data.keys` (e.g. `STATE_NAMES`); `ds.meta.features[key]['names']` lists them too.",
+    ]
+    return "\n".join(lines)
+
+
+def write_docs(root: Path, name: str, repo_id: str, prov: dict[str, Any]) -> None:
+    """Write meta/hmer_provenance.json and a README.md dataset card into a finished dataset."""
+    from lerobot.datasets.io_utils import load_info
+    from lerobot.datasets.utils import create_lerobot_dataset_card
+
+    (root / "meta" / PROVENANCE_FILE).write_text(json.dumps(prov, indent=1, default=str))
+    info = load_info(root)  # meta/info.json only (loading the whole metadata costs seconds)
+    body = card_body(name, repo_id, info.features, prov)
+    card = create_lerobot_dataset_card(
+        tags=["hmer", "forklift", "mujoco", name], dataset_info=info, license="apache-2.0", repo_id=repo_id, dataset_description=body
+    )
+    card.save(str(root / "README.md"))
+
+
+def write_dataset_docs(cfg, summary: dict[str, Any], merged: Path) -> None:
+    """Provenance and card for each merged dataset of a collection run."""
+    from hmer_data.provenance import provenance
+
+    for name in DATASETS:
+        root = merged / name
+        if not root.exists():
+            continue
+        prov = provenance(
+            {"dataset": name, "tool": "hmer-collect", "config": cfg.resolved(), "fingerprint": cfg.fingerprint(), "summary": summary}
+        )
+        write_docs(root, name, f"{cfg.repo_prefix}_{name}", prov)
+
+
+def read_provenance(root: Path) -> dict[str, Any]:
+    return json.loads((root / "meta" / PROVENANCE_FILE).read_text())

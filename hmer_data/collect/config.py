@@ -1,0 +1,174 @@
+"""Configurations of ``hmer-collect`` and its sub-commands (tyro turns each into a CLI)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from hmer_data.eval.seeds import COLLECTION
+
+
+class ConfigError(ValueError):
+    """A bad configuration value or an unusable output folder (reported as one line, exit 2)."""
+
+
+class CollectError(RuntimeError):
+    """The collection could not finish (reported as one line, exit 1).
+
+    A worker failed, too few trajectories succeeded within the seed budget, or a re-simulation diverged.
+    """
+
+
+@dataclass
+class CollectConfig:
+    """Collect rule-based demonstrations into four LeRobot v3.0 datasets: OUT/nav, OUT/pick, OUT/place, OUT/full.
+
+    The demonstrator (rule-based skills under the Semantic Task Planner) runs in
+    hmer/ForkliftWarehouse-v0 on collection seeds SEED, SEED+1, ... until TRAJECTORIES trajectories
+    succeeded: the first ones in seed order are kept, whatever the number of workers. Workers write
+    shards of SHARD_SIZE seeds under OUT/shards/, each committed atomically; --resume re-collects only
+    uncommitted shards. The shards are merged with LeRobot's aggregate_datasets.
+
+    Sub-commands: "hmer-collect render --run=OUT" adds camera images to full by re-simulation;
+    "hmer-collect push --run=OUT --namespace=USER" uploads the datasets to the Hugging Face Hub.
+    """
+
+    out: Path
+    """Run folder; must not exist or be empty, unless --resume."""
+    trajectories: int = 10
+    """Number of successful trajectories to keep (the first ones in seed order)."""
+    workers: int = 1
+    """Parallel workers (processes, spawn context; 1 runs in this process)."""
+    seed: int = COLLECTION.start
+    """First collection seed; seeds SEED, SEED+1, ... are used in order (inside the collection range)."""
+    planner: Literal["fsm", "sequential"] = "fsm"
+    """fsm: rule-based-fsm (the planner with recovery, the default demonstrator); sequential: rule-based."""
+    keep_failures: bool = False
+    """Also keep the failed trajectories among the seeds used (tagged trajectory_success=False)."""
+    full_images: bool = False
+    """Store the fork-camera image of every step in full (rendered at every step)."""
+    shard_size: int = 50
+    """Seeds per shard: the unit of work of a worker and of crash safety (a crash loses at most the
+    shards in progress). The final merge loads every shard's metadata (about a second each), so very
+    small shards make long runs slow to merge."""
+    resume: bool = False
+    """Continue an interrupted run in OUT with the same settings: only uncommitted shards are re-collected."""
+    backend: Literal["local", "ray"] = "local"
+    """local: multiprocessing workers; ray: Ray actors (needs the [ray] extra; uses a running cluster or starts a local one)."""
+    video: bool = False
+    """Store camera frames as video (mp4) instead of lossless PNG images."""
+    max_seeds: int | None = None
+    """Give up (with an error) after this many seeds without enough successes; default max(100, 20 * trajectories)."""
+    max_episode_steps: int = 2400
+    """Env truncation (EnvConfig.max_episode_steps; the v0 default is 2400 steps = 240 s)."""
+    namespace: str = "local"
+    """repo_id namespace of the datasets: repo_id = NAMESPACE/<run folder name>_<dataset>."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+
+    def validate(self) -> None:
+        if self.trajectories <= 0:
+            raise ConfigError(f"--trajectories must be positive, got {self.trajectories}")
+        if self.workers <= 0:
+            raise ConfigError(f"--workers must be positive, got {self.workers}")
+        if self.shard_size <= 0:
+            raise ConfigError(f"--shard-size must be positive, got {self.shard_size}")
+        if self.max_episode_steps <= 0:
+            raise ConfigError(f"--max-episode-steps must be positive, got {self.max_episode_steps}")
+        if self.max_seeds is not None and self.max_seeds < self.trajectories:
+            raise ConfigError(f"--max-seeds ({self.max_seeds}) must be at least --trajectories ({self.trajectories})")
+        if self.seed not in COLLECTION:
+            raise ConfigError(f"--seed {self.seed} is outside the collection seed range [{COLLECTION.start}, {COLLECTION.stop})")
+        if self.seed + self.trajectories > COLLECTION.stop:
+            raise ConfigError(f"--seed {self.seed} leaves fewer than {self.trajectories} collection seeds")
+        if "/" in self.namespace or not self.namespace:
+            raise ConfigError(f"--namespace must be a plain name, got {self.namespace!r}")
+
+    @property
+    def seed_limit(self) -> int:
+        """One past the last seed this run may use."""
+        budget = self.max_seeds if self.max_seeds is not None else max(100, 20 * self.trajectories)
+        return min(COLLECTION.stop, self.seed + budget)
+
+    @property
+    def run_name(self) -> str:
+        return self.out.resolve().name
+
+    @property
+    def repo_prefix(self) -> str:
+        return f"{self.namespace}/{self.run_name}"
+
+    def resolved(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["out"] = str(self.out)
+        d["planner_method"] = {"fsm": "rule-based-fsm", "sequential": "rule-based"}[self.planner]
+        d["seed_limit"] = self.seed_limit
+        return d
+
+    def fingerprint(self) -> dict[str, Any]:
+        """The settings that determine a shard's content: a resumed run must match them."""
+        from hmer_data.envs.forklift_env import ENV_ID, ENV_VERSION
+        from hmer_data.provenance import model_hash
+
+        return {
+            "seed": self.seed,
+            "shard_size": self.shard_size,
+            "planner": self.planner,
+            "keep_failures": self.keep_failures,
+            "full_images": self.full_images,
+            "video": self.video,
+            "max_episode_steps": self.max_episode_steps,
+            "env_id": ENV_ID,
+            "env_version": ENV_VERSION,
+            "model_hash": model_hash(),
+        }
+
+
+@dataclass
+class RenderConfig:
+    """Add camera images to a run's full dataset by re-simulation, into a new dataset RUN/NAME.
+
+    Each trajectory is re-simulated from its seed and recorded actions and the camera rendered at
+    every step; nothing is overwritten. The re-simulated low-dimensional observations are checked to equal the recorded ones exactly.
+    """
+
+    run: Path
+    """Run folder written by hmer-collect (holds full/)."""
+    name: str = "full_images"
+    """Output dataset folder, RUN/NAME; must not exist."""
+    height: int = 84
+    """Camera image height [px] (the pick expert's is 84)."""
+    width: int = 84
+    """Camera image width [px]."""
+    camera: str = "fork_cam"
+    """MuJoCo camera to render (fork_cam: the pick expert's camera; overview: the whole warehouse)."""
+    episodes: tuple[int, ...] | None = None
+    """Episode indices of full to render (default: all)."""
+    video: bool = False
+    """Store the images as video (mp4) instead of lossless PNG."""
+    check: bool = True
+    """Fail if a re-simulated low-dimensional observation differs from the recorded one."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+
+    def validate(self) -> None:
+        if self.height <= 0 or self.width <= 0:
+            raise ConfigError(f"image size must be positive, got {self.height}x{self.width}")
+        if not self.name or "/" in self.name or self.name in ("nav", "pick", "place", "full", "shards"):
+            raise ConfigError(f"--name must be a new folder name, got {self.name!r}")
+
+
+@dataclass
+class PushConfig:
+    """Upload a run's datasets to the Hugging Face Hub with LeRobot's push_to_hub (needs a write token)."""
+
+    run: Path
+    """Run folder written by hmer-collect."""
+    namespace: str
+    """Hub user or organisation: each dataset goes to NAMESPACE/<run name>_<dataset>."""
+    datasets: tuple[str, ...] = ("nav", "pick", "place", "full")
+    """Which of the run's dataset folders to push (full_images too, if rendered)."""
+    private: bool = False
+    """Create private repositories."""
+    license: str = "apache-2.0"

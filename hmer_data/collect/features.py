@@ -1,0 +1,153 @@
+"""The feature schemas of the four datasets, their task strings and the codes of their tags.
+
+One place defines what each dataset holds; the recorder, the writer, the cards and the tests all
+read it from here. Phase datasets hold exactly their expert's input (``hmer_data.planner.skill``),
+the action, that expert's ``next.*`` signals and the per-frame tags; ``full`` holds everything.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from hmer_data.keys import (
+    ACTION,
+    ACTION_NAMES,
+    EXPERTS,
+    GOAL_NAMES,
+    IMAGE_SHAPE,
+    LIDAR_BEAMS,
+    OBS_GOAL,
+    OBS_IMAGE_FRONT,
+    OBS_LIDAR,
+    OBS_POSE_ERROR,
+    OBS_STATE,
+    POSE_ERROR_NAMES,
+    STATE_NAMES,
+    Expert,
+)
+from hmer_data.planner.fsm import FsmState
+from hmer_data.planner.skill import PICK_STATE
+
+FPS = 10
+ROBOT_TYPE = "hmer_forklift"
+PHASES: tuple[str, ...] = EXPERTS  # nav, pick, place
+DATASETS: tuple[str, ...] = (*PHASES, "full")
+
+# -- tag keys (per frame, every dataset) -------------------------------------------------------------
+TRAJECTORY_INDEX = "trajectory_index"  # index of the source trajectory = episode_index of `full`
+SEED = "seed"  # the env seed of the source trajectory: reset(seed=...) reproduces it
+EXPERT_INDEX = "expert_index"  # acting expert, index into EXPERTS
+SEGMENT_INDEX = "segment_index"  # index of the expert segment within its trajectory
+SEGMENT_OUTCOME = "segment_outcome"  # index into SEGMENT_OUTCOMES
+RECOVERY = "recovery"  # this step is a recovery motion (the planner's BACKOFF)
+ATTEMPT = "attempt"  # recoveries completed earlier in the same segment
+FSM_STATE = "fsm_state"  # planner state that produced the action, index into FSM_STATES
+TRAJECTORY_SUCCESS = "trajectory_success"  # the source trajectory ended in task success
+FULL_INDEX = "full_index"  # global `index` of the same step in the `full` dataset
+FULL_FRAME_INDEX = "full_frame_index"  # `frame_index` of the same step in its `full` episode
+IMAGE_RENDERED = (
+    "camera_rendered"  # the fork camera was rendered for this observation (no "image" in the key: LeRobot treats such keys as images)
+)
+NEXT_REWARD = "next.reward"
+NEXT_DONE = "next.done"
+NEXT_SUCCESS = "next.success"
+NEXT_EXPERT_REWARDS = "next.expert_rewards"  # full only: all three experts' rewards
+PRIV_BASE_POSE = "privileged.base_pose"
+PRIV_CARGO_POSE = "privileged.cargo_pose"
+
+SEGMENT_OUTCOMES = ("completed", "failed", "recovery")
+"""``completed``: the expert's segment ended with its job done (the planner moved on to another expert
+or the task succeeded); ``recovery``: the segment ended in a recovery motion (the expert failed and
+the planner backed off before handing over); ``failed``: the trajectory ended without success in it."""
+OUTCOME_COMPLETED, OUTCOME_FAILED, OUTCOME_RECOVERY = range(3)
+
+FSM_STATES: tuple[str, ...] = tuple(s.value for s in FsmState)
+BASE_POSE_NAMES = ("x", "y", "yaw")  # world frame [m, m, rad]
+CARGO_POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")  # pallet body in the world frame [m], unit quaternion
+PICK_STATE_NAMES: tuple[str, ...] = tuple(STATE_NAMES[i] for i in PICK_STATE)
+
+TASKS = {
+    Expert.NAV.value: "nav: drive to the goal pose given in observation.goal without touching anything",
+    Expert.PICK.value: "pick: insert the forks into the pallet pockets, lift the load and latch the clamp",
+    Expert.PLACE.value: "place: set the carried load down in the target slot and withdraw the forks",
+    "full": "full: pick the pallet in the pick zone and place it in the target rack slot",
+}
+
+
+def _vec(names: tuple[str, ...], dtype: str = "float32") -> dict[str, Any]:
+    return {"dtype": dtype, "shape": (len(names),), "names": list(names)}
+
+
+def _scalar(dtype: str) -> dict[str, Any]:
+    return {"dtype": dtype, "shape": (1,), "names": None}
+
+
+def image_feature(shape: tuple[int, int, int] = IMAGE_SHAPE, video: bool = False) -> dict[str, Any]:
+    return {"dtype": "video" if video else "image", "shape": tuple(shape), "names": ["height", "width", "channels"]}
+
+
+OBS_FEATURES = {
+    OBS_LIDAR: {"dtype": "float32", "shape": (LIDAR_BEAMS,), "names": [f"beam_{k}deg" for k in range(LIDAR_BEAMS)]},
+    OBS_STATE: _vec(STATE_NAMES),
+    OBS_GOAL: _vec(GOAL_NAMES),
+    OBS_POSE_ERROR: _vec(POSE_ERROR_NAMES),
+}
+LOW_DIM_OBS: tuple[str, ...] = (OBS_LIDAR, OBS_STATE, OBS_GOAL, OBS_POSE_ERROR)
+
+TAG_FEATURES = {
+    TRAJECTORY_INDEX: _scalar("int64"),
+    SEED: _scalar("int64"),
+    EXPERT_INDEX: _scalar("int64"),
+    SEGMENT_INDEX: _scalar("int64"),
+    SEGMENT_OUTCOME: _scalar("int64"),
+    RECOVERY: _scalar("bool"),
+    ATTEMPT: _scalar("int64"),
+    FSM_STATE: _scalar("int64"),
+    TRAJECTORY_SUCCESS: _scalar("bool"),
+}
+NEXT_FEATURES = {NEXT_REWARD: _scalar("float32"), NEXT_DONE: _scalar("bool"), NEXT_SUCCESS: _scalar("bool")}
+
+
+def phase_features(expert: str, video: bool = False) -> dict[str, dict[str, Any]]:
+    """Features of one phase dataset: the expert's input (skill.py), action, next.*, tags."""
+    if expert == Expert.NAV:
+        inputs = {k: OBS_FEATURES[k] for k in (OBS_LIDAR, OBS_GOAL, OBS_STATE)}
+    elif expert == Expert.PICK:
+        inputs = {OBS_IMAGE_FRONT: image_feature(video=video), OBS_STATE: _vec(PICK_STATE_NAMES), IMAGE_RENDERED: _scalar("bool")}
+    elif expert == Expert.PLACE:
+        inputs = {k: OBS_FEATURES[k] for k in (OBS_POSE_ERROR, OBS_STATE)}
+    else:
+        raise KeyError(f"{expert!r} is not one of {PHASES}")
+    return {
+        **inputs,
+        ACTION: _vec(ACTION_NAMES),
+        **NEXT_FEATURES,
+        **TAG_FEATURES,
+        FULL_INDEX: _scalar("int64"),
+        FULL_FRAME_INDEX: _scalar("int64"),
+    }
+
+
+def full_features(images: bool = False, video: bool = False, image_shape: tuple[int, int, int] = IMAGE_SHAPE) -> dict[str, dict[str, Any]]:
+    """Features of ``full``: every low-dimensional observation, all experts' rewards, ground truth."""
+    feats: dict[str, dict[str, Any]] = dict(OBS_FEATURES)
+    if images:
+        feats[OBS_IMAGE_FRONT] = image_feature(image_shape, video)
+    feats.update(
+        {
+            ACTION: _vec(ACTION_NAMES),
+            NEXT_REWARD: _scalar("float32"),  # the env's own task reward (1 on the success step)
+            NEXT_EXPERT_REWARDS: _vec(EXPERTS),
+            NEXT_DONE: _scalar("bool"),
+            NEXT_SUCCESS: _scalar("bool"),
+            **TAG_FEATURES,
+            IMAGE_RENDERED: _scalar("bool"),
+            PRIV_BASE_POSE: _vec(BASE_POSE_NAMES),
+            PRIV_CARGO_POSE: _vec(CARGO_POSE_NAMES),
+        }
+    )
+    return feats
+
+
+def features_for(name: str, images: bool = False, video: bool = False) -> dict[str, dict[str, Any]]:
+    return full_features(images, video) if name == "full" else phase_features(name, video)

@@ -1,0 +1,348 @@
+"""``hmer-collect``: schedule shards over workers, keep the first N successes in seed order, merge.
+
+The scheduler hands blocks of seeds (shards) to idle workers, learns each block's outcomes, and as
+soon as the outcomes of every earlier block are known tells the worker holding a block what to
+write (its plan, see :mod:`hmer_data.collect.shards`). Committed shards are merged with LeRobot's
+``aggregate_datasets`` into OUT/{nav,pick,place,full}, each with a provenance record in ``meta/``
+and a dataset card.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from hmer_data.collect.config import CollectConfig, CollectError, ConfigError
+from hmer_data.collect.features import DATASETS
+from hmer_data.collect.shards import (
+    ShardPlan,
+    clean_uncommitted,
+    committed_shards,
+    discard_shard,
+    select,
+    shard_spec,
+    shards_root,
+)
+
+logger = logging.getLogger(__name__)
+
+RUN_FILE = "collect.json"
+PROVENANCE_FILE = "hmer_provenance.json"
+
+
+# -- the run folder -------------------------------------------------------------------------------------
+def prepare_out(cfg: CollectConfig) -> dict[int, dict[str, Any]]:
+    """Check the output folder, write OUT/collect.json; return the committed shards to reuse."""
+    out = cfg.out
+    fingerprint = cfg.fingerprint()
+    nonempty = out.exists() and (not out.is_dir() or any(out.iterdir()))
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a folder")
+    if nonempty and not cfg.resume:
+        raise ConfigError(f"--out {out} exists and is not empty; pass --resume to continue that run or choose a new folder")
+    committed: dict[int, dict[str, Any]] = {}
+    if nonempty:
+        run_file = out / RUN_FILE
+        try:
+            previous = json.loads(run_file.read_text())
+        except (OSError, ValueError):
+            raise ConfigError(f"--resume: {out} holds no readable {RUN_FILE}; it is not a hmer-collect run folder") from None
+        diff = {
+            k: (previous.get("fingerprint", {}).get(k), v) for k, v in fingerprint.items() if previous.get("fingerprint", {}).get(k) != v
+        }
+        if diff:
+            what = ", ".join(f"{k}: {a!r} != {b!r}" for k, (a, b) in diff.items())
+            raise ConfigError(f"--resume with settings that differ from the run in {out} ({what})")
+        clean_uncommitted(out)
+        committed = {i: m for i, m in committed_shards(out).items() if m.get("fingerprint") == fingerprint}
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / RUN_FILE, {"status": "running", "config": cfg.resolved(), "fingerprint": fingerprint})
+    return committed
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+def worker_settings(cfg: CollectConfig) -> dict[str, Any]:
+    return {
+        "planner": cfg.planner,
+        "full_images": cfg.full_images,
+        "video": cfg.video,
+        "keep_failures": cfg.keep_failures,
+        "max_episode_steps": cfg.max_episode_steps,
+        "repo_prefix": cfg.repo_prefix,
+        "fingerprint": cfg.fingerprint(),
+    }
+
+
+# -- progress -------------------------------------------------------------------------------------------
+class Progress:
+    """tqdm bar over kept successes, with trajectories/s, frames/s and the success rate."""
+
+    def __init__(self, cfg: CollectConfig):
+        self.t0 = time.perf_counter()
+        self.attempted = self.succeeded = self.frames = 0
+        self.total = cfg.trajectories
+        self.bar = None
+        if cfg.progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=cfg.trajectories, unit="traj", desc="hmer-collect", dynamic_ncols=True)
+
+    def trajectory(self, outcome: dict[str, Any]) -> None:
+        self.attempted += 1
+        self.frames += int(outcome["steps"])
+        if outcome["success"]:
+            self.succeeded += 1
+            if self.bar is not None and self.bar.n < self.total:
+                self.bar.update(1)
+        if self.bar is not None:
+            dt = max(time.perf_counter() - self.t0, 1e-9)
+            self.bar.set_postfix(
+                {
+                    "traj/s": f"{self.attempted / dt:.2f}",
+                    "frames/s": f"{self.frames / dt:.0f}",
+                    "success": f"{self.succeeded / self.attempted:.0%}",
+                },
+                refresh=True,
+            )
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# -- the scheduler --------------------------------------------------------------------------------------
+class Scheduler:
+    def __init__(self, cfg: CollectConfig, committed: dict[int, dict[str, Any]], pool, progress: Progress):
+        self.cfg, self.pool, self.progress = cfg, pool, progress
+        self.committed = dict(committed)
+        self.outcomes: dict[int, list[dict[str, Any]]] = {i: m["outcomes"] for i, m in committed.items()}
+        self.held: dict[int, int] = {}  # shard -> worker holding its trajectories
+        self.simulating: dict[int, int] = {}  # worker -> shard
+        self.writing: set[int] = set()
+        self.stale: list[int] = []  # committed shards whose plan changed: simulate and write again
+        self.next_fresh = 0
+        self.max_shards = -(-(cfg.seed_limit - cfg.seed) // cfg.shard_size)
+        self.reused = sorted(committed)
+
+    def _next_shard(self, done: bool) -> int | None:
+        if self.stale:
+            return self.stale.pop(0)
+        if done:
+            return None
+        while self.next_fresh in self.outcomes or self.next_fresh in self.simulating.values():
+            self.next_fresh += 1
+        if self.next_fresh >= self.max_shards:
+            return None
+        i = self.next_fresh
+        self.next_fresh += 1
+        return i
+
+    def _enough_in_flight(self, sel) -> bool:
+        """True when the blocks being simulated would reach the target if all their seeds succeeded.
+
+        Then no further block is started yet: a worker busy with a block that turns out not to be
+        needed would hold up the writes queued behind it. (Only the pace depends on this, never
+        which trajectories are kept.)
+        """
+        if sel.done:
+            return True
+        planned = max(sel.plans, default=-1)
+        later = sum(o["success"] for i, outs in self.outcomes.items() if i > planned for o in outs)
+        pending = sum(len(shard_spec(self.cfg.seed, self.cfg.shard_size, i, self.cfg.seed_limit).seeds) for i in self.simulating.values())
+        return sel.successes + later + pending >= self.cfg.trajectories
+
+    def _apply(self, sel) -> bool:
+        """Send the plans that became known; True when every needed shard is committed."""
+        complete = sel.done
+        for i, plan in sel.plans.items():
+            if i in self.writing:
+                complete = False
+                continue
+            m = self.committed.get(i)
+            if m is not None:
+                if ShardPlan.from_dict(m["plan"]) == plan:
+                    continue
+                discard_shard(self.cfg.out, i)  # planned differently now (e.g. another --trajectories)
+                del self.committed[i]
+            complete = False
+            if i in self.held:
+                self.pool.send(self.held.pop(i), ("write", plan))
+                self.writing.add(i)
+            elif i not in self.simulating.values() and i not in self.stale:
+                self.stale.append(i)
+        for i in sel.skipped:
+            if i in self.held:
+                self.pool.send(self.held.pop(i), ("drop", i))
+        return complete
+
+    def run(self):
+        while True:
+            sel = select(self.outcomes, self.cfg.trajectories, self.cfg.keep_failures)
+            if self._apply(sel):
+                return sel
+            busy = set(self.simulating)
+            for w in range(self.pool.size):
+                if w in busy:
+                    continue
+                if not self.stale and self._enough_in_flight(sel):
+                    break
+                i = self._next_shard(sel.done)
+                if i is None:
+                    break
+                self.simulating[w] = i
+                self.pool.send(w, ("simulate", shard_spec(self.cfg.seed, self.cfg.shard_size, i, self.cfg.seed_limit)))
+            if not self.simulating and not self.writing and not self.held and not sel.done:
+                raise CollectError(
+                    f"only {sel.successes} of {self.cfg.trajectories} trajectories succeeded within seeds "
+                    f"[{self.cfg.seed}, {self.cfg.seed_limit}); raise --max-seeds"
+                )
+            ev = self.pool.recv(timeout=0.5)
+            if ev is not None:
+                self._event(ev)
+
+    def _event(self, ev) -> None:
+        kind, w, data = ev
+        if kind == "trajectory":
+            self.progress.trajectory(data)
+        elif kind == "summary":
+            i = int(data["index"])
+            self.simulating.pop(w, None)
+            if i in self.outcomes and self.outcomes[i] != data["outcomes"]:
+                raise CollectError(f"shard {i} re-simulated differently from its committed record: the run is not reproducible here")
+            self.outcomes[i] = data["outcomes"]
+            self.held[i] = w
+            if not self.pool.reports_trajectories:
+                for o in data["outcomes"]:
+                    self.progress.trajectory(o)
+        elif kind == "committed":
+            i = int(data["index"])
+            self.writing.discard(i)
+            self.committed[i] = data
+        elif kind == "error":
+            raise CollectError(f"worker {w} failed: {str(data).strip().splitlines()[-1]}\n{data}")
+
+
+# -- merge ----------------------------------------------------------------------------------------------
+def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """Aggregate the planned shards into OUT/{nav,pick,place,full} (replacing an earlier merge)."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    out = cfg.out
+    tmp = out / ".merge-tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    counts: dict[str, dict[str, int]] = {}
+    order = sorted(sel.plans)
+    for name in DATASETS:
+        roots = [shards_root(out) / f"shard-{i:05d}" / name for i in order if committed[i]["datasets"][name]["episodes"] > 0]
+        counts[name] = {
+            "episodes": sum(committed[i]["datasets"][name]["episodes"] for i in order),
+            "frames": sum(committed[i]["datasets"][name]["frames"] for i in order),
+        }
+        if not roots:
+            logger.warning("no %s episodes in this run: %s is not written", name, out / name)
+            continue
+        repo_id = f"{cfg.repo_prefix}_{name}"
+        aggregate_datasets(repo_ids=[repo_id] * len(roots), aggr_repo_id=repo_id, roots=roots, aggr_root=tmp / name)
+    return counts
+
+
+def install_merged(out: Path) -> None:
+    """Move the merged datasets from OUT/.merge-tmp into place (an earlier merge is replaced)."""
+    tmp = out / ".merge-tmp"
+    for name in DATASETS:
+        src = tmp / name
+        if not src.exists():
+            continue
+        dst = out / name
+        if dst.exists():
+            old = out / f".merge-old-{name}"
+            shutil.rmtree(old, ignore_errors=True)
+            os.rename(dst, old)
+            os.rename(src, dst)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(src, dst)
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def run_summary(cfg: CollectConfig, sel, counts: dict[str, dict[str, int]]) -> dict[str, Any]:
+    used = sel.used
+    failures = [o for o in used if not o["success"]]
+    last = used[-1]["seed"] if used else cfg.seed - 1
+    reasons: dict[str, int] = {}
+    for o in failures:
+        reasons[o["failure_reason"]] = reasons.get(o["failure_reason"], 0) + 1
+    return {
+        "seed_range": [cfg.seed, int(last) + 1],
+        "seeds_used": len(used),
+        "successes": sel.successes,
+        "failures": len(failures),
+        "success_rate": sel.successes / len(used) if used else 0.0,
+        "failure_reasons": reasons,
+        "failed_seeds": [{"seed": o["seed"], "failure_reason": o["failure_reason"], "failure_phase": o["failure_phase"]} for o in failures],
+        "trajectories_kept": len(sel.kept),
+        "failures_kept": sum(1 for o in sel.kept if not o["success"]),
+        "kept_seeds": [o["seed"] for o in sel.kept],
+        "retries": _sum_retries(sel.kept),
+        "datasets": counts,
+        "shards": [_shard_entry(cfg, i) for i in sorted(sel.plans)],
+    }
+
+
+def _shard_entry(cfg: CollectConfig, i: int) -> dict[str, Any]:
+    spec = shard_spec(cfg.seed, cfg.shard_size, i, cfg.seed_limit)
+    return {"index": i, "name": spec.name, "seeds": [spec.seed_start, spec.seed_stop]}
+
+
+def _sum_retries(kept: list[dict[str, Any]]) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for o in kept:
+        for k, v in o.get("retries", {}).items():
+            total[k] = total.get(k, 0) + int(v)
+    return total
+
+
+def collect(cfg: CollectConfig) -> dict[str, Any]:
+    """Run a collection end to end; returns the run summary (also in OUT/collect.json)."""
+    cfg.validate()
+    if cfg.backend == "ray":
+        import importlib.util
+
+        if importlib.util.find_spec("ray") is None:
+            raise ConfigError("--backend=ray needs Ray, which is not installed: pip install 'hmer-data[ray]'")
+    from hmer_data.collect.backends import make_pool
+    from hmer_data.collect.cards import write_dataset_docs
+    from hmer_data.collect.worker import pin_threads
+
+    committed = prepare_out(cfg)
+    t0 = time.perf_counter()
+    progress = Progress(cfg)
+    if cfg.workers == 1 and cfg.backend == "local":
+        pin_threads()
+    pool = make_pool(cfg.backend, cfg.out, worker_settings(cfg), cfg.workers)
+    try:
+        sched = Scheduler(cfg, committed, pool, progress)
+        sel = sched.run()
+    finally:
+        progress.close()
+        pool.close()
+    elapsed = time.perf_counter() - t0
+    counts = merge(cfg, sel, sched.committed)
+    summary = run_summary(cfg, sel, counts)
+    summary["wall_time_s"] = round(elapsed, 2)
+    summary["reused_shards"] = [i for i in sched.reused if i in sel.plans]
+    write_dataset_docs(cfg, summary, cfg.out / ".merge-tmp")
+    install_merged(cfg.out)
+    _write_json(cfg.out / RUN_FILE, {"status": "complete", "config": cfg.resolved(), "fingerprint": cfg.fingerprint(), "summary": summary})
+    return summary

@@ -1,0 +1,454 @@
+"""hmer-collect: the four LeRobot datasets, their contracts, crash safety, resume and re-simulation.
+
+One small reference run (2 trajectories, seeds 0-1, one seed per shard) is collected once per test
+session (shared between xdist workers through a file lock) and checked from several sides.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hmer_data.collect.config import CollectConfig, CollectError, ConfigError, PushConfig, RenderConfig
+from hmer_data.collect.features import (
+    DATASETS,
+    EXPERT_INDEX,
+    FULL_FRAME_INDEX,
+    FULL_INDEX,
+    IMAGE_RENDERED,
+    LOW_DIM_OBS,
+    NEXT_DONE,
+    NEXT_EXPERT_REWARDS,
+    NEXT_REWARD,
+    NEXT_SUCCESS,
+    OUTCOME_COMPLETED,
+    OUTCOME_FAILED,
+    OUTCOME_RECOVERY,
+    PHASES,
+    RECOVERY,
+    SEED,
+    SEGMENT_OUTCOME,
+    TRAJECTORY_INDEX,
+    TRAJECTORY_SUCCESS,
+    features_for,
+)
+from hmer_data.collect.recorder import split_segments
+from hmer_data.collect.shards import select
+from hmer_data.keys import ACTION, EXPERTS, OBS_IMAGE_FRONT, OBS_STATE
+
+ROOT = Path(__file__).resolve().parent.parent
+PY = sys.executable
+N_REF = 2
+DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+
+
+def _cfg(out: Path, **kw) -> CollectConfig:
+    base = {"trajectories": N_REF, "workers": 1, "seed": 0, "shard_size": 1, "progress": False}
+    base.update(kw)
+    return CollectConfig(out=out, **base)
+
+
+def _collect(cfg: CollectConfig) -> dict:
+    from hmer_data.collect.run import collect
+
+    return collect(cfg)
+
+
+def _env(**extra) -> dict:
+    env = dict(os.environ)
+    env.update({"MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT)}, **extra)
+    return env
+
+
+@pytest.fixture(scope="session")
+def reference_run(tmp_path_factory) -> Path:
+    """A 2-trajectory run (W=1, shard size 2), made once per session and shared by all xdist workers."""
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # one per test session
+    out = shared / "collect_reference"
+    with FileLock(str(shared / "collect_reference.lock")):
+        if not (out / "collect.json").exists() or json.loads((out / "collect.json").read_text())["status"] != "complete":
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
+            _collect(_cfg(out, shard_size=2))  # one shard; the other runs use two: same datasets
+    return out
+
+
+def _load(root: Path, name: str):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(f"local/{root.name}_{name}", root=root / name)
+
+
+def _columns(ds, keys=None) -> dict[str, np.ndarray]:
+    from hmer_data.collect.columns import read_columns
+
+    keys = keys or [k for k, v in ds.meta.features.items() if v["dtype"] not in ("image", "video")]
+    return read_columns(ds.root, keys)
+
+
+def _data_tables(root: Path, name: str):
+    import pyarrow.parquet as pq
+
+    return pq.read_table(sorted((root / name / "data").glob("*/*.parquet")))
+
+
+def _assert_same_datasets(a: Path, b: Path) -> None:
+    import pyarrow.parquet as pq
+
+    for name in DATASETS:
+        ta, tb = _data_tables(a, name), _data_tables(b, name)
+        assert ta.num_rows == tb.num_rows, name
+        assert ta.equals(tb), f"{name}: data differs between {a} and {b}"
+        ea = pq.read_table(sorted((a / name / "meta" / "episodes").glob("*/*.parquet")))
+        eb = pq.read_table(sorted((b / name / "meta" / "episodes").glob("*/*.parquet")))
+        assert ea.column_names == eb.column_names, name
+        for c in ea.column_names:
+            if c.startswith("stats/index/"):
+                # LeRobot's merge shifts the per-episode stats of `index` by each shard's offset: the
+                # same numbers up to float rounding when the shards are cut differently.
+                np.testing.assert_allclose(np.array(ea[c].to_pylist()), np.array(eb[c].to_pylist()), rtol=1e-9, err_msg=f"{name} {c}")
+            else:
+                assert ea[c].equals(eb[c]), f"{name}: episode metadata {c} differs"
+        ia, ib = (json.loads((r / name / "meta" / "info.json").read_text()) for r in (a, b))
+        assert ia == ib, name
+    sa, sb = (json.loads((r / "collect.json").read_text())["summary"] for r in (a, b))
+    for k in ("seed_range", "kept_seeds", "successes", "failures", "datasets"):
+        assert sa[k] == sb[k], k
+
+
+# -- pure logic ------------------------------------------------------------------------------------------
+def test_segments_and_outcomes():
+    expert = np.array([0, 0, 1, 1, 1, 0, 0, 2, 2])
+    recovery = np.array([0, 0, 0, 1, 0, 0, 1, 0, 0], dtype=bool)
+    segs = split_segments(expert, recovery, success=True)
+    assert [(s.start, s.stop, s.expert) for s in segs] == [(0, 2, "nav"), (2, 5, "pick"), (5, 7, "nav"), (7, 9, "place")]
+    # pick retried inside its segment but ended doing its job; the second nav ended backing off.
+    assert [s.outcome for s in segs] == [OUTCOME_COMPLETED, OUTCOME_COMPLETED, OUTCOME_RECOVERY, OUTCOME_COMPLETED]
+    assert split_segments(expert, recovery, success=False)[-1].outcome == OUTCOME_FAILED
+
+
+def test_selection_is_first_n_successes_in_seed_order():
+    def o(seed, ok, steps=10):
+        return {"seed": seed, "success": ok, "steps": steps}
+
+    outcomes = {0: [o(0, True), o(1, False)], 1: [o(2, True), o(3, True)], 2: [o(4, True), o(5, True)]}
+    sel = select(outcomes, trajectories=2, keep_failures=False)
+    assert sel.done and sel.last_shard == 1 and sel.skipped == [2]
+    assert [p.keep_seeds for p in sel.plans.values()] == [(0,), (2,)]
+    assert sel.plans[1].trajectory_offset == 1 and sel.plans[1].frame_offset == 10
+    assert len(sel.used) == 3 and sel.successes == 2
+    kf = select(outcomes, trajectories=2, keep_failures=True)
+    assert [p.keep_seeds for p in kf.plans.values()] == [(0, 1), (2,)] and kf.plans[1].frame_offset == 20
+    # An unknown shard stops the plan: nothing after a gap is decided.
+    gap = select({0: outcomes[0], 2: outcomes[2]}, trajectories=2, keep_failures=False)
+    assert not gap.done and list(gap.plans) == [0]
+
+
+def test_bad_config_values_are_refused(tmp_path):
+    from hmer_data.collect.cli import main
+
+    for args in (["--trajectories=0"], ["--workers=0"], ["--seed=1000000"], ["--shard-size=0"]):
+        assert main([f"--out={tmp_path / 'x'}", *args, "--no-progress"]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+def test_ray_missing_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    import importlib.util
+
+    from hmer_data.collect.cli import main
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    assert main([f"--out={tmp_path / 'r'}", "--backend=ray", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "ray" in err.lower() and "pip install" in err
+
+
+# -- the reference run -------------------------------------------------------------------------------------
+def test_existing_dir_without_resume_is_refused(reference_run, capsys):
+    from hmer_data.collect.cli import main
+
+    before = sorted(p.name for p in reference_run.iterdir())
+    assert main([f"--out={reference_run}", "--trajectories=2", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--resume" in err
+    assert sorted(p.name for p in reference_run.iterdir()) == before
+    with pytest.raises(ConfigError):
+        _collect(_cfg(reference_run, resume=True, seed=5))  # resume with other settings: refused too
+
+
+def test_plain_lerobot_loads_all_four_offline(reference_run):
+    """In a fresh interpreter with HF_HUB_OFFLINE=1 and nothing of hmer_data imported."""
+    script = textwrap.dedent(
+        f"""
+        import json
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        out = {{}}
+        for name in {list(DATASETS)!r}:
+            ds = LeRobotDataset("local/{reference_run.name}_" + name, root={str(reference_run)!r} + "/" + name)
+            item = ds[len(ds) - 1]
+            out[name] = {{"fps": ds.fps, "episodes": ds.num_episodes, "frames": ds.num_frames,
+                "features": {{k: [v["dtype"], list(v["shape"])] for k, v in ds.meta.features.items()}},
+                "shapes": {{k: list(v.shape) for k, v in item.items() if hasattr(v, "shape")}}, "task": item["task"]}}
+        print("RESULT" + json.dumps(out))
+        """
+    )
+    env = _env()
+    env.pop("PYTHONPATH")
+    p = subprocess.run([PY, "-c", script], capture_output=True, text=True, env=env, timeout=300, cwd="/")
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(p.stdout.split("RESULT", 1)[1])
+    summary = json.loads((reference_run / "collect.json").read_text())["summary"]
+    for name in DATASETS:
+        r = res[name]
+        assert r["fps"] == 10
+        declared = features_for(name)
+        for k, ft in declared.items():
+            assert r["features"][k] == [ft["dtype"], list(ft["shape"])], (name, k)
+        assert set(r["features"]) - set(declared) == set(DEFAULT_COLUMNS)
+        for k, ft in declared.items():
+            if ft["dtype"] == "image":
+                assert r["shapes"][k] == [3, 84, 84]  # LeRobot returns channel-first float images
+            elif list(ft["shape"]) != [1]:
+                assert r["shapes"][k] == list(ft["shape"]), (name, k)
+        assert r["task"].startswith(name + ":")
+        assert r["episodes"] == summary["datasets"][name]["episodes"] and r["frames"] == summary["datasets"][name]["frames"]
+    assert res["full"]["episodes"] == N_REF
+
+
+def test_every_full_frame_is_in_exactly_one_phase_dataset(reference_run):
+    full = _columns(_load(reference_run, "full"))
+    hits = np.zeros(len(full["index"]), dtype=int)
+    for name in PHASES:
+        ph = _columns(_load(reference_run, name))
+        np.add.at(hits, ph[FULL_INDEX], 1)
+        rows = ph[FULL_INDEX]
+        # The phase frame is the same step as the full frame it points to.
+        assert np.array_equal(full["index"][rows], rows)
+        assert np.array_equal(full["frame_index"][rows], ph[FULL_FRAME_INDEX])
+        assert np.array_equal(full[TRAJECTORY_INDEX][rows], ph[TRAJECTORY_INDEX])
+        assert np.array_equal(full["episode_index"][rows], ph[TRAJECTORY_INDEX])
+        assert np.array_equal(full[ACTION][rows], ph[ACTION])
+        assert np.array_equal(full[SEED][rows], ph[SEED])
+        assert (full[EXPERT_INDEX][rows] == EXPERTS.index(name)).all() and (ph[EXPERT_INDEX] == EXPERTS.index(name)).all()
+        # next.reward of a phase frame is that expert's reward of the step's result.
+        assert np.array_equal(full[NEXT_EXPERT_REWARDS][rows, EXPERTS.index(name)], ph[NEXT_REWARD])
+        for k in (OBS_STATE, *[k for k in LOW_DIM_OBS if k in ph and k != OBS_STATE]):
+            if k == OBS_STATE and name == "pick":
+                from hmer_data.planner.skill import PICK_STATE
+
+                assert np.array_equal(full[OBS_STATE][rows][:, list(PICK_STATE)], ph[OBS_STATE])
+            else:
+                assert np.array_equal(full[k][rows], ph[k]), (name, k)
+    assert (hits == 1).all(), f"{(hits != 1).sum()} full frames not in exactly one phase dataset"
+
+
+def test_phase_episodes_are_expert_segments(reference_run):
+    for name in PHASES:
+        ds = _load(reference_run, name)
+        cols = _columns(ds)
+        eps = ds.meta.episodes
+        for a, b in zip(eps["dataset_from_index"], eps["dataset_to_index"], strict=True):
+            fi = cols[FULL_INDEX][a:b]
+            assert np.array_equal(np.diff(fi), np.ones(b - a - 1, dtype=np.int64)), "a segment is a run of consecutive steps"
+            done = cols[NEXT_DONE][a:b]
+            assert done[-1] and not done[:-1].any()
+            outcome = cols[SEGMENT_OUTCOME][a:b]
+            assert (outcome == outcome[0]).all()
+            assert cols[NEXT_SUCCESS][a:b][-1] == (outcome[0] == OUTCOME_COMPLETED) and not cols[NEXT_SUCCESS][a : b - 1].any()
+            assert cols[TRAJECTORY_SUCCESS][a:b].all()  # no failures kept by default
+        assert set(ds.meta.features) >= {RECOVERY, SEGMENT_OUTCOME, TRAJECTORY_INDEX, SEED, EXPERT_INDEX, FULL_INDEX}
+    assert OBS_IMAGE_FRONT in _load(reference_run, "pick").meta.features
+    for name in ("nav", "place", "full"):
+        assert OBS_IMAGE_FRONT not in _load(reference_run, name).meta.features
+    pick = _columns(_load(reference_run, "pick"), [IMAGE_RENDERED])
+    assert pick[IMAGE_RENDERED].mean() > 0.9  # the planner asks for the camera while picking
+
+
+def test_resimulation_reproduces_recorded_observations_bit_for_bit(reference_run):
+    from hmer_data.collect.recorder import make_env
+    from hmer_data.collect.render import replay
+
+    ds = _load(reference_run, "full")
+    cols = _columns(ds)
+    eps = ds.meta.episodes
+    env = make_env()
+    try:
+        for a, b in zip(eps["dataset_from_index"], eps["dataset_to_index"], strict=True):
+            seen = replay(env, int(cols[SEED][a]), cols[ACTION][a:b])  # no camera requests at all
+            for k in LOW_DIM_OBS:
+                got = np.stack([o[k] for o in seen])
+                assert got.dtype == np.float32 == cols[k].dtype
+                assert np.array_equal(got, cols[k][a:b]), k
+    finally:
+        env.close()
+
+
+def test_provenance_and_cards(reference_run):
+    from hmer_data.collect.cards import read_provenance
+
+    for name in DATASETS:
+        prov = read_provenance(reference_run / name)
+        assert prov["env_id"] == "hmer/ForkliftWarehouse-v0" and prov["model_hash"] and prov["packages"]["lerobot"]
+        assert prov["config"]["trajectories"] == N_REF and prov["config"]["planner_method"] == "rule-based-fsm"
+        s = prov["summary"]
+        assert s["seed_range"][0] == 0 and s["successes"] == N_REF and s["seeds_used"] == s["successes"] + s["failures"]
+        card = (reference_run / name / "README.md").read_text()
+        for needle in ("LeRobotDataset(", "success rate", "fork_height", "Seeds", f"local/{reference_run.name}_{name}"):
+            assert needle in card, (name, needle)
+
+
+def test_render_adds_images_by_resimulation(reference_run, tmp_path):
+    import shutil
+
+    from hmer_data.collect.render import render
+
+    run = tmp_path / reference_run.name
+    run.mkdir()
+    for name in ("full", "pick"):
+        shutil.copytree(reference_run / name, run / name)
+    shutil.copy(reference_run / "collect.json", run / "collect.json")
+    out = render(RenderConfig(run=run, episodes=(0,), progress=False))
+    ds = _load(run, "full_images")
+    assert ds.num_episodes == 1 and ds.meta.features[OBS_IMAGE_FRONT]["dtype"] == "image"
+    full = _columns(_load(run, "full"))
+    cols = _columns(ds)
+    n = len(cols["index"])
+    for k in (*LOW_DIM_OBS, ACTION, SEED):
+        assert np.array_equal(cols[k], full[k][:n])
+    # Where the planner had the camera on, the re-rendered image is the one the pick expert saw.
+    pick = _load(run, "pick")
+    pc = _columns(pick, [FULL_INDEX, IMAGE_RENDERED, TRAJECTORY_INDEX])
+    rows = np.flatnonzero(pc[IMAGE_RENDERED] & (pc[TRAJECTORY_INDEX] == 0))[:5]
+    assert len(rows)
+    for r in rows:
+        a = pick[int(r)][OBS_IMAGE_FRONT]
+        b = ds[int(pc[FULL_INDEX][r])][OBS_IMAGE_FRONT]
+        assert a.shape == b.shape and bool((a == b).all())
+    with pytest.raises(ConfigError):
+        render(RenderConfig(run=run, progress=False))  # never overwrites full_images
+    assert out == run / "full_images"
+
+
+def test_push_stops_at_the_network_boundary(reference_run, monkeypatch):
+    """push_to_hub is reached and fails offline (no token, no network here): nothing else is in the way."""
+    import huggingface_hub.constants as hc
+
+    from hmer_data.collect.push import push
+
+    monkeypatch.setattr(hc, "HF_HUB_OFFLINE", True)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    calls = []
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    real = LeRobotDataset.push_to_hub
+
+    def spy(self, *a, **kw):
+        calls.append((self.repo_id, kw))
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(LeRobotDataset, "push_to_hub", spy)
+    with pytest.raises(Exception) as err:
+        push(PushConfig(run=reference_run, namespace="someone", datasets=("nav",)))
+    assert calls and calls[0][0] == f"someone/{reference_run.name}_nav" and "LeRobotDataset(" in calls[0][1]["dataset_description"]
+    assert "offline" in f"{type(err.value).__name__} {err.value}".lower() or "connect" in str(err.value).lower()
+
+
+def test_keep_failures_marks_and_counts_them(tmp_path):
+    # A 700-step limit: seed 0 (about 800 steps) times out, seed 1 (about 660) succeeds.
+    out = tmp_path / "kf"
+    s = _collect(_cfg(out, trajectories=1, shard_size=2, keep_failures=True, max_episode_steps=700))
+    assert s["successes"] == 1 and s["failures"] == 1 and s["failures_kept"] == 1 and s["kept_seeds"] == [0, 1]
+    assert s["failed_seeds"][0]["failure_reason"] == "timeout"
+    full = _columns(_load(out, "full"), [TRAJECTORY_INDEX, SEED, TRAJECTORY_SUCCESS, "episode_index"])
+    assert not full[TRAJECTORY_SUCCESS][full[SEED] == 0].any() and full[TRAJECTORY_SUCCESS][full[SEED] == 1].all()
+    hits = np.zeros(len(full[SEED]), dtype=int)
+    failed_outcomes = []
+    for name in PHASES:
+        ph = _columns(_load(out, name), [FULL_INDEX, SEED, SEGMENT_OUTCOME])
+        np.add.at(hits, ph[FULL_INDEX], 1)
+        failed_outcomes += list(ph[SEGMENT_OUTCOME][ph[SEED] == 0])
+    assert (hits == 1).all() and OUTCOME_FAILED in failed_outcomes
+    from hmer_data.collect.cards import read_provenance
+
+    assert read_provenance(out / "full")["summary"]["failures"] == 1
+
+
+def test_full_images_records_the_camera_at_every_step(tmp_path):
+    """--full-images at the recorder and writer level (a short, truncated trajectory)."""
+    from hmer_data.collect.recorder import TrajectoryRecorder, make_env
+    from hmer_data.collect.writer import write_trajectories
+
+    env = make_env(max_episode_steps=120)
+    try:
+        traj = TrajectoryRecorder(env, full_images=True).record(4)
+    finally:
+        env.close()
+    assert not traj.success and traj.full_images.shape == (traj.steps, 84, 84, 3) and traj.full_images.max() > 0
+    counts = write_trajectories(tmp_path / "w", "local/w", [traj], trajectory_offset=0, frame_offset=0, video=False)
+    assert counts["full"] == {"episodes": 1, "frames": traj.steps}
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    full = LeRobotDataset("local/w_full", root=tmp_path / "w" / "full")
+    assert full.meta.features[OBS_IMAGE_FRONT]["dtype"] == "image"
+    img = full[traj.steps - 1][OBS_IMAGE_FRONT]
+    assert np.array_equal((img.numpy().transpose(1, 2, 0) * 255).round().astype(np.uint8), traj.full_images[-1])
+
+
+def test_too_few_successes_is_an_error(tmp_path):
+    with pytest.raises(CollectError, match="only 0 of 1"):
+        _collect(_cfg(tmp_path / "few", trajectories=1, max_seeds=1, max_episode_steps=20))
+
+
+# -- parallel, crash and resume (subprocesses) -------------------------------------------------------------
+def test_two_workers_and_smaller_shards_give_the_same_datasets(reference_run, tmp_path):
+    out = tmp_path / reference_run.name  # same folder name: same repo ids in the metadata
+    s = _collect(_cfg(out, workers=2, shard_size=1))  # two spawned workers, one seed each
+    assert s["shards"] == [{"index": 0, "name": "shard-00000", "seeds": [0, 1]}, {"index": 1, "name": "shard-00001", "seeds": [1, 2]}]
+    _assert_same_datasets(out, reference_run)
+
+
+@pytest.mark.slow
+def test_kill_9_then_resume_equals_an_uninterrupted_run(reference_run, tmp_path):
+    out = tmp_path / reference_run.name
+    args = [PY, "-m", "hmer_data.collect.cli", f"--out={out}", f"--trajectories={N_REF}", "--shard-size=1", "--seed=0", "--no-progress"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_env(), cwd=tmp_path, start_new_session=True)
+    first = out / "shards" / "shard-00000" / "shard.json"
+    deadline = time.time() + 300
+    while not first.exists():
+        assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
+        assert time.time() < deadline, "no shard committed in time"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the whole process tree, as a crash would
+    proc.wait()
+    assert not (out / "full").exists() and not (out / "shards" / "shard-00001").exists()
+    p = subprocess.run([*args, "--resume"], capture_output=True, text=True, env=_env(), timeout=600, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    summary = json.loads((out / "collect.json").read_text())["summary"]
+    assert summary["reused_shards"] == [0]  # only the uncommitted shard was collected again
+    _assert_same_datasets(out, reference_run)
+
+
+@pytest.mark.slow
+def test_ray_backend_local_instance(reference_run, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / reference_run.name
+    p = subprocess.run(
+        [PY, "-m", "hmer_data.collect.cli", f"--out={out}", f"--trajectories={N_REF}", "--workers=2", "--shard-size=1", "--backend=ray", "--no-progress"],
+        capture_output=True, text=True, env=_env(RAY_ADDRESS="local"), timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    _assert_same_datasets(out, reference_run)
