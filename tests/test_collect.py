@@ -229,6 +229,36 @@ def test_plain_lerobot_loads_all_four_offline(reference_run):
     assert res["full"]["episodes"] == N_REF
 
 
+def test_lerobot_dataset_viz_writes_an_rrd_for_pick(reference_run, tmp_path):
+    """LeRobot's own ``lerobot-dataset-viz`` CLI, offline, saves a Rerun recording of a pick episode."""
+    viz = Path(PY).parent / "lerobot-dataset-viz"
+    if not viz.exists():
+        pytest.skip("lerobot-dataset-viz is not installed next to this interpreter")
+    out = tmp_path / "rrd"
+    args = [
+        str(viz), f"--repo-id=local/{reference_run.name}_pick", f"--root={reference_run / 'pick'}", "--episode-index=0",
+        "--save=1", f"--output-dir={out}", "--mode=local", "--num-workers=0",
+    ]  # fmt: skip
+    env = _env()
+    env.pop("PYTHONPATH")
+    p = subprocess.run(args, capture_output=True, text=True, env=env, timeout=300, cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-3000:]
+    files = sorted(out.glob("*.rrd"))
+    assert len(files) == 1, (files, p.stderr[-2000:])
+    assert files[0].stat().st_size > 1024
+    try:
+        from rerun.recording import load_recording
+    except ImportError:  # rerun-sdk without a Python reader: the file's existence and size are checked
+        return
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        rec = load_recording(files[0])
+    entities = set(rec.schema().entity_paths())
+    assert {"/action", "/state"} <= entities, entities
+
+
 def test_every_full_frame_is_in_exactly_one_phase_dataset(reference_run):
     full = _columns(_load(reference_run, "full"))
     hits = np.zeros(len(full["index"]), dtype=int)

@@ -1,0 +1,254 @@
+"""Throughput of ``hmer-collect``: end-to-end collection against writing the same episodes alone.
+
+One run measures, in this order and in this process:
+
+1. **collection**: ``hmer_data.collect.run.collect`` (the code path of ``hmer-collect``) for
+   ``trajectories`` successes with ``workers`` workers into a temporary run folder: simulation,
+   shard writing, the final ``aggregate_datasets`` merge and the dataset cards, timed as one wall
+   time;
+2. **simulation alone**: ``TrajectoryRecorder.record`` (the recorder the workers use, same env
+   settings) on every seed the collection used, kept in memory, nothing written;
+3. **writing alone**: ``write_trajectories`` (the shard writer the workers use, same settings: same
+   video / image flags, same ``fast_embed``) of the successful trajectories recorded in step 2 (the
+   same episodes the collection wrote) into a fresh temporary folder, including ``finalize``.
+
+Frames are control steps of the ``full`` dataset (each is also in exactly one of nav/pick/place, so
+a trajectory of T steps writes 2T rows). The ratios:
+
+* ``collection / writing alone`` = collection frames/s divided by writing-alone frames/s (the
+  figure the spec's "ratio >= 0.7" refers to);
+* ``collection / simulation alone`` = collection frames/s divided by simulation-alone frames/s
+  (how much of the simulator's pace survives the writing).
+
+The 10,000-trajectory figure is a projection, not a measurement: the measured collection seconds
+per kept trajectory, times 10,000, divided by ``project_workers`` (assumes linear scaling over
+workers, one core each).
+
+Run: ``MUJOCO_GL=egl .venv/bin/python benchmarks/collect_throughput.py [--trajectories 6] [--out FILE.md]``
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import datetime as _dt
+import importlib.metadata as _md
+import logging
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from hmer_data.eval.seeds import COLLECTION
+
+PROJECT_TRAJECTORIES = 10_000
+TARGET_RATIO = 0.7
+
+
+@dataclass
+class Config:
+    """Benchmark settings (the collection settings mirror ``hmer-collect``'s flags)."""
+
+    trajectories: int = 6
+    """Successful trajectories to collect (the default run takes about 2-3 minutes on 2 cores)."""
+    workers: int = 1
+    """Workers of the measured collection (1 runs in this process, like ``hmer-collect --workers 1``)."""
+    seed: int = COLLECTION.start
+    """First collection seed."""
+    shard_size: int | None = None
+    """Seeds per shard; default: TRAJECTORIES (one shard when all succeed). A worker simulates whole
+    shards, so hmer-collect's default of 50 would simulate 50 seeds for a handful of trajectories."""
+    video: bool = False
+    """Store camera frames as mp4 instead of PNG (both the collection and the writing alone)."""
+    full_images: bool = False
+    """Record the fork camera at every step into full (both measurements)."""
+    warmup: bool = True
+    """Before timing, record and write one trajectory untimed (first-use costs: renderer, imports, caches),
+    so that the collection, measured first, does not pay them alone."""
+    project_workers: int = 2
+    """Workers assumed in the 10,000-trajectory projection."""
+    tmp_dir: Path | None = None
+    """Parent of the temporary folders (default: the system temp dir); they are removed afterwards."""
+    out: Path | None = None
+    """Also write the markdown report to this file."""
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _versions() -> str:
+    names = ("hmer-data", "lerobot", "mujoco", "gymnasium", "datasets", "pyarrow", "torch", "numpy")
+    out = [f"python {platform.python_version()}"]
+    for n in names:
+        try:
+            out.append(f"{n} {_md.version(n)}")
+        except _md.PackageNotFoundError:
+            out.append(f"{n} (not installed)")
+    return ", ".join(out)
+
+
+def _quiet() -> None:
+    from hmer_data.collect.worker import pin_threads
+
+    pin_threads()
+    logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
+    import lerobot.datasets.lerobot_dataset  # noqa: F401  (imported before any timing, like a warm worker)
+
+
+def measure(cfg: Config) -> dict:
+    from hmer_data.collect.config import CollectConfig
+    from hmer_data.collect.recorder import TrajectoryRecorder, make_env
+    from hmer_data.collect.run import collect
+    from hmer_data.collect.writer import write_trajectories
+
+    _quiet()
+    base = Path(tempfile.mkdtemp(prefix="collect_throughput_", dir=cfg.tmp_dir))
+    try:
+        if cfg.warmup:
+            wrec = TrajectoryRecorder(make_env(), "fsm", cfg.full_images)
+            (base / "warmup").mkdir()
+            write_trajectories(base / "warmup", "local/warmup", [wrec.record(cfg.seed)], 0, 0, cfg.video)
+            wrec.env.close()
+        # 1. end-to-end collection
+        ccfg = CollectConfig(
+            out=base / "run",
+            trajectories=cfg.trajectories,
+            workers=cfg.workers,
+            seed=cfg.seed,
+            shard_size=cfg.shard_size or cfg.trajectories,
+            video=cfg.video,
+            full_images=cfg.full_images,
+            progress=False,
+        )
+        t0 = time.perf_counter()
+        summary = collect(ccfg)
+        t_collect = time.perf_counter() - t0
+        kept = list(summary["kept_seeds"])
+        seeds = [s for sh in summary["shards"] for s in range(*sh["seeds"])]  # every seed the workers simulated
+        frames = int(summary["datasets"]["full"]["frames"])
+
+        # 2. simulation alone: every seed the collection used, in memory
+        t0 = time.perf_counter()
+        rec = TrajectoryRecorder(make_env(ccfg.max_episode_steps), ccfg.planner, cfg.full_images)
+        t_env = time.perf_counter() - t0
+        trajs, sim_frames_all = [], 0
+        t0 = time.perf_counter()
+        for s in seeds:
+            traj = rec.record(s)
+            sim_frames_all += traj.steps
+            if s in kept:
+                trajs.append(traj)
+        t_sim = time.perf_counter() - t0
+        rec.env.close()
+        sim_frames = sum(t.steps for t in trajs)
+        if sim_frames != frames:
+            raise RuntimeError(f"re-simulation gave {sim_frames} frames of kept trajectories, the collection wrote {frames}")
+
+        # 3. writing alone: the same episodes, the same writer, a fresh folder
+        root = base / "write_only"
+        root.mkdir()
+        t0 = time.perf_counter()
+        counts = write_trajectories(root, ccfg.repo_prefix, trajs, 0, 0, cfg.video)
+        t_write = time.perf_counter() - t0
+        if counts["full"]["frames"] != frames:
+            raise RuntimeError(f"writing alone wrote {counts['full']['frames']} full frames, the collection {frames}")
+    finally:
+        shutil.rmtree(base, ignore_errors=True)
+
+    n = len(kept)
+    return {
+        "kept": n,
+        "seeds_used": len(seeds),
+        "frames": frames,
+        "frames_all_seeds": sim_frames_all,
+        "rows_written": sum(c["frames"] for c in counts.values()),
+        "t_collect": t_collect,
+        "t_collect_loop": float(summary["wall_time_s"]),
+        "t_env": t_env,
+        "t_sim": t_sim,
+        "t_write": t_write,
+    }
+
+
+def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
+    n, f = m["kept"], m["frames"]
+    fps_c, fps_s, fps_w = f / m["t_collect"], f / m["t_sim"], f / m["t_write"]
+    # simulation alone simulated every seed used (failures included), like the collection did
+    sim_per_traj = m["t_sim"] / n
+    write_per_traj = m["t_write"] / n
+    coll_per_traj = m["t_collect"] / n
+    ratio_w = fps_c / fps_w
+    ratio_s = fps_c / fps_s
+    hours = PROJECT_TRAJECTORIES * coll_per_traj / cfg.project_workers / 3600
+    hours_sum = PROJECT_TRAJECTORIES * (sim_per_traj + write_per_traj) / cfg.project_workers / 3600
+    lines = [
+        "# hmer-collect throughput",
+        "",
+        f"- date: {started.isoformat(timespec='seconds')}",
+        f"- machine: {platform.node()}, {platform.platform()}, {_cpu_model()}, {os.cpu_count()} logical CPUs",
+        f"- packages: {_versions()}",
+        f"- settings: trajectories={cfg.trajectories}, workers={cfg.workers}, seed={cfg.seed}, warmup={cfg.warmup}, shard_size={cfg.shard_size or cfg.trajectories}, "
+        f"video={cfg.video}, full_images={cfg.full_images}",
+        f"- episodes: {n} kept trajectories from {m['seeds_used']} seeds simulated, {f} full frames "
+        f"({m['frames_all_seeds']} steps simulated over all seeds), {m['rows_written']} rows written over nav/pick/place/full",
+        "",
+        "| measurement | wall time [s] | trajectories/s | frames/s | s per trajectory |",
+        "|---|---:|---:|---:|---:|",
+        f"| collection end to end (`collect`, incl. merge + cards) | {m['t_collect']:.1f} | {n / m['t_collect']:.3f} | {fps_c:.0f} "
+        f"| {coll_per_traj:.2f} |",
+        f"| simulation alone (recorder, the same {m['seeds_used']} seeds, in memory) | {m['t_sim']:.1f} | {n / m['t_sim']:.3f} | {fps_s:.0f} "
+        f"| {sim_per_traj:.2f} |",
+        f"| writing alone (`write_trajectories` + finalize, same episodes) | {m['t_write']:.1f} | {n / m['t_write']:.3f} | {fps_w:.0f} "
+        f"| {write_per_traj:.2f} |",
+        "",
+        "| ratio | value | definition |",
+        "|---|---:|---|",
+        f"| collection / writing alone | {ratio_w:.2f} | collection frames/s / writing-alone frames/s "
+        f"(spec target >= {TARGET_RATIO}: {'met' if ratio_w >= TARGET_RATIO else 'not met'}) |",
+        f"| collection / simulation alone | {ratio_s:.2f} | collection frames/s / simulation-alone frames/s |",
+        f"| collection / (simulation + writing) | {(m['t_sim'] + m['t_write']) / m['t_collect']:.2f} "
+        f"| (sim-alone s + write-alone s) / collection s: 1.0 means no cost beyond the two parts |",
+        "",
+        "Where the time goes, per kept trajectory: "
+        f"simulation {sim_per_traj:.2f} s, writing {write_per_traj:.2f} s, "
+        f"collection {coll_per_traj:.2f} s (of which {max(coll_per_traj - sim_per_traj - write_per_traj, 0):.2f} s is neither: "
+        f"merge, cards, env construction ({m['t_env']:.1f} s once); the scheduling loop alone took {m['t_collect_loop']:.1f} s).",
+        "",
+        f"**Projection** (not measured) for {PROJECT_TRAJECTORIES:,} trajectories with {cfg.project_workers} workers on this machine: "
+        f"{hours:.1f} h from the collection's {coll_per_traj:.2f} s per trajectory / {cfg.project_workers} "
+        f"({hours_sum:.1f} h from simulation + writing alone), assuming linear scaling over workers "
+        f"(one core each) and the success rate of this sample; the final merge of "
+        f"{-(-PROJECT_TRAJECTORIES // 50)} shards of hmer-collect's default 50 seeds (about a second each) is not included.",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(cfg: Config) -> None:
+    started = _dt.datetime.now().astimezone()
+    m = measure(cfg)
+    text = report(cfg, m, started)
+    print(text)
+    if cfg.out is not None:
+        cfg.out.parent.mkdir(parents=True, exist_ok=True)
+        cfg.out.write_text(text)
+        print(f"written to {cfg.out}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
