@@ -2,7 +2,8 @@
 
 Today: pictures rendered by the env -> a small demonstration collection as LeRobot datasets
 (nav, pick, place, full) -> the rule-based demonstrator, sequential and under the Semantic Task
-Planner, evaluated on the same seeded scenarios -> Table II rows, placement CDF. Each run writes a
+Planner, evaluated on the same seeded scenarios -> Table II rows, placement CDF -> a Rerun
+recording of the first collected trajectory. Each run writes a
 new folder under ``reports/demo/`` and overwrites nothing.
 """
 
@@ -21,6 +22,7 @@ from hmer_data.collect.run import collect
 from hmer_data.envs.pictures import render_pictures
 from hmer_data.eval.cli import EvalConfig
 from hmer_data.eval.cli import run as run_eval
+from hmer_data.viz.replay import replay
 
 logger = logging.getLogger("hmer-demo")
 
@@ -43,16 +45,19 @@ def run(cfg: DemoConfig) -> Path:
     run_dir = cfg.out / time.strftime("%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=False)
     logger.info("demo output: %s", run_dir)
-    logger.info("[1/3] rendering the warehouse and the fork camera")
+    logger.info("[1/4] rendering the warehouse and the fork camera")
     pics = render_pictures(run_dir / "pictures")
-    logger.info("[2/3] collecting %d demonstrations as LeRobot datasets", cfg.trajectories)
+    logger.info("[2/4] collecting %d demonstrations as LeRobot datasets", cfg.trajectories)
     summary = collect(CollectConfig(out=run_dir / "datasets", trajectories=cfg.trajectories, workers=cfg.workers, shard_size=2))
     logger.info("collected: %s", summary.get("datasets", summary))
-    logger.info("[3/3] evaluating rule-based (sequential) and rule-based-fsm on %d scenarios", cfg.episodes)
+    logger.info("[3/4] evaluating rule-based (sequential) and rule-based-fsm on %d scenarios", cfg.episodes)
     run_eval(EvalConfig(method=["rule-based", "rule-based-fsm"], episodes=cfg.episodes, out=run_dir / "eval", workers=cfg.workers))
+    logger.info("[4/4] replaying trajectory 0 of the full dataset to Rerun")
+    rrd = replay(run_dir / "datasets" / "full", episode=0, save=run_dir / "replay_full_episode0.rrd", spawn=False)
     print(f"\nDemo done. Pictures: {', '.join(str(p) for p in pics.values())}")
     print(f"Datasets (LeRobot v3.0): {run_dir / 'datasets'}/{{nav,pick,place,full}}")
     print(f"Evaluation: {run_dir / 'eval'}/table.md, metrics.json, placement_cdf.png")
+    print(f"Rerun recording: {rrd} (open with: rerun {rrd})")
     return run_dir
 
 

@@ -1,0 +1,57 @@
+"""Command line of ``hmer-viz``: replay one episode of an hmer-collect dataset in Rerun.
+
+    hmer-viz RUN/full --episode=0 --save=episode0.rrd     # write a recording, open with `rerun episode0.rrd`
+    hmer-viz RUN/pick --episode=3                          # stream to a spawned viewer (needs a display)
+
+Bad input (no such dataset, no such episode, no viewer and no --save) gets a one-line error and
+exit status 2.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+PROG = "hmer-viz"
+
+
+@dataclass
+class VizConfig:
+    """Replay one episode of a dataset written by hmer-collect (RUN/full, RUN/nav, RUN/pick or RUN/place) in Rerun.
+
+    Logs the static warehouse, the forklift and cargo poses, the driven path, LiDAR returns in the
+    world frame, the fork camera, state and action time series and the acting expert. Phase datasets
+    take their poses from the run's full dataset (through full_index) when it is next to them.
+    """
+
+    dataset: Annotated[Path, tyro.conf.Positional]
+    """Dataset folder (the one holding meta/info.json)."""
+    episode: int = 0
+    """Episode index within that dataset."""
+    save: Path | None = None
+    """Write the recording to this .rrd file instead of spawning a viewer."""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``hmer-viz``; returns the exit status."""
+    from hmer_data.viz.replay import VizError, replay
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    cfg = tyro.cli(VizConfig, args=args, prog=PROG)
+    try:
+        out = replay(cfg.dataset, cfg.episode, cfg.save)
+    except VizError as e:
+        print(f"{PROG}: error: {str(e).splitlines()[0]}", file=sys.stderr)
+        return 2
+    if out is not None:
+        print(f"{PROG}: wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

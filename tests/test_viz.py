@@ -1,0 +1,103 @@
+"""hmer-viz: an episode of a tiny collected run replayed into an .rrd file and read back with Rerun's reader."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from hmer_data.collect.config import CollectConfig
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory) -> Path:
+    from hmer_data.collect.run import collect
+
+    out = tmp_path_factory.mktemp("viz") / "run"
+    collect(CollectConfig(out=out, trajectories=1, workers=1, seed=0, shard_size=1, progress=False))
+    return out
+
+
+def _read(path: Path) -> tuple[set[str], dict[str, set[int]]]:
+    """Entity paths of a recording and, per entity, the distinct values of its `frame` timeline."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from rerun.recording import load_recording
+
+        rec = load_recording(str(path))
+    paths = set(rec.schema().entity_paths())
+    frames: dict[str, set[int]] = {}
+    for chunk in rec.chunks():
+        if chunk.is_static or "frame" not in chunk.timeline_names:
+            continue
+        col = chunk.to_record_batch().column("frame")
+        frames.setdefault(str(chunk.entity_path), set()).update(int(v) for v in col.cast("int64").to_pylist())
+    return paths, frames
+
+
+def _length(dataset: Path, episode: int) -> int:
+    t = pq.read_table(next((dataset / "meta" / "episodes").glob("*/*.parquet")), columns=["episode_index", "length"])
+    return dict(zip(t["episode_index"].to_pylist(), t["length"].to_pylist(), strict=True))[episode]
+
+
+def test_full_episode_to_rrd(tiny_run, tmp_path):
+    from hmer_data.viz.cli import main
+
+    rrd = tmp_path / "full.rrd"
+    assert main([str(tiny_run / "full"), "--episode=0", f"--save={rrd}"]) == 0
+    paths, frames = _read(rrd)
+    n = _length(tiny_run / "full", 0)
+    for p in (
+        "/world/static/wall_north",
+        "/world/slots/bay_0",
+        "/world/forklift",
+        "/world/forklift/chassis",
+        "/world/cargo",
+        "/world/trajectory",
+        "/world/lidar",
+        "/plots/state/fork_height",
+        "/plots/action/v",
+        "/events",
+    ):
+        assert p in paths, p
+    for p in ("/world/forklift", "/world/lidar", "/plots/state/fork_height", "/plots/action/clamp"):
+        assert frames[p] == set(range(n)), p
+    assert "/camera/front" not in paths  # full was collected without images
+    assert len(frames["/events"]) >= 3  # nav -> pick -> nav -> place at least
+
+
+def test_pick_episode_to_rrd(tiny_run, tmp_path):
+    from hmer_data.viz.replay import load_episode, replay
+
+    ep = load_episode(tiny_run / "pick", 0)
+    assert ep.pose_source == "full"  # poses joined from the sibling full dataset through full_index
+    rrd = replay(tiny_run / "pick", 0, tmp_path / "pick.rrd")
+    paths, frames = _read(rrd)
+    for p in ("/camera/front", "/plots/state/fork_height", "/events", "/world/forklift", "/world/cargo"):
+        assert p in paths, p
+    assert len(frames["/plots/state/fork_height"]) == ep.length == _length(tiny_run / "pick", 0)
+    rendered = int(np.count_nonzero(ep.columns["camera_rendered"]))
+    assert 0 < len(frames["/camera/front"]) <= ep.length and rendered > 0
+    assert "/world/lidar" not in paths  # the pick expert does not see the LiDAR
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-m", "hmer_data.viz.cli", *args], capture_output=True, text=True, env=env, timeout=60)
+
+
+def test_bad_input_is_one_line_error(tiny_run, tmp_path):
+    r = _cli(str(tiny_run / "pick"), "--episode=99", f"--save={tmp_path / 'x.rrd'}")
+    assert r.returncode == 2
+    assert r.stderr.strip().startswith("hmer-viz: error: episode 99 is not in") and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "x.rrd").exists()
+    r = _cli(str(tmp_path / "missing"), f"--save={tmp_path / 'x.rrd'}")
+    assert r.returncode == 2 and r.stderr.strip().startswith("hmer-viz: error:") and len(r.stderr.strip().splitlines()) == 1
