@@ -68,10 +68,6 @@ class ObstacleSet:
         self.specs = list(specs)
         self.radii = np.array([s.radius for s in specs])
         lanes = [self.layout.lanes[s.lane] for s in specs]
-        self._start = np.array([ln.start for ln in lanes]).reshape(-1, 2)
-        self._delta = np.array([ln.end for ln in lanes]).reshape(-1, 2) - self._start
-        self._length = np.array([ln.length for ln in lanes])
-        self._speed = np.array([s.speed for s in specs])
         # Per obstacle: start x, y, direction x, y, length, speed (plain floats for the hot path).
         self._lanes = [
             (ln.start[0], ln.start[1], ln.end[0] - ln.start[0], ln.end[1] - ln.start[1], ln.length, sp.speed)
@@ -90,21 +86,10 @@ class ObstacleSet:
                 self.ph.data.mocap_pos[self.ph.mocap_obstacles[i]] = (0.0, 0.0, PARK_Z)
 
     def reset_positions(self) -> None:
-        n = len(self.specs)
-        if n:
-            self.ph.data.userdata[:n] = [s.s0 for s in self.specs]
-            self._place_all(self.ph.data.userdata[:n])
-
-    def _points(self, s_along: np.ndarray) -> np.ndarray:
-        """Positions (n, 2) at ping-pong cycle positions ``s_along`` (one per obstacle)."""
-        s = np.mod(s_along, 2 * self._length)
-        t = np.where(s <= self._length, s / self._length, 2 - s / self._length)
-        return self._start + t[:, None] * self._delta
-
-    def _place_all(self, s_along: np.ndarray) -> None:
-        n = len(self.specs)
-        self.ph.data.mocap_pos[self.ph.mocap_obstacles[:n], :2] = self._points(s_along)
-        self.ph.data.mocap_pos[self.ph.mocap_obstacles[:n], 2] = 0.0
+        for i, spec in enumerate(self.specs):
+            self.ph.data.userdata[i] = spec.s0
+            x, y = self._point(i, spec.s0)
+            self.ph.data.mocap_pos[self.ph.mocap_obstacles[i]] = (x, y, 0.0)
 
     def advance(self, dt: float, gap_fn) -> None:
         """Move each obstacle by speed * dt, turning back where it would crowd the forklift.

@@ -26,7 +26,6 @@ The planner never reads the cargo's pose; it reads predicates, the stage and the
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -271,7 +270,3 @@ class SemanticTaskPlanner:
                     )
                 else:
                     self._recover("placement_lost_load", FsmState.PICK, Expert.PLACE, keep_load=False)
-
-
-def distance_to(pose: Pose2D, goal: Pose2D) -> float:
-    return math.hypot(goal[0] - pose[0], goal[1] - pose[1])

@@ -30,6 +30,7 @@ class OccupancyGrid:
             self._fill(occ, b.center[0] - b.half[0], b.center[0] + b.half[0], b.center[1] - b.half[1], b.center[1] + b.half[1])
         occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = 1  # the walls' inner faces
         self.static = occ
+        self.static_clearance = cv2.distanceTransform((occ == 0).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float64) * resolution
         self.blocked = np.zeros_like(occ)
         self._update()
 
@@ -59,16 +60,9 @@ class OccupancyGrid:
         inside = (ij >= 0).all(axis=1) & (ij < self.n).all(axis=1)
         out = np.ones(len(xy), dtype=bool)
         ii = np.clip(ij, 0, self.n - 1)
-        static_clear = self._static_clearance[ii[:, 0], ii[:, 1]]
+        static_clear = self.static_clearance[ii[:, 0], ii[:, 1]]
         out[inside] = static_clear[inside] <= tol
         return out
-
-    @property
-    def _static_clearance(self) -> np.ndarray:
-        if not hasattr(self, "_static_clear_cache"):
-            free = (self.static == 0).astype(np.uint8)
-            self._static_clear_cache = cv2.distanceTransform(free, cv2.DIST_L2, 5).astype(np.float64) * self.res
-        return self._static_clear_cache
 
     def set_blocked(self, points: np.ndarray, radius: float) -> None:
         """Mark discs around world points as temporarily blocked (e.g. a standing obstacle)."""

@@ -173,7 +173,8 @@ class RulePicker:
         rel = pts - np.array([CAM_X, 0.0])
         ang = np.arctan2(rel[:, 1], rel[:, 0])
         rng = np.hypot(rel[:, 0], rel[:, 1])
-        sel = (np.abs(np.vectorize(wrap_angle)(ang - bearing)) < math.radians(self.cfg.window_deg)) & (rng < self.cfg.max_range)
+        off = np.mod(ang - bearing + math.pi, 2 * math.pi) - math.pi  # wrapped to [-pi, pi)
+        sel = (np.abs(off) < math.radians(self.cfg.window_deg)) & (rng < self.cfg.max_range)
         if sel.sum() < 6:
             return None
         near = pts[sel]
