@@ -13,7 +13,7 @@ from typing import Annotated
 import tyro
 
 from hmer_data.eval import evaluate, report
-from hmer_data.eval.methods import AVAILABLE
+from hmer_data.eval.methods import AVAILABLE, LEARNED
 from hmer_data.eval.seeds import evaluation_seeds, tuning_seeds
 from hmer_data.provenance import provenance
 
@@ -25,7 +25,10 @@ class EvalConfig:
     """Evaluate methods on the same seeded evaluation scenarios (full task, v0 defaults)."""
 
     method: Annotated[list[str], tyro.conf.arg(aliases=["-m"])] = field(default_factory=lambda: ["rule-based-fsm"])
-    """One or more methods: rule-based (sequential heuristics, the paper's row), rule-based-fsm (heuristics under the planner)."""
+    """One or more methods: rule-based (sequential heuristics, the paper's row), rule-based-fsm (heuristics under the
+    planner), hbc (BC experts under the planner), flat-bc (one BC policy over all sensors, no planner)."""
+    checkpoints: Path | None = None
+    """hbc / flat-bc: folder of hmer-train-bc outputs, DIR/{nav,pick,place}/best and DIR/flat/best."""
     episodes: int = 500
     """Scenarios per method (the paper uses 500)."""
     seed: int = 0
@@ -45,6 +48,8 @@ class EvalConfig:
         for m in self.method:
             if m not in AVAILABLE:
                 raise ValueError(f"unknown method {m!r}; available: {', '.join(AVAILABLE)}")
+        if any(m in LEARNED for m in self.method) and self.checkpoints is None:
+            raise ValueError("hbc and flat-bc need --checkpoints (a folder of hmer-train-bc outputs)")
         if len(set(self.method)) != len(self.method):
             raise ValueError("each method once")
         if self.split not in ("evaluation", "tuning"):
@@ -62,10 +67,19 @@ def run(cfg: EvalConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     seeds = (evaluation_seeds if cfg.split == "evaluation" else tuning_seeds)(cfg.episodes, cfg.seed)
     (out / "config.json").write_text(
-        json.dumps({"config": asdict(cfg) | {"out": str(cfg.out)}, "seeds": [seeds[0], seeds[-1]], "provenance": provenance()}, indent=2)
+        json.dumps(
+            {"config": asdict(cfg) | {"out": str(cfg.out)}, "seeds": [seeds[0], seeds[-1]], "provenance": provenance()},
+            indent=2,
+            default=str,
+        )
     )
 
-    results = {m: evaluate.run_method(m, seeds, cfg.workers, progress=cfg.progress) for m in cfg.method}
+    results = {
+        m: evaluate.run_method(
+            m, seeds, cfg.workers, progress=cfg.progress, checkpoints=None if cfg.checkpoints is None else str(cfg.checkpoints)
+        )
+        for m in cfg.method
+    }
     metrics = {m: evaluate.aggregate(r) for m, r in results.items()}
     paired = []
     for i, a in enumerate(cfg.method):

@@ -21,7 +21,7 @@ logger = logging.getLogger(__name__)
 _worker: dict[str, Any] = {}
 
 
-def _init_worker(method: str, env_kwargs: dict[str, Any]) -> None:
+def _init_worker(method: str, env_kwargs: dict[str, Any], checkpoints: str | None = None) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import gymnasium as gym
 
@@ -30,7 +30,7 @@ def _init_worker(method: str, env_kwargs: dict[str, Any]) -> None:
 
     env = gym.make("hmer/ForkliftWarehouse-v0", camera=True, **env_kwargs)
     _worker["env"] = env
-    _worker["planner"] = make_planner(method, env.unwrapped.cfg)
+    _worker["planner"] = make_planner(method, env.unwrapped.cfg, checkpoints)
 
 
 def _run_one(seed: int) -> dict[str, Any]:
@@ -40,7 +40,12 @@ def _run_one(seed: int) -> dict[str, Any]:
 
 
 def run_method(
-    method: str, seeds: list[int], workers: int, env_kwargs: dict[str, Any] | None = None, progress: bool = True
+    method: str,
+    seeds: list[int],
+    workers: int,
+    env_kwargs: dict[str, Any] | None = None,
+    progress: bool = True,
+    checkpoints: str | None = None,
 ) -> list[EpisodeResult]:
     """Episodes of ``method`` on ``seeds`` over ``workers`` processes, in seed order."""
     env_kwargs = env_kwargs or {}
@@ -57,11 +62,11 @@ def run_method(
             bar.set_postfix(success=f"{done_ok / len(results):.1%}")
 
     if workers <= 1:
-        _init_worker(method, env_kwargs)
+        _init_worker(method, env_kwargs, checkpoints)
         consume(_run_one(s) for s in seeds)
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(method, env_kwargs)) as pool:
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(method, env_kwargs, checkpoints)) as pool:
             consume(pool.imap_unordered(_run_one, seeds, chunksize=1))
     bar.close()
     results.sort(key=lambda r: r["seed"])

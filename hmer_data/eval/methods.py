@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from hmer_data.envs.forklift_env import EnvConfig
-from hmer_data.planner.fsm import SemanticTaskPlanner
+from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.rule_based import RULE_BASED_METHODS, rule_based_planner
 
 # The paper's Table II, for side-by-side reporting: success %, cycle time s, placement error cm, collisions %.
@@ -15,14 +17,33 @@ PAPER_TABLE_II = {
     "seq-hybrid": ("Seq-Hybrid (w/o Planner)", 68.5, 41.8, 1.5, 28.4),
     "hmer": ("HMER (Ours)", 94.2, 42.5, 1.5, 2.1),
 }
-LABELS = {"rule-based": "Rule-Based (sequential heuristics)", "rule-based-fsm": "Rule-Based + Semantic Planner (demonstrator)"}
+LABELS = {
+    "rule-based": "Rule-Based (sequential heuristics)",
+    "rule-based-fsm": "Rule-Based + Semantic Planner (demonstrator)",
+    "hbc": "HBC (BC experts under the Semantic Planner)",
+    "flat-bc": "Flat-BC (one BC policy, no planner)",
+}
 
-AVAILABLE = tuple(RULE_BASED_METHODS)
+# Methods that run learned policies need --checkpoints.
+LEARNED = ("hbc", "flat-bc")
+AVAILABLE = (*RULE_BASED_METHODS, *LEARNED)
 
 
-def make_planner(method: str, env_cfg: EnvConfig) -> SemanticTaskPlanner:
+def make_planner(method: str, env_cfg: EnvConfig, checkpoints: str | Path | None = None):
+    """The controller of ``method``: a SemanticTaskPlanner, or (flat-bc) a planner-free policy."""
     if method in RULE_BASED_METHODS:
         return rule_based_planner(env_cfg, method)
+    if method in LEARNED:
+        if checkpoints is None:
+            raise ValueError(f"method {method!r} needs --checkpoints (a folder of hmer-train-bc outputs)")
+        import torch
+
+        from hmer_data.policies.skill import FlatController, learned_skills, load_policy
+
+        torch.set_num_threads(1)  # one episode per process; the networks are small
+        if method == "hbc":
+            return SemanticTaskPlanner(learned_skills(checkpoints, env_cfg), env_cfg, PlannerConfig(mode="fsm"))  # type: ignore[arg-type]
+        return FlatController(load_policy(checkpoints, "flat"))
     raise ValueError(f"unknown or not yet available method {method!r}; available: {', '.join(AVAILABLE)}")
 
 

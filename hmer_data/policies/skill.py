@@ -1,0 +1,170 @@
+"""Learned experts as Skills, and the Flat policy as a planner-free controller.
+
+A :class:`LearnedSkill` runs an :class:`ExpertPolicy` on its expert's input (``planner.skill``'s
+``*_input``, exactly what the phase datasets store) and acts with the Gaussian's mean. Networks
+do not say when they are finished, so each skill ends by its sub-task's termination condition,
+read from the observation it is given (the FSM's own predicates decide the transitions):
+
+- nav: the goal (``observation.goal``) is within ``nav_goal_tol_m`` and ``nav_goal_tol_deg`` and
+  the truck has stopped;
+- pick: the clamp is latched and the load is lifted to the carry height (fork height, load cell);
+- place: the load left the forks (``pose_error.valid`` dropped), the clamp is open and the truck
+  has backed out ``place_retreat_m``;
+
+and fails with ``<expert>_timeout`` after its time budget, which the FSM answers with its
+recoveries. The tolerances are looser than the rule-based skills' own, which stop on exact
+localisation: the learned experts see only their sensors.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hmer_data.envs.forklift_env import EnvConfig
+from hmer_data.envs.layout import Pose2D
+from hmer_data.keys import (
+    GOAL_NAMES,
+    OBS_GOAL,
+    OBS_POSE_ERROR,
+    OBS_STATE,
+    POSE_ERROR_NAMES,
+    STATE_NAMES,
+    Expert,
+    Stage,
+    index,
+)
+from hmer_data.planner.fsm import PlannerLog
+from hmer_data.planner.skill import EXPERT_INPUTS, SkillStatus
+from hmer_data.policies.policy import FLAT, INPUTS, ExpertPolicy
+
+_V = index(STATE_NAMES, "v")
+_H = index(STATE_NAMES, "fork_height")
+_CLAMP = index(STATE_NAMES, "clamp")
+_LOAD = index(STATE_NAMES, "load_kg")
+_DIST = index(GOAL_NAMES, "distance")
+_SIN = index(GOAL_NAMES, "sin_dyaw")
+_COS = index(GOAL_NAMES, "cos_dyaw")
+_VALID = index(POSE_ERROR_NAMES, "valid")
+
+
+@dataclass
+class LearnedSkillConfig:
+    """Termination conditions and time budgets of the learned experts."""
+
+    nav_goal_tol_m: float = 0.25
+    nav_goal_tol_deg: float = 6.0
+    nav_stop_speed: float = 0.1  # [m/s]
+    nav_give_up_s: float = 60.0
+    pick_lift_height: float = 0.14  # [m], the demonstrator lifts to 0.15
+    pick_min_load_kg: float = 50.0
+    pick_give_up_s: float = 60.0
+    place_retreat_m: float = 1.0
+    place_give_up_s: float = 80.0
+
+
+def policy_dir(checkpoints: str | Path, kind: str) -> Path:
+    """Where a kind's policy lies under an ``--checkpoints`` folder: ``DIR/kind/best``, ``DIR/kind`` or ``DIR``."""
+    root = Path(checkpoints)
+    for d in (root / kind / "best", root / kind, root / "best", root):
+        if (d / "config.json").is_file() and (d / "model.safetensors").is_file():
+            return d
+    raise FileNotFoundError(f"no saved {kind} policy under {root} (looked for {root / kind / 'best'}, {root / kind})")
+
+
+def load_policy(checkpoints: str | Path, kind: str) -> ExpertPolicy:
+    policy = ExpertPolicy.load(policy_dir(checkpoints, kind))
+    if policy.kind != kind:
+        raise ValueError(f"{policy_dir(checkpoints, kind)} holds a {policy.kind} policy, not {kind}")
+    return policy
+
+
+class LearnedSkill:
+    """An expert policy under the Skill interface (``reset(goal)``, ``act(obs)``, ``status``)."""
+
+    def __init__(self, expert: Expert, policy: ExpertPolicy, env_cfg: EnvConfig, cfg: LearnedSkillConfig | None = None):
+        if policy.kind != expert.value:
+            raise ValueError(f"a {policy.kind} policy cannot act as the {expert.value} expert")
+        self.expert, self.policy, self.env_cfg = expert, policy, env_cfg
+        self.cfg = cfg or LearnedSkillConfig()
+        self.dt = 1.0 / env_cfg.control_hz
+        self.input = EXPERT_INPUTS[expert]
+        self.reset(None)
+
+    def reset(self, goal: Pose2D | None) -> None:
+        self.status = SkillStatus()
+        self.goal = goal
+        self.elapsed = 0.0
+        self.travel = 0.0
+        self.had_load = False
+
+    def _finished(self, obs: dict[str, np.ndarray]) -> SkillStatus | None:
+        c, s = self.cfg, obs[OBS_STATE]
+        if self.expert == Expert.NAV:
+            g = obs[OBS_GOAL]
+            dyaw = math.atan2(float(g[_SIN]), float(g[_COS]))
+            if g[_DIST] < c.nav_goal_tol_m and abs(dyaw) < math.radians(c.nav_goal_tol_deg) and abs(s[_V]) < c.nav_stop_speed:
+                return SkillStatus(done=True)
+            give_up = c.nav_give_up_s
+        elif self.expert == Expert.PICK:
+            if s[_CLAMP] > 0.5 and s[_H] >= c.pick_lift_height and s[_LOAD] > c.pick_min_load_kg:
+                return SkillStatus(done=True)
+            give_up = c.pick_give_up_s
+        else:
+            valid = obs[OBS_POSE_ERROR][_VALID] > 0.5
+            self.had_load |= bool(valid)
+            if self.had_load and not valid and s[_CLAMP] < 0.5 and self.travel <= -c.place_retreat_m:
+                return SkillStatus(done=True)
+            give_up = c.place_give_up_s
+        if self.elapsed > give_up:
+            return SkillStatus(failed=True, reason=f"{self.expert.value}_timeout")
+        return None
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        self.elapsed += self.dt
+        self.travel += float(obs[OBS_STATE][_V]) * self.dt
+        end = self._finished(obs)
+        if end is not None:
+            self.status = end
+            return np.zeros(4, np.float32)
+        a = self.policy.act(self.policy.batch_of_one(self.input(obs)), deterministic=True)[0]
+        return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32)
+
+
+def learned_skills(checkpoints: str | Path, env_cfg: EnvConfig, cfg: LearnedSkillConfig | None = None) -> dict[Expert, LearnedSkill]:
+    return {e: LearnedSkill(e, load_policy(checkpoints, e.value), env_cfg, cfg) for e in Expert}
+
+
+class FlatController:
+    """The Flat-BC baseline: one policy over every sensor for the whole task, no planner.
+
+    It has the planner's interface for the episode runner (``reset``, ``act``, ``log``,
+    ``wants_camera``), but never switches experts or recovers. The expert it reports is only a
+    label of where in the task it acts (by the env's stage): nav before the load is placed, place
+    after.
+    """
+
+    wants_camera = True
+
+    def __init__(self, policy: ExpertPolicy):
+        if policy.kind != FLAT:
+            raise ValueError(f"FlatController needs a flat policy, got {policy.kind}")
+        self.policy = policy
+        self.keys = list(INPUTS[FLAT])
+        self.log = PlannerLog()
+        self.state = "flat"
+
+    def reset(self, info: dict) -> None:
+        self.log = PlannerLog()
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray], info: dict) -> tuple[np.ndarray, Expert]:
+        self.log.last_state = str(info["stage"])
+        a = self.policy.act(self.policy.batch_of_one({k: obs[k] for k in self.keys}), deterministic=True)[0]
+        label = Expert.PLACE if info["stage"] in (Stage.PLACED.value, Stage.RELEASED.value) else Expert.NAV
+        return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32), label

@@ -1,0 +1,1 @@
+"""Training of the expert policies: behavioural cloning (hmer-train-bc)."""

@@ -1,0 +1,234 @@
+"""Behavioural cloning of one expert (Phase 1 of the hybrid strategy, paper Sec. IV-C).
+
+Minimises the NLL of the demonstrator's actions under the policy's Gaussian (Adam, lr 1e-3,
+50 epochs by default). Validation frames come from held-out source trajectories, so no frame of a
+validation trajectory is ever trained on. The policy is judged by the error of its mean action on
+the validation frames against the best constant predictor (the training actions' mean), since the
+NLL alone rewards a shrinking std as much as a better mean.
+
+Writes to ``OUT``: ``best/`` (lowest validation action MSE) and ``last/`` checkpoints,
+``metrics.csv`` (one row per epoch), ``curves.png``, ``config.json`` (the resolved config, the data
+and provenance) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from hmer_data.keys import ACTION, ACTION_NAMES
+from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config
+from hmer_data.provenance import provenance
+from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
+
+
+@dataclass
+class BCConfig:
+    """Train one expert by behavioural cloning on an hmer-collect run."""
+
+    dataset: Path
+    """Run folder of hmer-collect (holding nav/, pick/, place/, full/), or one dataset folder."""
+    expert: str
+    """nav, pick or place (their phase datasets), or flat (the monolithic policy, on full; needs images)."""
+    out: Path
+    """Output folder; refused if it exists and is not empty, unless --force."""
+    epochs: int = 50
+    lr: float = 1e-3
+    batch_size: int = 256
+    val_fraction: float = 0.1
+    """Share of source trajectories held out for validation."""
+    seed: int = 0
+    log_std_min: float = -2.0
+    """Floor of the Gaussian's log-std (keeps exploration for PPO later)."""
+    log_std_init: float = -0.5
+    include_recovery: bool | None = None
+    """Also learn the planner's recovery motions (default: only for flat, which has no planner)."""
+    max_trajectories: int | None = None
+    """Use only the first N source trajectories (quick runs)."""
+    image_cache_gb: float = 8.0
+    """Decode all images up front when they fit in this much memory; else decode batch by batch."""
+    threads: int = 0
+    """Torch CPU threads (0: torch's default)."""
+    device: str = "auto"
+    """auto (cuda if available), cpu or cuda."""
+    force: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.expert not in POLICY_KINDS:
+            raise BCDataError(f"--expert must be one of {', '.join(POLICY_KINDS)}, got {self.expert!r}")
+        if self.epochs <= 0 or self.batch_size <= 0 or self.lr <= 0:
+            raise BCDataError("--epochs, --batch-size and --lr must be positive")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise BCDataError("--val-fraction must be in [0, 1)")
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+@torch.no_grad()
+def evaluate(
+    policy: ExpertPolicy, data: BCData, idx: np.ndarray, batch_size: int, device: torch.device, const: np.ndarray
+) -> dict[str, float]:
+    """Validation NLL, mean-action MSE (all and per dimension) and the constant predictor's MSE."""
+    if len(idx) == 0:
+        return {}
+    policy.eval()
+    nll = 0.0
+    se = np.zeros(len(ACTION_NAMES))
+    se_const = np.zeros(len(ACTION_NAMES))
+    for b in batches(data, idx, batch_size * 4, None):
+        b = {k: v.to(device) for k, v in b.items()}
+        a = b[ACTION]
+        dist, _ = policy.distribution(b)
+        nll += float(-dist.log_prob(a).sum(-1).sum())
+        se += ((dist.mean - a) ** 2).sum(0).cpu().numpy()
+        se_const += ((a.cpu().numpy() - const) ** 2).sum(0)
+    n = len(idx)
+    out = {
+        "val_nll": nll / n,
+        "val_mse": float(se.sum() / (n * len(ACTION_NAMES))),
+        "val_mse_const": float(se_const.sum() / (n * len(ACTION_NAMES))),
+    }
+    for i, name in enumerate(ACTION_NAMES):
+        out[f"val_mse_{name}"] = float(se[i] / n)
+    return out
+
+
+def plot_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [r["epoch"] for r in rows]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.6))
+    a1.plot(ep, [r["train_nll"] for r in rows], label="train")
+    if "val_nll" in rows[0]:
+        a1.plot(ep, [r["val_nll"] for r in rows], label="validation")
+    a1.set_xlabel("epoch")
+    a1.set_ylabel("NLL of expert actions")
+    a1.legend()
+    a2.plot(ep, [r["train_mse"] for r in rows], label="train")
+    if "val_mse" in rows[0]:
+        a2.plot(ep, [r["val_mse"] for r in rows], label="validation")
+        a2.axhline(rows[0]["val_mse_const"], color="grey", ls="--", label="constant predictor (val)")
+    a2.set_yscale("log")
+    a2.set_xlabel("epoch")
+    a2.set_ylabel("mean-action MSE")
+    a2.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def train(cfg: BCConfig) -> dict[str, Any]:
+    """Run BC; returns the summary (also written to ``OUT/summary.json``)."""
+    out = Path(cfg.out)
+    if out.exists() and any(out.iterdir()) and not cfg.force:
+        raise BCDataError(f"{out} exists and is not empty; choose another --out or pass --force")
+    t_load = time.perf_counter()
+    data = load_bc_data(cfg.dataset, cfg.expert, cfg.include_recovery, cfg.image_cache_gb, cfg.max_trajectories)
+    t_load = time.perf_counter() - t_load
+    train_idx, val_idx = data.split(cfg.val_fraction, cfg.seed)
+    out.mkdir(parents=True, exist_ok=True)
+
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    device = _device(cfg.device)
+    policy = ExpertPolicy(policy_config(cfg.expert, log_std_min=cfg.log_std_min, log_std_init=cfg.log_std_init))
+    policy.set_normalisation(data.stats)
+    policy.to(device)
+    opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
+    const = data.actions[train_idx].mean(0)
+
+    data_info = {
+        "dataset": str(data.source),
+        "frames": len(data),
+        "train_frames": len(train_idx),
+        "val_frames": len(val_idx),
+        "trajectories": int(len(np.unique(data.trajectory))),
+        "val_trajectories": sorted(int(t) for t in np.unique(data.trajectory[val_idx])),
+        "dropped_frames": data.dropped,
+        "images_decoded_up_front": data.images_decoded,
+        "load_s": round(t_load, 2),
+    }
+    prov = provenance({"bc": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}, "data": data_info})
+    (out / "config.json").write_text(json.dumps({"config": asdict(cfg), "data": data_info, "provenance": prov}, indent=2, default=str))
+
+    rng = np.random.default_rng(cfg.seed)
+    rows: list[dict[str, Any]] = []
+    best = math.inf
+    steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
+    bar = tqdm(total=cfg.epochs * steps_per_epoch, desc=f"bc {cfg.expert}", unit="batch", disable=not cfg.progress, dynamic_ncols=True)
+    t0 = time.perf_counter()
+    with (out / "metrics.csv").open("w", newline="") as fh:
+        writer = None
+        for epoch in range(1, cfg.epochs + 1):
+            policy.train()
+            te = time.perf_counter()
+            tot_nll = tot_se = 0.0
+            n = 0
+            for b in batches(data, train_idx, cfg.batch_size, rng):
+                b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
+                a = b[ACTION]
+                dist, _ = policy.distribution(b)
+                loss = -dist.log_prob(a).sum(-1).mean()
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                m = len(a)
+                tot_nll += float(loss.detach()) * m
+                tot_se += float(((dist.mean.detach() - a) ** 2).mean()) * m
+                n += m
+                bar.update(1)
+            row: dict[str, Any] = {
+                "epoch": epoch,
+                "train_nll": tot_nll / n,
+                "train_mse": tot_se / n,
+                "epoch_s": time.perf_counter() - te,
+                "samples_per_s": n / (time.perf_counter() - te),
+            }
+            row.update(evaluate(policy, data, val_idx, cfg.batch_size, device, const))
+            row["log_std_mean"] = float(policy.log_std.detach().mean())
+            if writer is None:
+                writer = csv.DictWriter(fh, fieldnames=list(row))
+                writer.writeheader()
+            writer.writerow(row)
+            fh.flush()
+            rows.append(row)
+            score = row.get("val_mse", row["train_mse"])
+            if score < best:
+                best = score
+                policy.save(out / "best", prov | {"epoch": epoch, "metrics": row})
+            bar.set_postfix(nll=f"{row['train_nll']:.2f}", val_mse=f"{row.get('val_mse', float('nan')):.4f}")
+    bar.close()
+    policy.save(out / "last", prov | {"epoch": cfg.epochs, "metrics": rows[-1]})
+    plot_curves(rows, out / "curves.png", f"BC {cfg.expert}: {len(train_idx)} train / {len(val_idx)} val frames")
+    best_row = min(rows, key=lambda r: r.get("val_mse", r["train_mse"]))
+    summary = {
+        "expert": cfg.expert,
+        "epochs": cfg.epochs,
+        "train_s": round(time.perf_counter() - t0, 1),
+        "seconds_per_epoch": round((time.perf_counter() - t0) / cfg.epochs, 2),
+        **data_info,
+        "best_epoch": best_row["epoch"],
+        "best": best_row,
+        "last": rows[-1],
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary

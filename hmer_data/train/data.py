@@ -1,0 +1,229 @@
+"""Behavioural-cloning data: a phase dataset (or ``full`` for Flat) read into memory once.
+
+The datasets are read straight from their parquet files with pyarrow: the columns a policy needs,
+the action and the tags that filter and split the frames. Low-dimensional columns become float32
+arrays. Images stay PNG bytes (about 4 KiB a frame) and are decoded either all at once, when the
+decoded frames fit ``image_cache_gb``, or batch by batch in a background thread that runs ahead of
+the optimizer (OpenCV releases the GIL while it decodes), so the optimizer is not kept waiting
+either way.
+
+Which frames a BC expert learns from (DESIGN.md): the phase dataset's frames minus the planner's
+recovery motions (``recovery``: BackOff steps are not the expert's behaviour) and, for pick,
+minus frames whose camera was not rendered for the expert (``camera_rendered``; the images stored
+in ``full`` are rendered at every step). Flat learns every step of ``full``: it has no planner,
+so the recoveries are part of the behaviour it has to imitate.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import threading
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from hmer_data.collect.features import IMAGE_RENDERED, RECOVERY, TRAJECTORY_INDEX
+from hmer_data.keys import ACTION, ACTION_NAMES, OBS_IMAGE_FRONT
+from hmer_data.policies.policy import FLAT, INPUTS, POLICY_KINDS
+
+DATASET_OF = {"nav": "nav", "pick": "pick", "place": "place", FLAT: "full"}
+
+
+class BCDataError(Exception):
+    """A dataset that cannot train the requested expert: reported as a one-line error."""
+
+
+def dataset_dir(run_or_dataset: Path, kind: str) -> Path:
+    """``RUN/<dataset of kind>``, or the folder itself if it is a dataset."""
+    if kind not in POLICY_KINDS:
+        raise BCDataError(f"--expert must be one of {', '.join(POLICY_KINDS)}, got {kind!r}")
+    run_or_dataset = Path(run_or_dataset)
+    for d in (run_or_dataset / DATASET_OF[kind], run_or_dataset):
+        if (d / "meta" / "info.json").is_file():
+            return d
+    raise BCDataError(
+        f"{run_or_dataset} holds no LeRobot dataset for {kind!r} (expected {run_or_dataset / DATASET_OF[kind]}/meta/info.json)"
+    )
+
+
+def check_features(info: dict[str, Any], kind: str, where: Path) -> None:
+    feats = info.get("features", {})
+    for key, shape in {**INPUTS[kind], ACTION: (len(ACTION_NAMES),)}.items():
+        if key not in feats:
+            hint = " (collect with --full-images, or add images with `hmer-collect render`)" if key == OBS_IMAGE_FRONT else ""
+            raise BCDataError(f"{where} lacks {key!r}, which the {kind} expert needs{hint}")
+        if tuple(feats[key]["shape"]) != tuple(shape):
+            raise BCDataError(f"{where}: {key!r} has shape {tuple(feats[key]['shape'])}, the {kind} expert needs {tuple(shape)}")
+        if key == OBS_IMAGE_FRONT and feats[key]["dtype"] != "image":
+            raise BCDataError(f"{where}: {key!r} is stored as {feats[key]['dtype']}; BC reads lossless 'image' frames")
+
+
+def _vectors(col: pa.ChunkedArray, dim: int) -> np.ndarray:
+    flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+    return np.ascontiguousarray(flat.reshape(len(col), dim), dtype=np.float32)
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise BCDataError("a stored image could not be decoded")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_many(blobs: list[bytes] | np.ndarray, threads: int = 2) -> np.ndarray:
+    if len(blobs) == 0:
+        return np.zeros((0, 0, 0, 3), np.uint8)
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        return np.stack(list(pool.map(decode_png, blobs, chunksize=256)))
+
+
+@dataclass
+class BCData:
+    """The frames one expert learns from, in dataset order."""
+
+    kind: str
+    source: Path
+    inputs: dict[str, np.ndarray]  # low-dim: float32 [N, d]; image: uint8 [N, H, W, C] or object [N] of PNG bytes
+    actions: np.ndarray  # float32 [N, 4]
+    trajectory: np.ndarray  # int64 [N]: source trajectory (the split is by trajectory)
+    stats: dict[str, Any]  # the dataset's meta/stats.json
+    info: dict[str, Any]
+    dropped: dict[str, int] = field(default_factory=dict)  # frames left out, by reason
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    @property
+    def images_decoded(self) -> bool:
+        return OBS_IMAGE_FRONT not in self.inputs or self.inputs[OBS_IMAGE_FRONT].dtype == np.uint8
+
+    def split(self, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Train and validation frame indices, split by source trajectory."""
+        trajs = np.unique(self.trajectory)
+        if len(trajs) < 2 and val_fraction > 0:
+            raise BCDataError(f"{self.source} holds {len(trajs)} trajectory; a validation split by trajectory needs at least 2")
+        rng = np.random.default_rng(seed)
+        n_val = min(len(trajs) - 1, max(1, round(val_fraction * len(trajs)))) if val_fraction > 0 else 0
+        val_trajs = rng.permutation(trajs)[:n_val]
+        is_val = np.isin(self.trajectory, val_trajs)
+        return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def load_bc_data(
+    run_or_dataset: Path,
+    kind: str,
+    include_recovery: bool | None = None,
+    image_cache_gb: float = 8.0,
+    max_trajectories: int | None = None,
+    threads: int = 2,
+) -> BCData:
+    """Read the frames ``kind`` learns from. ``include_recovery`` defaults to True for flat only."""
+    root = dataset_dir(run_or_dataset, kind)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    check_features(info, kind, root)
+    stats_file = root / "meta" / "stats.json"
+    stats = json.loads(stats_file.read_text()) if stats_file.is_file() else {}
+    include_recovery = (kind == FLAT) if include_recovery is None else include_recovery
+
+    files = sorted((root / "data").glob("*/*.parquet"))
+    if not files:
+        raise BCDataError(f"{root} has no data files")
+    keys = list(INPUTS[kind])
+    cols = [*keys, ACTION, TRAJECTORY_INDEX, RECOVERY] + ([IMAGE_RENDERED] if IMAGE_RENDERED in info["features"] else [])
+    table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
+    n_all = table.num_rows
+    keep = np.ones(n_all, bool)
+    dropped: dict[str, int] = {}
+    trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
+    if max_trajectories is not None:
+        chosen = np.unique(trajectory)[:max_trajectories]
+        m = np.isin(trajectory, chosen)
+        dropped["beyond_max_trajectories"] = int((keep & ~m).sum())
+        keep &= m
+    if not include_recovery:
+        m = ~table[RECOVERY].to_numpy(zero_copy_only=False).astype(bool)
+        dropped["recovery"] = int((keep & ~m).sum())
+        keep &= m
+    if OBS_IMAGE_FRONT in keys and IMAGE_RENDERED in cols and kind != FLAT:  # full's stored images are all rendered
+        m = table[IMAGE_RENDERED].to_numpy(zero_copy_only=False).astype(bool)
+        dropped["image_not_rendered"] = int((keep & ~m).sum())
+        keep &= m
+    idx = np.flatnonzero(keep)
+    if len(idx) == 0:
+        raise BCDataError(f"{root}: no frames left to learn from (dropped: {dropped})")
+
+    inputs: dict[str, np.ndarray] = {}
+    for k in keys:
+        col = table[k]
+        if k == OBS_IMAGE_FRONT:
+            blobs = col.combine_chunks().field("bytes").to_numpy(zero_copy_only=False)[idx]
+            decoded_bytes = len(idx) * int(np.prod(INPUTS[kind][k]))
+            inputs[k] = decode_many(blobs, threads) if decoded_bytes <= image_cache_gb * 2**30 else blobs
+        else:
+            inputs[k] = _vectors(col, INPUTS[kind][k][0])[idx]
+    return BCData(
+        kind=kind,
+        source=root,
+        inputs=inputs,
+        actions=_vectors(table[ACTION], len(ACTION_NAMES))[idx],
+        trajectory=trajectory[idx],
+        stats=stats,
+        info=info,
+        dropped=dropped,
+    )
+
+
+def batches(
+    data: BCData, indices: np.ndarray, batch_size: int, rng: np.random.Generator | None, prefetch: int = 3
+) -> Iterator[dict[str, torch.Tensor]]:
+    """Mini-batches over ``indices`` (shuffled when ``rng`` is given), assembled in a background thread."""
+    order = rng.permutation(indices) if rng is not None else np.asarray(indices)
+    chunks = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+
+    def make(ix: np.ndarray) -> dict[str, torch.Tensor]:
+        ix = np.sort(ix)  # sequential reads of the big arrays; the batch's order does not matter
+        out = {}
+        for k, arr in data.inputs.items():
+            out[k] = torch.from_numpy(arr[ix] if arr.dtype != object else np.stack([decode_png(b) for b in arr[ix]]))
+        out[ACTION] = torch.from_numpy(data.actions[ix])
+        return out
+
+    q: queue.Queue = queue.Queue(maxsize=prefetch)
+    stop = threading.Event()
+
+    def producer() -> None:
+        try:
+            for ix in chunks:
+                if stop.is_set():
+                    return
+                q.put(make(ix))
+        except BaseException as e:  # hand the error to the consumer
+            q.put(e)
+            return
+        q.put(None)
+
+    t = threading.Thread(target=producer, daemon=True)
+    t.start()
+    try:
+        while True:
+            item = q.get()
+            if item is None:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while t.is_alive():  # drain so the producer can finish
+            with contextlib.suppress(queue.Empty):
+                q.get(timeout=0.1)
