@@ -1,0 +1,296 @@
+"""Expert policies, behavioural cloning and the learned experts under the planner.
+
+A small run (4 trajectories, images in ``full``) is collected once per test session and shared
+between xdist workers through a file lock; BC runs on it for a few epochs on one thread.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from hmer_data.collect.config import CollectConfig
+from hmer_data.eval.seeds import TUNING
+from hmer_data.keys import ACTION, OBS_IMAGE_FRONT, Expert
+from hmer_data.planner.runner import skill_obs
+from hmer_data.policies import INPUTS, POLICY_KINDS, ExpertPolicy, policy_config
+from hmer_data.policies.skill import LearnedSkill
+from hmer_data.train.bc import BCConfig, train
+from hmer_data.train.data import BCDataError, load_bc_data
+
+ROOT = Path(__file__).resolve().parent.parent
+N_TRAJ = 4
+
+
+def _batch(kind: str, n: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for k, shape in INPUTS[kind].items():
+        if k == OBS_IMAGE_FRONT:
+            out[k] = torch.randint(0, 256, (n, *shape), dtype=torch.uint8, generator=g)
+        else:
+            out[k] = torch.randn(n, *shape, generator=g)
+    return out
+
+
+def _policy(kind: str, seed: int = 0) -> ExpertPolicy:
+    torch.manual_seed(seed)
+    p = ExpertPolicy(policy_config(kind))
+    # Non-trivial normalisation, so save/load must carry it.
+    stats = {}
+    for k in p.low_dim:
+        d = INPUTS[kind][k][0]
+        stats[k] = {"mean": np.linspace(-1, 1, d), "std": np.linspace(0.5, 2, d)}
+    p.set_normalisation(stats)
+    return p.eval()
+
+
+# -- the policy classes ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+@pytest.mark.parametrize("n", [1, 32])
+def test_save_load_gives_identical_outputs(kind, n, tmp_path):
+    torch.set_num_threads(1)
+    p = _policy(kind)
+    obs = _batch(kind, n)
+    act = torch.randn(n, 4)
+    with torch.no_grad():
+        mean, value = p(obs)
+        logp, ent, v2 = p.evaluate_actions(obs, act)
+    assert mean.shape == (n, 4) and value.shape == (n,) and logp.shape == (n,) and ent.shape == (n,)
+    p.save(tmp_path / "policy", provenance={"test": True})
+    assert {"config.json", "model.safetensors", "normalization.json", "provenance.json"} <= {
+        f.name for f in (tmp_path / "policy").iterdir()
+    }
+    q = ExpertPolicy.load(tmp_path / "policy")
+    with torch.no_grad():
+        mean_q, value_q = q(obs)
+        logp_q, ent_q, v2_q = q.evaluate_actions(obs, act)
+    for a, b in ((mean, mean_q), (value, value_q), (logp, logp_q), (ent, ent_q), (v2, v2_q)):
+        assert torch.equal(a, b)
+    for k in p.low_dim:  # the normalisation travelled in the file
+        assert torch.equal(p.norm[k.replace(".", "__")].std, q.norm[k.replace(".", "__")].std)
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+def test_log_prob_is_largest_at_the_mean_action(kind):
+    torch.set_num_threads(1)
+    p = _policy(kind, seed=1)
+    obs = _batch(kind, 8, seed=2)
+    with torch.no_grad():
+        mean = p.act(obs, deterministic=True)
+        best = p.log_prob(obs, mean)
+        g = torch.Generator().manual_seed(3)
+        for _ in range(20):
+            other = mean + 0.05 * torch.randn(mean.shape, generator=g)
+            assert bool((p.log_prob(obs, other) < best).all())
+        samples = p.act(obs, deterministic=False)
+    assert samples.shape == mean.shape and not torch.equal(samples, mean)
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+def test_a_batch_of_one_matches_its_row_of_a_batch(kind):
+    torch.set_num_threads(1)
+    p = _policy(kind)
+    obs = _batch(kind, 32)
+    with torch.no_grad():
+        full, _ = p(obs)
+        one, _ = p({k: v[5:6] for k, v in obs.items()})
+    torch.testing.assert_close(one[0], full[5], rtol=1e-5, atol=1e-5)
+
+
+def test_log_std_is_floored():
+    p = ExpertPolicy(policy_config("place", log_std_min=-1.5))
+    with torch.no_grad():
+        p.log_std_param.fill_(-10.0)
+    assert torch.equal(p.log_std, torch.full((4,), -1.5))
+    obs = _batch("place", 4)
+    _, ent, _ = p.evaluate_actions(obs, torch.zeros(4, 4))
+    expected = 4 * (0.5 + 0.5 * math.log(2 * math.pi) - 1.5)
+    torch.testing.assert_close(ent, torch.full((4,), expected))
+
+
+def test_normalisation_statistics_of_the_wrong_shape_are_refused():
+    p = ExpertPolicy(policy_config("nav"))
+    stats = {k: {"mean": [0.0] * INPUTS["nav"][k][0], "std": [1.0] * INPUTS["nav"][k][0]} for k in p.low_dim}
+    stats["observation.state"] = {"mean": [0.0] * 3, "std": [1.0] * 3}
+    with pytest.raises(ValueError, match="shape"):
+        p.set_normalisation(stats)
+
+
+# -- behavioural cloning on a small run ------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def bc_run(tmp_path_factory) -> Path:
+    """A 4-trajectory run with images in full, made once per session (shared by xdist workers)."""
+    from filelock import FileLock
+
+    from hmer_data.collect.run import collect
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared / "bc_run"
+    with FileLock(str(shared / "bc_run.lock")):
+        if not (out / "collect.json").exists() or json.loads((out / "collect.json").read_text())["status"] != "complete":
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
+            collect(CollectConfig(out=out, trajectories=N_TRAJ, workers=1, seed=100, shard_size=N_TRAJ, full_images=True, progress=False))
+    return out
+
+
+@pytest.fixture(scope="session")
+def trained(bc_run, tmp_path_factory) -> Path:
+    """BC checkpoints of nav, pick, place and flat on the small run (a few epochs, one thread)."""
+    from filelock import FileLock
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared / "bc_checkpoints"
+    epochs = {"nav": 4, "pick": 3, "place": 100, "flat": 1}
+    batch = {"nav": 256, "pick": 256, "place": 64, "flat": 256}
+    with FileLock(str(shared / "bc_checkpoints.lock")):
+        for kind in POLICY_KINDS:
+            if not (out / kind / "summary.json").exists():
+                train(
+                    BCConfig(
+                        dataset=bc_run,
+                        expert=kind,
+                        out=out / kind,
+                        epochs=epochs[kind],
+                        batch_size=batch[kind],
+                        threads=1,
+                        progress=False,
+                        force=True,
+                    )
+                )
+    return out
+
+
+def test_bc_data_is_split_by_trajectory_and_leaves_out_recoveries(bc_run):
+    data = load_bc_data(bc_run, "nav")
+    tr, va = data.split(0.25, seed=0)
+    assert len(tr) + len(va) == len(data) and len(va) > 0
+    assert not set(data.trajectory[tr]) & set(data.trajectory[va])
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(sorted((bc_run / "nav" / "data").glob("*/*.parquet")), columns=["recovery"])
+    assert len(data) == table.num_rows - int(np.sum(table["recovery"].to_numpy()))
+    flat = load_bc_data(bc_run, "flat")
+    assert flat.inputs[OBS_IMAGE_FRONT].dtype == np.uint8 and flat.inputs[OBS_IMAGE_FRONT].shape[1:] == (84, 84, 3)
+    assert len(flat) == pq.read_metadata(sorted((bc_run / "full" / "data").glob("*/*.parquet"))[0]).num_rows
+
+
+def test_streamed_images_equal_decoded_images(bc_run):
+    from hmer_data.train.data import batches
+
+    cached = load_bc_data(bc_run, "pick")
+    streamed = load_bc_data(bc_run, "pick", image_cache_gb=0.0)
+    assert streamed.inputs[OBS_IMAGE_FRONT].dtype == object
+    idx = np.arange(0, len(cached), 7)
+    for a, b in zip(batches(cached, idx, 16, None), batches(streamed, idx, 16, None), strict=True):
+        assert torch.equal(a[OBS_IMAGE_FRONT], b[OBS_IMAGE_FRONT]) and torch.equal(a[ACTION], b[ACTION])
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+def test_bc_beats_a_constant_predictor_on_held_out_trajectories(trained, kind):
+    s = json.loads((trained / kind / "summary.json").read_text())
+    assert s["val_frames"] > 0
+    assert s["best"]["val_mse"] < s["best"]["val_mse_const"], s["best"]
+    rows = (trained / kind / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + s["epochs"]
+    for sub in ("best", "last"):
+        ExpertPolicy.load(trained / kind / sub)
+
+
+def _place_episode(env, skill: LearnedSkill, seed: int, steps: int = 600) -> tuple[float, float]:
+    """The place expert's return and the smallest load-to-slot distance [m] from a place reset."""
+    obs, info = env.reset(seed=seed, options={"task": "place"})
+    skill.reset(None)
+    best = env.unwrapped.task.slot_error()[0]
+    ret = 0.0
+    for _ in range(steps):
+        a = skill.act(skill_obs(obs, info))
+        if skill.status.done or skill.status.failed:
+            break
+        obs, _, term, trunc, info = env.step(a)
+        ret += info["rewards"][Expert.PLACE.value]
+        best = min(best, env.unwrapped.task.slot_error()[0])
+        if term or trunc:
+            break
+    return ret, best
+
+
+def test_trained_place_expert_beats_an_untrained_one_on_its_sub_task(trained):
+    torch.set_num_threads(1)
+    env = gym.make("hmer/ForkliftWarehouse-v0")
+    try:
+        cfg = env.unwrapped.cfg
+        learned = LearnedSkill(Expert.PLACE, ExpertPolicy.load(trained / "place" / "best"), cfg)
+        torch.manual_seed(0)
+        untrained = ExpertPolicy(policy_config("place"))
+        untrained.set_normalisation(json.loads((trained / "place" / "best" / "normalization.json").read_text()))
+        blind = LearnedSkill(Expert.PLACE, untrained.eval(), cfg)
+        seeds = [TUNING.start + 10 + i for i in range(2)]
+        r_learned, d_learned = zip(*[_place_episode(env, learned, s) for s in seeds], strict=True)
+        r_blind, d_blind = zip(*[_place_episode(env, blind, s) for s in seeds], strict=True)
+    finally:
+        env.close()
+    # Judged by the sub-task's own objective, the place expert's reward. (The closest approach alone
+    # says little: the place reset faces the slot, so even driving straight ahead comes close.)
+    assert np.mean(r_learned) > np.mean(r_blind), {"return": (r_learned, r_blind), "closest_m": (d_learned, d_blind)}
+
+
+def test_learned_skills_refuse_the_wrong_policy(trained):
+    env = gym.make("hmer/ForkliftWarehouse-v0")
+    try:
+        with pytest.raises(ValueError, match="cannot act"):
+            LearnedSkill(Expert.NAV, ExpertPolicy.load(trained / "place" / "best"), env.unwrapped.cfg)
+    finally:
+        env.close()
+
+
+# -- the command line --------------------------------------------------------------------------------------
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, MUJOCO_GL="egl", HF_HUB_OFFLINE="1", PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "hmer_data.train.cli", *args], capture_output=True, text=True, env=env, timeout=300)
+
+
+def test_train_bc_refuses_a_dataset_lacking_the_experts_features(bc_run, tmp_path):
+    # A run folder whose full dataset has no images: a copy of the metadata with the image feature removed.
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(bc_run / "full", run / "full")
+    info_path = run / "full" / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    del info["features"][OBS_IMAGE_FRONT]
+    info_path.write_text(json.dumps(info))
+    r = _cli("--dataset", str(run), "--expert", "flat", "--out", str(tmp_path / "out"), "--no-progress")
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "lacks 'observation.images.front'" in lines[0], r.stderr
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(BCDataError, match="holds no LeRobot dataset"):
+        load_bc_data(tmp_path / "nowhere", "nav")
+
+
+def test_train_bc_refuses_a_non_empty_output(bc_run, tmp_path):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "mine.txt").write_text("keep me")
+    r = _cli("--dataset", str(bc_run), "--expert", "place", "--out", str(tmp_path / "out"), "--epochs", "1", "--no-progress")
+    assert r.returncode == 2 and "not empty" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert (tmp_path / "out" / "mine.txt").read_text() == "keep me"
