@@ -72,6 +72,10 @@ def test_full_episode_to_rrd(tiny_run, tmp_path):
         assert frames[p] == set(range(n)), p
     assert "/camera/front" not in paths  # full was collected without images
     assert len(frames["/events"]) >= 3  # nav -> pick -> nav -> place at least
+    # the driven path: a growing strip every 10 frames and at the last one, not the whole path at every frame
+    strips = _rows(rrd, "/world/trajectory", "LineStrips3D:strips")
+    assert [f for f, _ in strips] == sorted({*range(9, n, 10), n - 1})
+    assert [len(s[0]) for _, s in strips] == [f + 1 for f, _ in strips]
 
 
 def test_pick_episode_to_rrd(tiny_run, tmp_path):
@@ -101,3 +105,94 @@ def test_bad_input_is_one_line_error(tiny_run, tmp_path):
     assert not (tmp_path / "x.rrd").exists()
     r = _cli(str(tmp_path / "missing"), f"--save={tmp_path / 'x.rrd'}")
     assert r.returncode == 2 and r.stderr.strip().startswith("hmer-viz: error:") and len(r.stderr.strip().splitlines()) == 1
+
+
+def _rows(path: Path, entity: str, component: str) -> list[tuple[int, object]]:
+    """(frame, value) of one component of one entity, in frame order."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from rerun.recording import load_recording
+
+        rec = load_recording(str(path))
+    out = []
+    for chunk in rec.chunks():
+        if str(chunk.entity_path) != entity or "frame" not in chunk.timeline_names:
+            continue
+        rb = chunk.to_record_batch()
+        if component in rb.schema.names:
+            out += zip(rb.column("frame").cast("int64").to_pylist(), rb.column(component).to_pylist(), strict=True)
+    return sorted(out, key=lambda r: r[0])
+
+
+@pytest.fixture(scope="module")
+def live_eval(tmp_path_factory) -> tuple[Path, Path]:
+    """hmer-eval --rerun on one tuning scenario, asked for 2 workers (--rerun runs the episodes in-process)."""
+    from hmer_data.eval import cli
+
+    tmp = tmp_path_factory.mktemp("live")
+    rrd, out = tmp / "eval.rrd", tmp / "eval"
+    argv = ["hmer-eval", "--split", "tuning", "--episodes", "1", "--workers", "2", "--out", str(out), "--rerun", str(rrd), "--no-progress"]
+    mp = pytest.MonkeyPatch()
+    mp.setattr(sys, "argv", argv)
+    try:
+        cli.main()
+    finally:
+        mp.undo()
+    return rrd, out
+
+
+def test_eval_rerun_logs_the_live_episode(live_eval):
+    import json
+
+    rrd, out = live_eval
+    (episode,) = [json.loads(line) for line in (out / "episodes_rule-based-fsm.jsonl").read_text().splitlines()]
+    steps, prefix = episode["steps"], f"/rule-based-fsm/seed_{episode['seed']}"
+    paths, frames = _read(rrd)
+    for p in (
+        "/world/static/wall_north",
+        "/world/slots/bay_0",
+        "/world/forklift",
+        "/world/forklift/chassis",
+        "/world/cargo",
+        "/world/trajectory",
+        "/world/planned_path",
+        "/world/lidar",
+        "/camera/front",
+        "/plots/state/fork_height",
+        "/plots/action/v",
+        "/events",
+    ):
+        assert prefix + p in paths, p
+    assert not any(p.startswith("/world") for p in paths)  # everything under the episode's prefix
+    for p in ("/world/forklift", "/world/lidar", "/plots/state/fork_height", "/plots/action/clamp"):
+        assert frames[prefix + p] == set(range(steps)), p
+    assert 0 < len(frames[prefix + "/camera/front"]) < steps  # rendered while picking only
+    plans = _rows(rrd, prefix + "/world/planned_path", "LineStrips3D:strips")
+    assert 2 <= len(plans) <= 10  # to the pick zone, to the slot (and any re-plans), not every frame
+    assert plans[0][0] == 0 and all(len(s[0]) >= 2 for _, s in plans)
+    traj = _rows(rrd, prefix + "/world/trajectory", "LineStrips3D:strips")
+    assert len(traj) == -(-steps // 10) and len(traj[-1][1][0]) == steps
+    texts = [t for _, v in _rows(rrd, prefix + "/events", "TextLog:text") for t in v]
+    for expert in ("nav", "pick", "place"):
+        assert f"expert {expert}" in texts
+    assert texts[-1].startswith("episode ends: success" if episode["success"] else "episode ends:")
+
+
+def test_snapshot_draws_a_frame_of_the_recording(live_eval, tmp_path):
+    from PIL import Image
+
+    from hmer_data.viz.snapshot import Recording, default_frame, snapshot
+
+    rrd, _ = live_eval
+    rec = Recording(rrd)
+    (prefix,) = rec.prefixes()
+    assert prefix.startswith("/rule-based-fsm/seed_") and rec.fps == pytest.approx(10.0)
+    frame = default_frame(rec, prefix)
+    assert rec.value(f"{prefix}/camera/front", "Image:buffer", frame) is not None  # the middle of the pick span
+    assert rec.value(f"{prefix}/world/planned_path", "LineStrips3D:strips", frame) is None  # cleared once nav hands over
+    assert rec.value(f"{prefix}/world/planned_path", "LineStrips3D:strips", 0) is not None
+    png = snapshot(rrd, tmp_path / "snap.png")
+    with Image.open(png) as im:
+        assert im.format == "PNG" and im.width > 1000 and im.height > 600
+    with pytest.raises(ValueError, match="no episode under"):
+        snapshot(rrd, tmp_path / "x.png", prefix="nope/seed_0")

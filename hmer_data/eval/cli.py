@@ -43,6 +43,11 @@ class EvalConfig:
     """Allow writing into a non-empty output folder (existing files with the same names are replaced)."""
     progress: bool = True
     """Show a progress bar."""
+    rerun: Path | None = None
+    """Also log the first --rerun-episodes episodes of each method, as they run, into this Rerun recording (.rrd; open it
+    with `rerun FILE.rrd`). Runs every episode in this process (as --workers=1)."""
+    rerun_episodes: int = 3
+    """Episodes per method logged by --rerun (the first scenarios)."""
 
     def __post_init__(self) -> None:
         for m in self.method:
@@ -58,6 +63,8 @@ class EvalConfig:
             raise ValueError("--episodes must be positive")
         if self.workers <= 0:
             raise ValueError("--workers must be positive")
+        if self.rerun_episodes <= 0:
+            raise ValueError("--rerun-episodes must be positive")
 
 
 def run(cfg: EvalConfig) -> dict:
@@ -74,12 +81,27 @@ def run(cfg: EvalConfig) -> dict:
         )
     )
 
-    results = {
-        m: evaluate.run_method(
-            m, seeds, cfg.workers, progress=cfg.progress, checkpoints=None if cfg.checkpoints is None else str(cfg.checkpoints)
-        )
-        for m in cfg.method
-    }
+    live = None
+    if cfg.rerun is not None:
+        from hmer_data.viz.live import LiveRecording
+
+        live = LiveRecording(cfg.rerun, {m: seeds[: cfg.rerun_episodes] for m in cfg.method})
+    try:
+        results = {
+            m: evaluate.run_method(
+                m,
+                seeds,
+                cfg.workers,
+                progress=cfg.progress,
+                checkpoints=None if cfg.checkpoints is None else str(cfg.checkpoints),
+                runner=None if live is None else live.runner(m),
+            )
+            for m in cfg.method
+        }
+    finally:
+        if live is not None:
+            live.close()
+            logger.info("wrote %s (%d episodes logged)", cfg.rerun, len(live.logged))
     metrics = {m: evaluate.aggregate(r) for m, r in results.items()}
     paired = []
     for i, a in enumerate(cfg.method):

@@ -7,7 +7,7 @@ import math
 import multiprocessing as mp
 import os
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from tqdm import tqdm
@@ -33,10 +33,10 @@ def _init_worker(method: str, env_kwargs: dict[str, Any], checkpoints: str | Non
     _worker["planner"] = make_planner(method, env.unwrapped.cfg, checkpoints)
 
 
-def _run_one(seed: int) -> dict[str, Any]:
+def _run_one(seed: int, runner: Callable[..., EpisodeResult] | None = None) -> dict[str, Any]:
     from hmer_data.planner.runner import run_episode
 
-    return run_episode(_worker["env"], _worker["planner"], seed).to_dict()
+    return (runner or run_episode)(_worker["env"], _worker["planner"], seed).to_dict()
 
 
 def run_method(
@@ -46,8 +46,13 @@ def run_method(
     env_kwargs: dict[str, Any] | None = None,
     progress: bool = True,
     checkpoints: str | None = None,
+    runner: Callable[..., EpisodeResult] | None = None,
 ) -> list[EpisodeResult]:
-    """Episodes of ``method`` on ``seeds`` over ``workers`` processes, in seed order."""
+    """Episodes of ``method`` on ``seeds`` over ``workers`` processes, in seed order.
+
+    ``runner(env, planner, seed)`` replaces ``run_episode`` (``hmer-eval --rerun`` logs episodes
+    with it); it runs every episode in this process.
+    """
     env_kwargs = env_kwargs or {}
     results: list[dict[str, Any]] = []
     bar = tqdm(total=len(seeds), desc=method, unit="ep", disable=not progress, dynamic_ncols=True)
@@ -61,9 +66,9 @@ def run_method(
             bar.update(1)
             bar.set_postfix(success=f"{done_ok / len(results):.1%}")
 
-    if workers <= 1:
+    if workers <= 1 or runner is not None:
         _init_worker(method, env_kwargs, checkpoints)
-        consume(_run_one(s) for s in seeds)
+        consume(_run_one(s, runner) for s in seeds)
     else:
         ctx = mp.get_context("spawn")
         with ctx.Pool(workers, initializer=_init_worker, initargs=(method, env_kwargs, checkpoints)) as pool:

@@ -2,6 +2,7 @@
 
     hmer-viz RUN/full --episode=0 --save=episode0.rrd     # write a recording, open with `rerun episode0.rrd`
     hmer-viz RUN/pick --episode=3                          # stream to a spawned viewer (needs a display)
+    hmer-viz RUN/full --episode=0 --save=e0.rrd --snapshot=e0.png   # and a still of one frame, drawn from e0.rrd
 
 Bad input (no such dataset, no such episode, no viewer and no --save) gets a one-line error and
 exit status 2.
@@ -35,6 +36,10 @@ class VizConfig:
     """Episode index within that dataset."""
     save: Path | None = None
     """Write the recording to this .rrd file instead of spawning a viewer."""
+    snapshot: Path | None = None
+    """Also draw one frame of the written recording as a PNG (matplotlib, from the .rrd's contents; needs --save)."""
+    snapshot_frame: int | None = None
+    """Frame drawn by --snapshot (default: the middle of the first pick span, else the middle of the episode)."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -44,12 +49,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     cfg = tyro.cli(VizConfig, args=args, prog=PROG)
     try:
+        if cfg.snapshot is not None and cfg.save is None:
+            raise VizError("--snapshot draws from the written recording: pass --save=FILE.rrd too")
         out = replay(cfg.dataset, cfg.episode, cfg.save)
+        if out is not None:
+            print(f"{PROG}: wrote {out}")
+        if cfg.snapshot is not None and out is not None:
+            from hmer_data.viz.snapshot import snapshot
+
+            try:
+                print(f"{PROG}: wrote {snapshot(out, cfg.snapshot, cfg.snapshot_frame)}")
+            except ValueError as e:
+                raise VizError(str(e)) from e
     except VizError as e:
         print(f"{PROG}: error: {str(e).splitlines()[0]}", file=sys.stderr)
         return 2
-    if out is not None:
-        print(f"{PROG}: wrote {out}")
     return 0
 
 

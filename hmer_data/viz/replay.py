@@ -10,15 +10,9 @@ A phase dataset (nav, pick, place) carries no ``privileged.*`` ground truth. Whe
 step are looked up there through the step's ``full_index``; otherwise the scene shows only what the
 dataset holds.
 
-Entity layout (the test suite checks these paths):
-
-- ``world/static/<box name>``, ``world/slots/bay_<k>``, ``world/pick_zone``: the warehouse, static;
-- ``world/forklift`` (transform) with ``world/forklift/chassis`` and ``world/forklift/forks``;
-- ``world/cargo`` (transform) with ``world/cargo/pallet`` and ``world/cargo/bale``;
-- ``world/trajectory``: the driven path so far; ``world/lidar``: LiDAR returns in the world frame;
-- ``camera/front``: the fork camera image;
-- ``plots/state/<name>`` and ``plots/action/<name>``: time series;
-- ``events``: the acting expert, segment outcomes and recoveries, logged when they change.
+The entity layout is the one of ``hmer_data/viz/log.py`` (``world/...``, ``camera/front``,
+``plots/state/*``, ``plots/action/*``, ``events``), at the root of the recording; ``events`` holds the
+acting expert, segment outcomes, planner states and recoveries, logged when they change.
 
 Timelines: ``frame`` (the episode's frame index) and ``time`` (frame / fps, seconds).
 """
@@ -45,14 +39,8 @@ from hmer_data.collect.features import (
     SEGMENT_OUTCOME,
     SEGMENT_OUTCOMES,
 )
-from hmer_data.envs import layout as L
 from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_STATE
-
-CHASSIS_HALF_HEIGHT = 0.5  # schematic: the datasets do not describe the body's height [m]
-PALLET_HALF_HEIGHT = L.PALLET_DECK_Z[1] / 2
-
-# Time series shown by default: from observation.state (whatever subset a dataset stores).
-STATE_SERIES = ("fork_height", "v", "omega", "clamp")
+from hmer_data.viz.log import STATE_SERIES, TRAJECTORY_EVERY, EpisodeLogger, blueprint, log_static_scene
 
 
 class VizError(Exception):
@@ -183,75 +171,7 @@ def _join_full(ep: Episode) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# Logging.
-def blueprint() -> Any:
-    """The default layout: 3D world, camera, time series and the events log."""
-    import rerun.blueprint as rrb
-
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(origin="world", name="warehouse"),
-            rrb.Vertical(
-                rrb.Spatial2DView(origin="camera", name="fork camera"),
-                rrb.TimeSeriesView(origin="plots/state", name="state"),
-                rrb.TimeSeriesView(origin="plots/action", name="action"),
-                rrb.TextLogView(origin="events", name="events"),
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=False,
-    )
-
-
-def log_static_scene(rec: Any, layout: L.WarehouseLayout = L.V0_LAYOUT) -> None:
-    """Walls, racks, dock and rack blocks as boxes; slots and the pick zone as floor rectangles."""
-    import rerun as rr
-
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    for b in layout.static_boxes():
-        color = (150, 150, 160) if b.name.startswith("wall") else (200, 120, 60)
-        rec.log(f"world/static/{b.name}", rr.Boxes3D(centers=[b.center], half_sizes=[b.half], colors=[color]), static=True)
-
-    def rect(cx: float, cy: float, hx: float, hy: float) -> list[list[float]]:
-        z = 0.005
-        return [[cx - hx, cy - hy, z], [cx + hx, cy - hy, z], [cx + hx, cy + hy, z], [cx - hx, cy + hy, z], [cx - hx, cy - hy, z]]
-
-    for k in range(layout.n_bays):
-        x, y, _ = layout.slot_pose(k)
-        rec.log(
-            f"world/slots/bay_{k}",
-            rr.LineStrips3D(
-                [rect(x, y, layout.bay_width / 2, (layout.bay_back_y - layout.bay_front_y) / 2)],
-                colors=[(60, 160, 255)],
-                labels=[f"bay {k}"],
-            ),
-            static=True,
-        )
-    (cx, cy), (hx, hy) = layout.pick_zone_center, layout.pick_zone_half
-    rec.log("world/pick_zone", rr.LineStrips3D([rect(cx, cy, hx, hy)], colors=[(255, 210, 0)], labels=["pick zone"]), static=True)
-    # Parts of the moving bodies that never change shape: logged once, posed by their transforms.
-    x0, x1 = L.CHASSIS_X
-    rec.log(
-        "world/forklift/chassis",
-        rr.Boxes3D(
-            centers=[[(x0 + x1) / 2, 0.0, CHASSIS_HALF_HEIGHT]],
-            half_sizes=[[(x1 - x0) / 2, L.CHASSIS_HALF_WIDTH, CHASSIS_HALF_HEIGHT]],
-            colors=[(240, 180, 0)],
-        ),
-        static=True,
-    )
-    rec.log(
-        "world/cargo/pallet",
-        rr.Boxes3D(centers=[[0.0, 0.0, PALLET_HALF_HEIGHT]], half_sizes=[[*L.PALLET_HALF, PALLET_HALF_HEIGHT]], colors=[(160, 110, 60)]),
-        static=True,
-    )
-    rec.log(
-        "world/cargo/bale",
-        rr.Boxes3D(centers=[[0.0, 0.0, L.PALLET_DECK_Z[1] + L.BALE_HALF[2]]], half_sizes=[L.BALE_HALF], colors=[(235, 235, 225)]),
-        static=True,
-    )
-
-
+# Logging (the entities themselves: hmer_data/viz/log.py).
 def _state_value(ep: Episode, name: str, i: int) -> float | None:
     names = ep.names(OBS_STATE)
     if OBS_STATE not in ep.columns or name not in names:
@@ -287,67 +207,34 @@ def _events(ep: Episode, i: int, prev: dict[str, Any]) -> list[tuple[str, str]]:
     return out
 
 
-def log_episode(rec: Any, ep: Episode, lidar_max_range: float | None = None) -> None:
+def log_episode(rec: Any, ep: Episode, lidar_max_range: float | None = None, trajectory_every: int = TRAJECTORY_EVERY) -> None:
     """Log every frame of ``ep`` on the ``frame`` and ``time`` timelines.
 
     ``lidar_max_range`` defaults to the env's (beams at max range are no returns and are dropped).
     """
-    import rerun as rr
     from PIL import Image
 
-    from hmer_data.envs.forklift_env import EnvConfig
-    from hmer_data.planner.motion import body_to_world, lidar_points_body
-
-    if lidar_max_range is None:
-        lidar_max_range = EnvConfig().lidar_max_range
-
     c = ep.columns
-    has_base, has_cargo = PRIV_BASE_POSE in c, PRIV_CARGO_POSE in c
+    log = EpisodeLogger(rec, fps=ep.fps, lidar_max_range=lidar_max_range, trajectory_every=trajectory_every)
     action_names = ep.names(ACTION) or list(ACTION_NAMES)
-    series = [n for n in STATE_SERIES if n in ep.names(OBS_STATE)]
-    rec.log(
-        "events", rr.TextLog(f"{ep.name} episode {ep.index}: {ep.length} frames at {ep.fps:g} fps; poses: {ep.pose_source}"), static=True
-    )
-    path: list[list[float]] = []
+    state_names = [n for n in STATE_SERIES if n in ep.names(OBS_STATE)] if OBS_STATE in c else []
+    log.header(f"{ep.name} episode {ep.index}: {ep.length} frames at {ep.fps:g} fps; poses: {ep.pose_source}")
     prev: dict[str, Any] = {}
     for i in range(ep.length):
-        frame = int(c["frame_index"][i])
-        rec.set_time("frame", sequence=frame)
-        rec.set_time("time", duration=frame / ep.fps)
-        if has_base:
-            x, y, yaw = (float(v) for v in c[PRIV_BASE_POSE][i])
-            rec.log("world/forklift", rr.Transform3D(translation=[x, y, 0.0], rotation=rr.RotationAxisAngle(axis=[0, 0, 1], radians=yaw)))
-            path.append([x, y, 0.02])
-            rec.log("world/trajectory", rr.LineStrips3D([path], colors=[(255, 80, 80)], radii=[0.03]))
-            h = _state_value(ep, "fork_height", i)
-            if h is not None:
-                z = L.CARRIAGE_Z0 + h + L.TINE_HALF_THICK
-                cx = L.CARRIAGE_X + L.BACKREST_FACE_X + L.TINE_LENGTH / 2
-                rec.log(
-                    "world/forklift/forks",
-                    rr.Boxes3D(
-                        centers=[[cx, -L.TINE_Y, z], [cx, L.TINE_Y, z]],
-                        half_sizes=[[L.TINE_LENGTH / 2, L.TINE_HALF_WIDTH, L.TINE_HALF_THICK]] * 2,
-                        colors=[(90, 90, 90)],
-                    ),
-                )
-            if OBS_LIDAR in c:
-                body = lidar_points_body(c[OBS_LIDAR][i], lidar_max_range)
-                world = body_to_world((x, y, yaw), body)
-                pts = np.column_stack([world, np.full(len(world), L.LIDAR_POS[2])])
-                rec.log("world/lidar", rr.Points3D(pts, colors=[(0, 220, 120)], radii=[0.04]))
-        if has_cargo:
-            px, py, pz, qw, qx, qy, qz = (float(v) for v in c[PRIV_CARGO_POSE][i])  # MuJoCo order: w, x, y, z
-            rec.log("world/cargo", rr.Transform3D(translation=[px, py, pz], quaternion=rr.Quaternion(xyzw=[qx, qy, qz, qw])))
+        image = None
         if ep.images is not None and ep.images[i]:
-            rec.log("camera/front", rr.Image(np.asarray(Image.open(io.BytesIO(ep.images[i])).convert("RGB"))))
-        for name in series:
-            rec.log(f"plots/state/{name}", rr.Scalars(_state_value(ep, name, i)))
-        if ACTION in c:
-            for k, name in enumerate(action_names):
-                rec.log(f"plots/action/{name}", rr.Scalars(float(c[ACTION][i, k])))
-        for level, text in _events(ep, i, prev):
-            rec.log("events", rr.TextLog(text, level=level))
+            image = np.asarray(Image.open(io.BytesIO(ep.images[i])).convert("RGB"))
+        log.step(
+            int(c["frame_index"][i]),
+            base_pose=c[PRIV_BASE_POSE][i] if PRIV_BASE_POSE in c else None,
+            cargo_pose=c[PRIV_CARGO_POSE][i] if PRIV_CARGO_POSE in c else None,
+            lidar=c[OBS_LIDAR][i] if OBS_LIDAR in c else None,
+            state={n: _state_value(ep, n, i) for n in state_names},
+            action={n: float(c[ACTION][i, k]) for k, n in enumerate(action_names)} if ACTION in c else None,
+            image=image,
+            events=_events(ep, i, prev),
+        )
+    log.finish()
 
 
 def replay(dataset: Path, episode: int, save: Path | None = None, spawn: bool = True) -> Path | None:
