@@ -1,10 +1,15 @@
 """``hmer-demo``: the end-to-end demo on a small default, of every stage that exists so far.
 
 Today: pictures rendered by the env -> a small demonstration collection as LeRobot datasets
-(nav, pick, place, full) -> the rule-based demonstrator, sequential and under the Semantic Task
-Planner, evaluated on the same seeded scenarios -> Table II rows, placement CDF -> a Rerun
-recording of the first collected trajectory. Each run writes a
-new folder under ``reports/demo/`` and overwrites nothing.
+(nav, pick, place, full) -> behavioural cloning of the three experts -> the rule-based
+demonstrator (sequential and under the Semantic Task Planner) and HBC (the BC experts under the
+planner) evaluated on the same seeded scenarios -> Table II rows, placement CDF, BC curves and a
+``report.md`` -> a Rerun recording of the first collected trajectory. Each run writes a new folder
+under ``reports/demo/`` and overwrites nothing.
+
+The BC experts of the demo learn from a handful of demonstrations for a few epochs: expect HBC
+to fail most scenarios here; the point is the pipeline, the numbers come from large runs
+(docs/results.md).
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import tyro
@@ -22,6 +27,7 @@ from hmer_data.collect.run import collect
 from hmer_data.envs.pictures import render_pictures
 from hmer_data.eval.cli import EvalConfig
 from hmer_data.eval.cli import run as run_eval
+from hmer_data.train.bc import BCConfig, train
 from hmer_data.viz.replay import replay
 
 logger = logging.getLogger("hmer-demo")
@@ -33,32 +39,77 @@ class DemoConfig:
 
     out: Path = Path("reports/demo")
     """Parent folder; each run writes a new time-stamped folder inside it."""
-    trajectories: int = 4
+    trajectories: int = 8
     """Successful demonstrations to collect."""
     episodes: int = 10
     """Evaluation scenarios per method."""
     workers: int = 2
-    """Processes for the evaluation."""
+    """Processes for the collection and the evaluation."""
+    bc_epochs: dict[str, int] = field(default_factory=lambda: {"nav": 10, "pick": 8, "place": 100})
+    """BC epochs per expert (hmer-train-bc's default is 50; the demo's datasets are small)."""
 
 
 def run(cfg: DemoConfig) -> Path:
     run_dir = cfg.out / time.strftime("%Y%m%d-%H%M%S")
     run_dir.mkdir(parents=True, exist_ok=False)
     logger.info("demo output: %s", run_dir)
-    logger.info("[1/4] rendering the warehouse and the fork camera")
+    logger.info("[1/6] rendering the warehouse and the fork camera")
     pics = render_pictures(run_dir / "pictures")
-    logger.info("[2/4] collecting %d demonstrations as LeRobot datasets", cfg.trajectories)
-    summary = collect(CollectConfig(out=run_dir / "datasets", trajectories=cfg.trajectories, workers=cfg.workers, shard_size=2))
+    logger.info("[2/6] collecting %d demonstrations as LeRobot datasets", cfg.trajectories)
+    datasets = run_dir / "datasets"
+    summary = collect(CollectConfig(out=datasets, trajectories=cfg.trajectories, workers=cfg.workers, shard_size=2))
     logger.info("collected: %s", summary.get("datasets", summary))
-    logger.info("[3/4] evaluating rule-based (sequential) and rule-based-fsm on %d scenarios", cfg.episodes)
-    run_eval(EvalConfig(method=["rule-based", "rule-based-fsm"], episodes=cfg.episodes, out=run_dir / "eval", workers=cfg.workers))
-    logger.info("[4/4] replaying trajectory 0 of the full dataset to Rerun")
-    rrd = replay(run_dir / "datasets" / "full", episode=0, save=run_dir / "replay_full_episode0.rrd", spawn=False)
-    print(f"\nDemo done. Pictures: {', '.join(str(p) for p in pics.values())}")
-    print(f"Datasets (LeRobot v3.0): {run_dir / 'datasets'}/{{nav,pick,place,full}}")
+    logger.info("[3/6] behavioural cloning of the nav, pick and place experts")
+    bc = {}
+    for expert, epochs in cfg.bc_epochs.items():
+        bc[expert] = train(
+            BCConfig(
+                dataset=datasets,
+                expert=expert,
+                out=run_dir / "checkpoints" / expert,
+                epochs=epochs,
+                batch_size=64 if expert == "place" else 256,
+            )
+        )
+    methods = ["rule-based", "rule-based-fsm", "hbc"]
+    logger.info("[4/6] evaluating %s on %d scenarios", ", ".join(methods), cfg.episodes)
+    run_eval(
+        EvalConfig(method=methods, episodes=cfg.episodes, out=run_dir / "eval", workers=cfg.workers, checkpoints=run_dir / "checkpoints")
+    )
+    logger.info("[5/6] replaying trajectory 0 of the full dataset to Rerun")
+    rrd = replay(datasets / "full", episode=0, save=run_dir / "replay_full_episode0.rrd", spawn=False)
+    logger.info("[6/6] writing the report")
+    report = write_report(run_dir, bc, rrd)
+    print(f"\nDemo done. Report: {report}")
+    print(f"Pictures: {', '.join(str(p) for p in pics.values())}")
+    print(f"Datasets (LeRobot v3.0): {datasets}/{{nav,pick,place,full}}")
+    print(f"BC checkpoints: {run_dir / 'checkpoints'}/{{nav,pick,place}}/best (curves.png, metrics.csv beside them)")
     print(f"Evaluation: {run_dir / 'eval'}/table.md, metrics.json, placement_cdf.png")
     print(f"Rerun recording: {rrd} (open with: rerun {rrd})")
     return run_dir
+
+
+def write_report(run_dir: Path, bc: dict[str, dict], rrd: Path) -> Path:
+    """``report.md``: the evaluation table, the BC summaries and links to every picture."""
+    lines = [f"# hmer-demo report ({run_dir.name})", "", "## Evaluation", ""]
+    lines += (run_dir / "eval" / "table.md").read_text().splitlines()
+    lines += ["", "![placement error CDF](eval/placement_cdf.png)", "", "## Behavioural cloning", ""]
+    lines += [
+        "| expert | train / val frames | epochs | s | best epoch | val action MSE | constant predictor |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for expert, s in bc.items():
+        b = s["best"]
+        lines.append(
+            f"| {expert} | {s['train_frames']} / {s['val_frames']} | {s['epochs']} | {s['train_s']:.0f} | {s['best_epoch']} | "
+            f"{b.get('val_mse', float('nan')):.4f} | {b.get('val_mse_const', float('nan')):.4f} |"
+        )
+    lines += [""] + [f"![BC {e}](checkpoints/{e}/curves.png)" for e in bc]
+    lines += ["", "## Pictures and recording", "", "![overview](pictures/overview.png) ![fork camera](pictures/fork_camera_x4.png)", ""]
+    lines += [f"Rerun recording of trajectory 0: `{rrd.name}` (open with `rerun {rrd}`)."]
+    path = run_dir / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def main() -> None:

@@ -37,6 +37,7 @@ from hmer_data.keys import ACTION, ACTION_NAMES, OBS_IMAGE_FRONT
 from hmer_data.policies.policy import FLAT, INPUTS, POLICY_KINDS
 
 DATASET_OF = {"nav": "nav", "pick": "pick", "place": "place", FLAT: "full"}
+RENDERED = "full_images"  # where `hmer-collect render` puts full with images by default
 
 
 class BCDataError(Exception):
@@ -48,7 +49,12 @@ def dataset_dir(run_or_dataset: Path, kind: str) -> Path:
     if kind not in POLICY_KINDS:
         raise BCDataError(f"--expert must be one of {', '.join(POLICY_KINDS)}, got {kind!r}")
     run_or_dataset = Path(run_or_dataset)
-    for d in (run_or_dataset / DATASET_OF[kind], run_or_dataset):
+    candidates = [run_or_dataset / DATASET_OF[kind], run_or_dataset]
+    if kind == FLAT:  # images in full itself (--full-images), else added by `hmer-collect render`
+        full = run_or_dataset / "full" / "meta" / "info.json"
+        if not (full.is_file() and OBS_IMAGE_FRONT in json.loads(full.read_text()).get("features", {})):
+            candidates.insert(0, run_or_dataset / RENDERED)
+    for d in candidates:
         if (d / "meta" / "info.json").is_file():
             return d
     raise BCDataError(
