@@ -70,7 +70,9 @@ def bench(run: Path, kind: str, n_batches: int, batch_size: int, image_cache_gb:
     return {
         "expert": kind,
         "frames": len(idx),
-        "images": "decoded up front" if data.images_decoded and kind in ("pick", "flat") else ("streamed" if kind in ("pick", "flat") else "-"),
+        "images": "decoded up front"
+        if data.images_decoded and kind in ("pick", "flat")
+        else ("streamed" if kind in ("pick", "flat") else "-"),
         "load_s": load_s,
         "e2e": e2e_s,
         "alone": alone_s,
@@ -92,7 +94,9 @@ def main() -> None:
     if a.threads:
         torch.set_num_threads(a.threads)
     print(f"torch threads: {torch.get_num_threads()}, batch size {a.batch_size}, {a.batches} batches x {a.repeats} repeats (median)\n")
-    print("| expert | frames | images | load s | end-to-end samples/s | optimizer alone samples/s | ratio | end-to-end over 50 epochs incl. load |")
+    print(
+        "| expert | frames | images | load s | end-to-end samples/s | optimizer alone samples/s | ratio | end-to-end over 50 epochs incl. load |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for kind in a.experts:
         r = bench(a.run, kind, a.batches, a.batch_size, a.image_cache_gb, a.repeats)
