@@ -1,0 +1,168 @@
+"""Each expert alone on its sub-task resets: rule-based against BC, on the same seeds.
+
+    python -m hmer_data.eval.subtasks --checkpoints DIR --episodes 50 [--split evaluation] [--out DIR]
+
+A sub-task reset (``env.reset(seed, options={"task": ...})``) starts the truck where the planner
+would hand over to that expert: ``nav`` far from the pick zone with the goal its approach pose,
+``pick`` at the approach pose facing the load, ``place`` loaded in front of the slot. An episode
+succeeds when the expert reaches its sub-goal without a collision:
+
+- nav: the skill says it is done and the truck is within 0.3 m and 6 degrees of the goal pose;
+- pick: the load is lifted and clamped (stage ``carrying``);
+- place: the env's own success (the load released in the slot within tolerance).
+
+Writes ``subtasks.json`` and prints a markdown table (success rate with Wilson 95% interval,
+collisions, mean steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from hmer_data.eval.seeds import evaluation_seeds, tuning_seeds
+from hmer_data.eval.stats import wilson_interval
+
+TASKS = ("nav", "pick", "place")
+GOAL_OF = {"nav": "pick_approach", "pick": None, "place": None}
+MAX_STEPS = {"nav": 900, "pick": 900, "place": 900}
+
+_w: dict[str, Any] = {}
+
+
+def _init(method: str, checkpoints: str | None) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import gymnasium as gym
+
+    import hmer_data.envs  # noqa: F401
+    from hmer_data.planner.rule_based import rule_based_skills
+
+    env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
+    cfg = env.unwrapped.cfg
+    if method == "rule-based":
+        skills = rule_based_skills(cfg)
+    else:
+        import torch
+
+        from hmer_data.policies.skill import learned_skills
+
+        torch.set_num_threads(1)
+        skills = learned_skills(checkpoints, cfg)  # type: ignore[arg-type]
+    _w.update(env=env, skills=skills)
+
+
+def _episode(args: tuple[str, int]) -> dict[str, Any]:
+    from hmer_data.keys import Expert, Stage
+    from hmer_data.planner.runner import skill_obs
+
+    task, seed = args
+    env, skill = _w["env"], _w["skills"][Expert(task)]
+    obs, info = env.reset(seed=seed, options={"task": task})
+    env.unwrapped.request_camera(task == "pick")
+    goal = GOAL_OF[task]
+    skill.reset(tuple(info["targets"][goal]) if goal else None)
+    steps = 0
+    for _ in range(MAX_STEPS[task]):
+        a = skill.act(skill_obs(obs, info))
+        if skill.status.done or skill.status.failed:
+            break
+        obs, _, term, trunc, info = env.step(a)
+        steps += 1
+        if term or trunc:
+            break
+    collision = bool(info.get("collision", False))
+    if task == "nav":
+        x, y, yaw = info["privileged"]["base_pose"]
+        gx, gy, gyaw = info["targets"][goal]
+        near = math.hypot(x - gx, y - gy) < 0.3 and abs(math.remainder(yaw - gyaw, 2 * math.pi)) < math.radians(6)
+        success = skill.status.done and near
+    elif task == "pick":
+        success = info["stage"] == Stage.CARRYING.value and info["predicates"]["clamp"]
+    else:
+        success = bool(info.get("is_success", False))
+    return {
+        "task": task,
+        "seed": seed,
+        "success": bool(success and not collision),
+        "collision": collision,
+        "steps": steps,
+        "skill_status": "done" if skill.status.done else (skill.status.reason or "running"),
+        "failure_reason": info.get("failure_reason", ""),
+    }
+
+
+def run(method: str, seeds: list[int], checkpoints: str | None, workers: int, tasks: tuple[str, ...] = TASKS) -> list[dict]:
+    jobs = [(t, s) for t in tasks for s in seeds]
+    bar = tqdm(total=len(jobs), desc=f"{method} sub-tasks", unit="ep", dynamic_ncols=True)
+    out = []
+    if workers <= 1:
+        _init(method, checkpoints)
+        try:
+            for r in map(_episode, jobs):
+                out.append(r)
+                bar.update(1)
+        finally:
+            _w.pop("env").close()
+    else:
+        with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(method, checkpoints)) as pool:
+            for r in pool.imap_unordered(_episode, jobs):
+                out.append(r)
+                bar.update(1)
+    bar.close()
+    return sorted(out, key=lambda r: (r["task"], r["seed"]))
+
+
+def summarise(results: list[dict]) -> dict[str, dict[str, Any]]:
+    out = {}
+    for task in TASKS:
+        rs = [r for r in results if r["task"] == task]
+        if not rs:
+            continue
+        k = sum(r["success"] for r in rs)
+        out[task] = {
+            "episodes": len(rs),
+            "success_rate": k / len(rs),
+            "success_ci95": list(wilson_interval(k, len(rs))),
+            "collision_rate": sum(r["collision"] for r in rs) / len(rs),
+            "mean_steps": sum(r["steps"] for r in rs) / len(rs),
+            "outcomes": {s: sum(r["skill_status"] == s for r in rs) for s in sorted({r["skill_status"] for r in rs})},
+        }
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description="Each expert alone on its sub-task resets: rule-based against BC.")
+    ap.add_argument("--checkpoints", type=Path, required=True, help="folder with {nav,pick,place}/best from hmer-train-bc")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--split", choices=["evaluation", "tuning"], default="evaluation")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--methods", nargs="+", default=["rule-based", "bc"])
+    ap.add_argument("--out", type=Path, default=None, help="write subtasks.json here")
+    a = ap.parse_args()
+    seeds = (evaluation_seeds if a.split == "evaluation" else tuning_seeds)(a.episodes)
+    summary = {m: summarise(run(m, seeds, str(a.checkpoints), a.workers)) for m in a.methods}
+    print(f"\nSub-task resets, {a.episodes} {a.split} seeds each\n")
+    print("| expert | method | success | 95% CI | collisions | mean steps | how the skill ended |")
+    print("|---|---|---|---|---|---|---|")
+    for task in TASKS:
+        for m in a.methods:
+            s = summary[m][task]
+            lo, hi = s["success_ci95"]
+            print(
+                f"| {task} | {m} | {s['success_rate']:.1%} | [{lo:.1%}, {hi:.1%}] | {s['collision_rate']:.1%} | {s['mean_steps']:.0f} | "
+                f"{', '.join(f'{k} {v}' for k, v in s['outcomes'].items())} |"
+            )
+    if a.out is not None:
+        a.out.mkdir(parents=True, exist_ok=True)
+        (a.out / "subtasks.json").write_text(json.dumps({"split": a.split, "episodes": a.episodes, "summary": summary}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
