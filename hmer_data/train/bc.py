@@ -56,8 +56,9 @@ class BCConfig:
     """Use only the first N source trajectories (quick runs)."""
     image_cache_gb: float = 8.0
     """Decode all images up front when they fit in this much memory; else decode batch by batch."""
-    threads: int = 0
-    """Torch CPU threads (0: torch's default)."""
+    threads: int = 1
+    """Torch CPU threads (0: torch's default). One by default: on a small shared machine torch's own
+    threads spin against every other process (50x slower in one measurement on 2 cores)."""
     device: str = "auto"
     """auto (cuda if available), cpu or cuda."""
     force: bool = False
