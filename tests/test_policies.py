@@ -146,7 +146,7 @@ def bc_run(tmp_path_factory) -> Path:
             import shutil
 
             shutil.rmtree(out, ignore_errors=True)
-            collect(CollectConfig(out=out, trajectories=N_TRAJ, workers=1, seed=100, shard_size=N_TRAJ, full_images=True, progress=False))
+            collect(CollectConfig(out=out, trajectories=N_TRAJ, workers=1, seed=100, shard_size=2, full_images=True, progress=False))
     return out
 
 
@@ -190,6 +190,20 @@ def test_bc_data_is_split_by_trajectory_and_leaves_out_recoveries(bc_run):
     flat = load_bc_data(bc_run, "flat")
     assert flat.inputs[OBS_IMAGE_FRONT].dtype == np.uint8 and flat.inputs[OBS_IMAGE_FRONT].shape[1:] == (84, 84, 3)
     assert len(flat) == pq.read_metadata(sorted((bc_run / "full" / "data").glob("*/*.parquet"))[0]).num_rows
+
+
+def test_committed_shards_train_like_the_merged_dataset(bc_run, tmp_path):
+    # A run still being collected has only committed shards: BC reads them all, with pooled stats.
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "shards").symlink_to(bc_run / "shards")
+    for kind in ("nav", "place"):
+        merged, shards = load_bc_data(bc_run, kind), load_bc_data(tmp_path / "run", kind)
+        assert len(list((bc_run / "shards").glob("shard-*"))) > 1
+        assert np.array_equal(merged.actions, shards.actions) and np.array_equal(merged.trajectory, shards.trajectory)
+        for k in merged.inputs:
+            assert np.array_equal(merged.inputs[k], shards.inputs[k])
+            for stat in ("mean", "std"):
+                np.testing.assert_allclose(shards.stats[k][stat], merged.stats[k][stat], rtol=1e-4, atol=1e-5)
 
 
 def test_streamed_images_equal_decoded_images(bc_run):

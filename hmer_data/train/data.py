@@ -62,6 +62,41 @@ def dataset_dir(run_or_dataset: Path, kind: str) -> Path:
     )
 
 
+def dataset_dirs(run_or_dataset: Path, kind: str) -> list[Path]:
+    """The dataset folders ``kind`` learns from.
+
+    The merged dataset, or, while a run is still being collected (no merged dataset yet), every
+    committed shard's (``RUN/shards/shard-*/<dataset>``).
+    """
+    run_or_dataset = Path(run_or_dataset)
+    try:
+        return [dataset_dir(run_or_dataset, kind)]
+    except BCDataError:
+        found = run_or_dataset.glob("shards/shard-*/" + DATASET_OF[kind])
+        shards = sorted(d for d in found if (d / "meta" / "info.json").is_file())
+        if not shards:
+            raise
+        return shards
+
+
+def pooled_stats(stats: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and std over several datasets from each one's LeRobot stats (mean, std, count)."""
+    if len(stats) == 1:
+        return stats[0]
+    out: dict[str, Any] = {}
+    for key in stats[0]:
+        if not all(key in st and "count" in st[key] for st in stats):
+            continue
+        n = np.array([np.asarray(st[key]["count"], dtype=np.float64).reshape(-1)[0] for st in stats])
+        m = np.stack([np.asarray(st[key]["mean"], dtype=np.float64) for st in stats])
+        sd = np.stack([np.asarray(st[key]["std"], dtype=np.float64) for st in stats])
+        w = (n / n.sum()).reshape(-1, *([1] * (m.ndim - 1)))
+        mean = (w * m).sum(0)
+        var = (w * (sd**2 + m**2)).sum(0) - mean**2
+        out[key] = {"mean": mean.tolist(), "std": np.sqrt(np.maximum(var, 0.0)).tolist(), "count": [int(n.sum())]}
+    return out
+
+
 def check_features(info: dict[str, Any], kind: str, where: Path) -> None:
     feats = info.get("features", {})
     for key, shape in {**INPUTS[kind], ACTION: (len(ACTION_NAMES),)}.items():
@@ -134,14 +169,17 @@ def load_bc_data(
     threads: int = 2,
 ) -> BCData:
     """Read the frames ``kind`` learns from. ``include_recovery`` defaults to True for flat only."""
-    root = dataset_dir(run_or_dataset, kind)
-    info = json.loads((root / "meta" / "info.json").read_text())
-    check_features(info, kind, root)
-    stats_file = root / "meta" / "stats.json"
-    stats = json.loads(stats_file.read_text()) if stats_file.is_file() else {}
+    roots = dataset_dirs(run_or_dataset, kind)
+    root = roots[0] if len(roots) == 1 else Path(run_or_dataset)
+    info = json.loads((roots[0] / "meta" / "info.json").read_text())
+    for r in roots:
+        check_features(json.loads((r / "meta" / "info.json").read_text()), kind, r)
+    stats = pooled_stats(
+        [json.loads((r / "meta" / "stats.json").read_text()) if (r / "meta" / "stats.json").is_file() else {} for r in roots]
+    )
     include_recovery = (kind == FLAT) if include_recovery is None else include_recovery
 
-    files = sorted((root / "data").glob("*/*.parquet"))
+    files = [f for r in roots for f in sorted((r / "data").glob("*/*.parquet"))]
     if not files:
         raise BCDataError(f"{root} has no data files")
     keys = list(INPUTS[kind])
