@@ -53,8 +53,17 @@ class EvalConfig:
         for m in self.method:
             if m not in AVAILABLE:
                 raise ValueError(f"unknown method {m!r}; available: {', '.join(AVAILABLE)}")
-        if any(m in LEARNED for m in self.method) and self.checkpoints is None:
-            raise ValueError("hbc and flat-bc need --checkpoints (a folder of hmer-train-bc outputs)")
+        if any(m in LEARNED for m in self.method):
+            if self.checkpoints is None:
+                raise ValueError("hbc and flat-bc need --checkpoints (a folder of hmer-train-bc outputs)")
+            from hmer_data.policies.skill import policy_dir
+
+            # Checked here: a policy missing inside a worker process would only surface as a hang.
+            for kind in [k for m in self.method if m in LEARNED for k in (("nav", "pick", "place") if m == "hbc" else ("flat",))]:
+                try:
+                    policy_dir(self.checkpoints, kind)
+                except FileNotFoundError as e:
+                    raise ValueError(str(e)) from None
         if len(set(self.method)) != len(self.method):
             raise ValueError("each method once")
         if self.split not in ("evaluation", "tuning"):
