@@ -20,9 +20,9 @@ import torch
 
 from hmer_data.collect.config import CollectConfig
 from hmer_data.eval.seeds import TUNING
-from hmer_data.keys import ACTION, OBS_IMAGE_FRONT, Expert
+from hmer_data.keys import ACTION, ACTION_NAMES, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.runner import skill_obs
-from hmer_data.policies import INPUTS, POLICY_KINDS, ExpertPolicy, policy_config
+from hmer_data.policies import HOLD_ACTION, INPUTS, OWNED_ACTIONS, POLICY_KINDS, ExpertPolicy, policy_config
 from hmer_data.policies.skill import LearnedSkill
 from hmer_data.train.bc import BCConfig, train
 from hmer_data.train.data import BCDataError, load_bc_data
@@ -67,7 +67,7 @@ def test_save_load_gives_identical_outputs(kind, n, tmp_path):
     with torch.no_grad():
         mean, value = p(obs)
         logp, ent, v2 = p.evaluate_actions(obs, act)
-    assert mean.shape == (n, 4) and value.shape == (n,) and logp.shape == (n,) and ent.shape == (n,)
+    assert mean.shape == (n, len(OWNED_ACTIONS[kind])) and value.shape == (n,) and logp.shape == (n,) and ent.shape == (n,)
     p.save(tmp_path / "policy", provenance={"test": True})
     assert {"config.json", "model.safetensors", "normalization.json", "provenance.json"} <= {
         f.name for f in (tmp_path / "policy").iterdir()
@@ -107,6 +107,30 @@ def test_a_batch_of_one_matches_its_row_of_a_batch(kind):
         full, _ = p(obs)
         one, _ = p({k: v[5:6] for k, v in obs.items()})
     torch.testing.assert_close(one[0], full[5], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+def test_env_actions_hold_what_the_expert_does_not_own(kind):
+    torch.set_num_threads(1)
+    p = _policy(kind, seed=4)
+    obs = _batch(kind, 6, seed=5)
+    owned = [ACTION_NAMES.index(n) for n in OWNED_ACTIONS[kind]]
+    held = [i for i in range(len(ACTION_NAMES)) if i not in owned]
+    with torch.no_grad():
+        mean = p.act(obs, deterministic=True)
+        env_a = p.env_action(mean)
+        assert env_a.shape == (6, len(ACTION_NAMES))
+        assert torch.equal(env_a[:, owned], mean) and bool((env_a[:, held] == HOLD_ACTION).all())
+        assert torch.equal(p.owned(env_a), mean)
+        # log-prob of an env action ignores the held columns: the policy has no density there
+        noisy = env_a.clone()
+        noisy[:, held] += 0.7
+        torch.testing.assert_close(p.log_prob(obs, noisy), p.log_prob(obs, mean), rtol=0, atol=0)
+
+
+def test_the_navigation_expert_leaves_lift_and_clamp_alone():
+    assert OWNED_ACTIONS["nav"] == ("v", "omega")
+    assert ExpertPolicy(policy_config("nav")).actor[-1].out_features == 2
 
 
 def test_log_std_is_floored():

@@ -67,6 +67,19 @@ INPUTS: dict[str, dict[str, tuple[int, ...]]] = {
 }
 IMAGE_KEYS = (OBS_IMAGE_FRONT,)
 
+# Each kind's own action space (paper Sec. I: "each expert ... its specific action space"). The
+# Navigation expert drives the chassis only; the lift and the clamp keep their state while it acts
+# (h_dot = 0 holds the fork height, clamp = 0 keeps the latch). The rule-based navigator commands
+# exactly that, so nothing is lost; a learned h_dot, however small its error, would integrate into
+# fork drift over a 30 s transport and set a carried load down (HBC at 0% on v0 data, docs/results.md).
+OWNED_ACTIONS: dict[str, tuple[str, ...]] = {
+    "nav": ("v", "omega"),
+    "pick": ACTION_NAMES,
+    "place": ACTION_NAMES,
+    FLAT: ACTION_NAMES,
+}
+HOLD_ACTION = 0.0  # the value of an action an expert does not own
+
 DEFAULTS: dict[str, Any] = {
     "hidden": [256, 256],  # actor and critic heads (paper Table I)
     "lidar_embed": 256,
@@ -91,7 +104,7 @@ def policy_config(kind: str, **overrides: Any) -> dict[str, Any]:
     # A list of [key, shape] pairs: the order of the features is part of the model (config.json
     # is written with sorted keys, so a dict would lose it).
     cfg["inputs"] = [[k, list(s)] for k, s in INPUTS[kind].items()]
-    cfg["action_names"] = list(ACTION_NAMES)
+    cfg["action_names"] = list(OWNED_ACTIONS[kind])
     return cfg
 
 
@@ -132,7 +145,12 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
             feat += self.camera.out_dim
         self.vector_keys = [k for k in self.low_dim if k != OBS_LIDAR]
         feat += sum(self.inputs[k][0] for k in self.vector_keys)
-        n_act = len(config["action_names"])
+        self.action_names = tuple(config["action_names"])
+        unknown = set(self.action_names) - set(ACTION_NAMES)
+        if unknown:
+            raise ValueError(f"unknown action names {sorted(unknown)}; the env's are {ACTION_NAMES}")
+        self.register_buffer("action_index", torch.tensor([ACTION_NAMES.index(n) for n in self.action_names]), persistent=False)
+        n_act = len(self.action_names)
         self.actor = mlp(feat, config["hidden"], n_act)
         self.critic = mlp(feat, config["hidden"], 1)
         self.log_std_param = nn.Parameter(torch.full((n_act,), float(config["log_std_init"])))
@@ -169,8 +187,19 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
     def log_std(self) -> torch.Tensor:
         return self.log_std_param.clamp_min(float(self.config["log_std_min"]))
 
+    # -- the policy's own actions inside the env's action ---------------------------------------
+    def owned(self, env_actions: torch.Tensor) -> torch.Tensor:
+        """The columns of env actions ``[B, 4]`` this policy owns ``[B, len(action_names)]``."""
+        return env_actions.index_select(-1, self.action_index.to(env_actions.device))
+
+    def env_action(self, actions: torch.Tensor) -> torch.Tensor:
+        """Owned actions ``[B, k]`` as env actions ``[B, 4]``, the others at ``HOLD_ACTION``."""
+        full = torch.full((*actions.shape[:-1], len(ACTION_NAMES)), HOLD_ACTION, dtype=actions.dtype, device=actions.device)
+        full[..., self.action_index.to(actions.device)] = actions
+        return full
+
     def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Action mean ``[B, 4]`` and value ``[B]``."""
+        """Mean of the owned actions ``[B, len(action_names)]`` and value ``[B]``."""
         f = self.features(obs)
         return self.actor(f), self.critic(f).squeeze(-1)
 
@@ -179,18 +208,35 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         return Normal(mean, self.log_std.exp().expand_as(mean)), value
 
     def act(self, obs: dict[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
-        """The mean action (deterministic) or a sample; unclipped (the env clips to [-1, 1])."""
+        """The mean of the owned actions (deterministic) or a sample, unclipped.
+
+        The env clips to [-1, 1]; ``env_action`` makes it an env action.
+        """
         dist, _ = self.distribution(obs)
         return dist.mean if deterministic else dist.sample()
 
+    def _as_owned(self, actions: torch.Tensor) -> torch.Tensor:
+        if actions.shape[-1] == len(self.action_names):
+            return actions
+        if actions.shape[-1] == len(ACTION_NAMES):
+            return self.owned(actions)
+        raise ValueError(
+            f"actions have {actions.shape[-1]} columns; expected {len(self.action_names)} (owned) or {len(ACTION_NAMES)} (env)"
+        )
+
     def evaluate_actions(self, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Log-probability ``[B]`` and entropy ``[B]`` of ``actions``, and the value ``[B]`` (for PPO)."""
+        """Log-probability ``[B]`` and entropy ``[B]`` of ``actions``, and the value ``[B]``.
+
+        ``actions`` are owned ``[B, k]`` or env ``[B, 4]``: a policy has no density over actions it
+        does not own.
+        """
         dist, value = self.distribution(obs)
-        return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1), value
+        return dist.log_prob(self._as_owned(actions)).sum(-1), dist.entropy().sum(-1), value
 
     def log_prob(self, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> torch.Tensor:
+        """Log-probability ``[B]`` of owned ``[B, k]`` or env ``[B, 4]`` actions."""
         dist, _ = self.distribution(obs)
-        return dist.log_prob(actions).sum(-1)
+        return dist.log_prob(self._as_owned(actions)).sum(-1)
 
     def value(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.critic(self.features(obs)).squeeze(-1)

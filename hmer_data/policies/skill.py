@@ -132,7 +132,7 @@ class LearnedSkill:
         if end is not None:
             self.status = end
             return np.zeros(4, np.float32)
-        a = self.policy.act(self.policy.batch_of_one(self.input(obs)), deterministic=True)[0]
+        a = self.policy.env_action(self.policy.act(self.policy.batch_of_one(self.input(obs)), deterministic=True))[0]
         return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32)
 
 
@@ -165,6 +165,6 @@ class FlatController:
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray], info: dict) -> tuple[np.ndarray, Expert]:
         self.log.last_state = str(info["stage"])
-        a = self.policy.act(self.policy.batch_of_one({k: obs[k] for k in self.keys}), deterministic=True)[0]
+        a = self.policy.env_action(self.policy.act(self.policy.batch_of_one({k: obs[k] for k in self.keys}), deterministic=True))[0]
         label = Expert.PLACE if info["stage"] in (Stage.PLACED.value, Stage.RELEASED.value) else Expert.NAV
         return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32), label

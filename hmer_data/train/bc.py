@@ -4,7 +4,8 @@ Minimises the NLL of the demonstrator's actions under the policy's Gaussian (Ada
 50 epochs by default). Validation frames come from held-out source trajectories, so no frame of a
 validation trajectory is ever trained on. The policy is judged by the error of its mean action on
 the validation frames against the best constant predictor (the training actions' mean), since the
-NLL alone rewards a shrinking std as much as a better mean.
+NLL alone rewards a shrinking std as much as a better mean. Only the actions the expert owns are
+cloned (``policy.OWNED_ACTIONS``: the Navigation expert drives v and omega; the lift and clamp hold).
 
 Writes to ``OUT``: ``best/`` (lowest validation action MSE) and ``last/`` checkpoints,
 ``metrics.csv`` (one row per epoch), ``curves.png``, ``config.json`` (the resolved config, the data
@@ -25,7 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hmer_data.keys import ACTION, ACTION_NAMES
+from hmer_data.keys import ACTION
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config
 from hmer_data.provenance import provenance
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
@@ -88,11 +89,12 @@ def evaluate(
         return {}
     policy.eval()
     nll = 0.0
-    se = np.zeros(len(ACTION_NAMES))
-    se_const = np.zeros(len(ACTION_NAMES))
+    names = policy.action_names
+    se = np.zeros(len(names))
+    se_const = np.zeros(len(names))
     for b in batches(data, idx, batch_size * 4, None):
         b = {k: v.to(device) for k, v in b.items()}
-        a = b[ACTION]
+        a = policy.owned(b[ACTION])
         dist, _ = policy.distribution(b)
         nll += float(-dist.log_prob(a).sum(-1).sum())
         se += ((dist.mean - a) ** 2).sum(0).cpu().numpy()
@@ -100,10 +102,10 @@ def evaluate(
     n = len(idx)
     out = {
         "val_nll": nll / n,
-        "val_mse": float(se.sum() / (n * len(ACTION_NAMES))),
-        "val_mse_const": float(se_const.sum() / (n * len(ACTION_NAMES))),
+        "val_mse": float(se.sum() / (n * len(names))),
+        "val_mse_const": float(se_const.sum() / (n * len(names))),
     }
-    for i, name in enumerate(ACTION_NAMES):
+    for i, name in enumerate(names):
         out[f"val_mse_{name}"] = float(se[i] / n)
     return out
 
@@ -155,7 +157,7 @@ def train(cfg: BCConfig) -> dict[str, Any]:
     policy.set_normalisation(data.stats)
     policy.to(device)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
-    const = data.actions[train_idx].mean(0)
+    const = policy.owned(torch.from_numpy(data.actions[train_idx])).mean(0).numpy()
 
     data_info = {
         "dataset": str(data.source),
@@ -186,7 +188,7 @@ def train(cfg: BCConfig) -> dict[str, Any]:
             n = 0
             for b in batches(data, train_idx, cfg.batch_size, rng):
                 b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
-                a = b[ACTION]
+                a = policy.owned(b[ACTION])
                 dist, _ = policy.distribution(b)
                 loss = -dist.log_prob(a).sum(-1).mean()
                 opt.zero_grad(set_to_none=True)
