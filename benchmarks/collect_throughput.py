@@ -5,7 +5,8 @@ One run measures, in this order and in this process:
 1. **collection**: ``hmer_data.collect.run.collect`` (the code path of ``hmer-collect``) for
    ``trajectories`` successes with ``workers`` workers into a temporary run folder: simulation,
    shard writing, the final ``aggregate_datasets`` merge and the dataset cards, timed as one wall
-   time;
+   time; twice, with ``overlap_writes`` (the default: a worker writes a finished shard in a thread
+   while it simulates the next) and without (write, then simulate on);
 2. **simulation alone**: ``TrajectoryRecorder.record`` (the recorder the workers use, same env
    settings) on every seed the collection used, kept in memory, nothing written;
 3. **writing alone**: ``write_trajectories`` (the shard writer the workers use, same settings: same
@@ -57,15 +58,15 @@ TARGET_RATIO = 0.7
 class Config:
     """Benchmark settings (the collection settings mirror ``hmer-collect``'s flags)."""
 
-    trajectories: int = 6
-    """Successful trajectories to collect (the default run takes about 2-3 minutes on 2 cores)."""
+    trajectories: int = 8
+    """Successful trajectories to collect (the default run takes about 3 minutes on 2 cores)."""
     workers: int = 1
     """Workers of the measured collection (1 runs in this process, like ``hmer-collect --workers 1``)."""
     seed: int = COLLECTION.start
     """First collection seed."""
-    shard_size: int | None = None
-    """Seeds per shard; default: TRAJECTORIES (one shard when all succeed). A worker simulates whole
-    shards, so hmer-collect's default of 50 would simulate 50 seeds for a handful of trajectories."""
+    shard_size: int = 2
+    """Seeds per shard. A worker simulates whole shards, so hmer-collect's default of 50 would
+    simulate 50 seeds for a handful of trajectories; writes overlap simulation only across shards."""
     video: bool = False
     """Store camera frames as mp4 instead of PNG (both the collection and the writing alone)."""
     full_images: bool = False
@@ -124,20 +125,25 @@ def measure(cfg: Config) -> dict:
             (base / "warmup").mkdir()
             write_trajectories(base / "warmup", "local/warmup", [wrec.record(cfg.seed)], 0, 0, cfg.video)
             wrec.env.close()
-        # 1. end-to-end collection
-        ccfg = CollectConfig(
-            out=base / "run",
-            trajectories=cfg.trajectories,
-            workers=cfg.workers,
-            seed=cfg.seed,
-            shard_size=cfg.shard_size or cfg.trajectories,
-            video=cfg.video,
-            full_images=cfg.full_images,
-            progress=False,
-        )
-        t0 = time.perf_counter()
-        summary = collect(ccfg)
-        t_collect = time.perf_counter() - t0
+        # 1. end-to-end collection, with and without overlapped writes
+        t_collect, t_loop = {}, {}
+        for overlap in (True, False):
+            ccfg = CollectConfig(
+                out=base / f"run-{overlap}",
+                trajectories=cfg.trajectories,
+                workers=cfg.workers,
+                seed=cfg.seed,
+                shard_size=cfg.shard_size,
+                video=cfg.video,
+                full_images=cfg.full_images,
+                progress=False,
+                overlap_writes=overlap,
+            )
+            t0 = time.perf_counter()
+            summary = collect(ccfg)
+            t_collect[overlap] = time.perf_counter() - t0
+            t_loop[overlap] = float(summary["wall_time_s"])
+            shutil.rmtree(ccfg.out, ignore_errors=True)
         kept = list(summary["kept_seeds"])
         seeds = [s for sh in summary["shards"] for s in range(*sh["seeds"])]  # every seed the workers simulated
         frames = int(summary["datasets"]["full"]["frames"])
@@ -177,8 +183,9 @@ def measure(cfg: Config) -> dict:
         "frames": frames,
         "frames_all_seeds": sim_frames_all,
         "rows_written": sum(c["frames"] for c in counts.values()),
-        "t_collect": t_collect,
-        "t_collect_loop": float(summary["wall_time_s"]),
+        "t_collect": t_collect[True],
+        "t_collect_serial": t_collect[False],
+        "t_collect_loop": t_loop[True],
         "t_env": t_env,
         "t_sim": t_sim,
         "t_write": t_write,
@@ -193,6 +200,7 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
     write_per_traj = m["t_write"] / n
     coll_per_traj = m["t_collect"] / n
     ratio_w = fps_c / fps_w
+    fps_c0 = f / m["t_collect_serial"]
     ratio_s = fps_c / fps_s
     hours = PROJECT_TRAJECTORIES * coll_per_traj / cfg.project_workers / 3600
     hours_sum = PROJECT_TRAJECTORIES * (sim_per_traj + write_per_traj) / cfg.project_workers / 3600
@@ -202,15 +210,17 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
         f"- date: {started.isoformat(timespec='seconds')}",
         f"- machine: {platform.node()}, {platform.platform()}, {_cpu_model()}, {os.cpu_count()} logical CPUs",
         f"- packages: {_versions()}",
-        f"- settings: trajectories={cfg.trajectories}, workers={cfg.workers}, seed={cfg.seed}, warmup={cfg.warmup}, shard_size={cfg.shard_size or cfg.trajectories}, "
+        f"- settings: trajectories={cfg.trajectories}, workers={cfg.workers}, seed={cfg.seed}, warmup={cfg.warmup}, shard_size={cfg.shard_size}, "
         f"video={cfg.video}, full_images={cfg.full_images}",
         f"- episodes: {n} kept trajectories from {m['seeds_used']} seeds simulated, {f} full frames "
         f"({m['frames_all_seeds']} steps simulated over all seeds), {m['rows_written']} rows written over nav/pick/place/full",
         "",
         "| measurement | wall time [s] | trajectories/s | frames/s | s per trajectory |",
         "|---|---:|---:|---:|---:|",
-        f"| collection end to end (`collect`, incl. merge + cards) | {m['t_collect']:.1f} | {n / m['t_collect']:.3f} | {fps_c:.0f} "
-        f"| {coll_per_traj:.2f} |",
+        f"| collection end to end (`collect`, incl. merge + cards; writes overlapped, the default) | {m['t_collect']:.1f} "
+        f"| {n / m['t_collect']:.3f} | {fps_c:.0f} | {coll_per_traj:.2f} |",
+        f"| collection end to end, `--no-overlap-writes` | {m['t_collect_serial']:.1f} | {n / m['t_collect_serial']:.3f} | {fps_c0:.0f} "
+        f"| {m['t_collect_serial'] / n:.2f} |",
         f"| simulation alone (recorder, the same {m['seeds_used']} seeds, in memory) | {m['t_sim']:.1f} | {n / m['t_sim']:.3f} | {fps_s:.0f} "
         f"| {sim_per_traj:.2f} |",
         f"| writing alone (`write_trajectories` + finalize, same episodes) | {m['t_write']:.1f} | {n / m['t_write']:.3f} | {fps_w:.0f} "
@@ -220,6 +230,7 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
         "|---|---:|---|",
         f"| collection / writing alone | {ratio_w:.2f} | collection frames/s / writing-alone frames/s "
         f"(spec target >= {TARGET_RATIO}: {'met' if ratio_w >= TARGET_RATIO else 'not met'}) |",
+        f"| collection / writing alone, `--no-overlap-writes` | {fps_c0 / fps_w:.2f} | the same without the writer thread |",
         f"| collection / simulation alone | {ratio_s:.2f} | collection frames/s / simulation-alone frames/s |",
         f"| collection / (simulation + writing) | {(m['t_sim'] + m['t_write']) / m['t_collect']:.2f} "
         f"| (sim-alone s + write-alone s) / collection s: 1.0 means no cost beyond the two parts |",

@@ -82,7 +82,9 @@ def reference_run(tmp_path_factory) -> Path:
             import shutil
 
             shutil.rmtree(out, ignore_errors=True)
-            _collect(_cfg(out, shard_size=2))  # one shard; the other runs use two: same datasets
+            # one shard, written after simulating; the runs compared with it use two, each written in
+            # the writer thread while the next one is simulated: the same datasets
+            _collect(_cfg(out, shard_size=2, overlap_writes=False))
     return out
 
 
@@ -451,7 +453,6 @@ def test_two_workers_and_smaller_shards_give_the_same_datasets(reference_run, tm
     _assert_same_datasets(out, reference_run)
 
 
-@pytest.mark.slow
 def test_kill_9_then_resume_equals_an_uninterrupted_run(reference_run, tmp_path):
     out = tmp_path / reference_run.name
     args = [PY, "-m", "hmer_data.collect.cli", f"--out={out}", f"--trajectories={N_REF}", "--shard-size=1", "--seed=0", "--no-progress"]
@@ -472,7 +473,6 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(reference_run, tmp_path)
     _assert_same_datasets(out, reference_run)
 
 
-@pytest.mark.slow
 def test_ray_backend_local_instance(reference_run, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / reference_run.name

@@ -7,8 +7,8 @@ worker handles in the order sent, and yields events: ``("trajectory", w, outcome
 
 from __future__ import annotations
 
-import collections
 import os
+import queue
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -19,26 +19,40 @@ Event = tuple[str, int, Any]
 
 
 class InProcessPool:
-    """One worker in this process: each message is handled as it is sent."""
+    """One worker in this process: each message is handled as it is sent.
+
+    With ``overlap_writes`` a write goes to the worker's writer thread while this thread simulates on.
+    """
 
     def __init__(self, out: Path, settings: dict[str, Any]):
         self.size = 1
         self.reports_trajectories = True
         self.worker = ShardWorker(out, settings)
-        self.events: collections.deque[Event] = collections.deque()
+        self.events: queue.Queue[Event] = queue.Queue()
+        self.writes_pending = 0
+
+    def _report(self, kind: str, data: Any) -> None:
+        self.events.put((kind, 0, data))
 
     def send(self, w: int, msg: tuple) -> None:
         kind = msg[0]
         if kind == "simulate":
-            summary = self.worker.simulate(msg[1], on_trajectory=lambda s: self.events.append(("trajectory", 0, s)))
-            self.events.append(("summary", 0, summary))
+            summary = self.worker.simulate(msg[1], on_trajectory=lambda s: self._report("trajectory", s))
+            self._report("summary", summary)
         elif kind == "write":
-            self.events.append(("committed", 0, self.worker.write(msg[1])))
+            self.writes_pending += 1
+            self.worker.write_then(msg[1], self._report)
         elif kind == "drop":
             self.worker.drop(msg[1])
 
     def recv(self, timeout: float) -> Event | None:
-        return self.events.popleft() if self.events else None
+        try:  # wait only while a write is under way: nothing else can arrive on its own
+            ev = self.events.get(timeout=timeout) if self.writes_pending else self.events.get_nowait()
+        except queue.Empty:
+            return None
+        if ev[0] in ("committed", "error"):
+            self.writes_pending -= 1
+        return ev
 
     def close(self) -> None:
         self.worker.close()
@@ -81,8 +95,6 @@ class ProcessPool:
         self.inboxes[w].put(msg)
 
     def recv(self, timeout: float) -> Event | None:
-        import queue
-
         try:
             return self.outbox.get(timeout=timeout)
         except queue.Empty:

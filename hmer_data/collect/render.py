@@ -20,6 +20,7 @@ from hmer_data.collect.cards import read_provenance, write_docs
 from hmer_data.collect.columns import read_columns
 from hmer_data.collect.config import CollectError, ConfigError, RenderConfig
 from hmer_data.collect.features import FPS, IMAGE_RENDERED, LOW_DIM_OBS, ROBOT_TYPE, SEED, TASKS, full_features
+from hmer_data.collect.writer import fast_embed
 from hmer_data.keys import ACTION, OBS_IMAGE_FRONT
 
 
@@ -91,36 +92,37 @@ def render(cfg: RenderConfig) -> Path:
     ds = LeRobotDataset.create(
         repo_id=f"{prefix}_{cfg.name}", fps=FPS, features=out_feats, root=tmp / "ds", robot_type=ROBOT_TYPE, use_videos=cfg.video
     )
-    try:
-        for e in episodes:
-            a, b = ranges[e]
-            rows = {k: v[a:b] for k, v in cols.items()}
-            images: list[np.ndarray] = []
+    with fast_embed():  # LeRobot's row-by-row embed would cost more than the re-simulation
+        try:
+            for e in episodes:
+                a, b = ranges[e]
+                rows = {k: v[a:b] for k, v in cols.items()}
+                images: list[np.ndarray] = []
 
-            def grab(t: int, obs: dict, images: list[np.ndarray] = images) -> None:
-                images.append(camera.render().copy())
+                def grab(t: int, obs: dict, images: list[np.ndarray] = images) -> None:
+                    images.append(camera.render().copy())
 
-            seen = replay(env, int(rows[SEED][0]), rows[ACTION], rows.get(IMAGE_RENDERED), on_frame=grab)
-            if cfg.check:
-                _check(seen, rows, e)
-            for t in range(b - a):
-                frame: dict[str, Any] = {k: _cell(rows[k][t], out_feats[k]) for k in keys if k in out_feats}
-                frame[OBS_IMAGE_FRONT] = images[t]
-                frame["task"] = TASKS["full"]
-                ds.add_frame(frame)
-            ds.save_episode()
+                seen = replay(env, int(rows[SEED][0]), rows[ACTION], rows.get(IMAGE_RENDERED), on_frame=grab)
+                if cfg.check:
+                    _check(seen, rows, e)
+                for t in range(b - a):
+                    frame: dict[str, Any] = {k: _cell(rows[k][t], out_feats[k]) for k in keys if k in out_feats}
+                    frame[OBS_IMAGE_FRONT] = images[t]
+                    frame["task"] = TASKS["full"]
+                    ds.add_frame(frame)
+                ds.save_episode()
+                if bar is not None:
+                    bar.update(b - a)
+        except BaseException:
+            ds.finalize()
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        finally:
+            camera.close()
+            env.close()
             if bar is not None:
-                bar.update(b - a)
-    except BaseException:
+                bar.close()
         ds.finalize()
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    finally:
-        camera.close()
-        env.close()
-        if bar is not None:
-            bar.close()
-    ds.finalize()
     from hmer_data.provenance import provenance
 
     rprov = provenance(

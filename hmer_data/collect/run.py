@@ -80,6 +80,7 @@ def worker_settings(cfg: CollectConfig) -> dict[str, Any]:
         "max_episode_steps": cfg.max_episode_steps,
         "repo_prefix": cfg.repo_prefix,
         "fingerprint": cfg.fingerprint(),
+        "overlap_writes": cfg.overlap_writes,
     }
 
 
@@ -237,6 +238,8 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
     """Aggregate the planned shards into OUT/{nav,pick,place,full} (replacing an earlier merge)."""
     from lerobot.datasets.aggregate import aggregate_datasets
 
+    from hmer_data.collect.writer import fast_embed
+
     out = cfg.out
     tmp = out / ".merge-tmp"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -253,7 +256,8 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
             logger.warning("no %s episodes in this run: %s is not written", name, out / name)
             continue
         repo_id = f"{cfg.repo_prefix}_{name}"
-        aggregate_datasets(repo_ids=[repo_id] * len(roots), aggr_repo_id=repo_id, roots=roots, aggr_root=tmp / name)
+        with fast_embed():
+            aggregate_datasets(repo_ids=[repo_id] * len(roots), aggr_repo_id=repo_id, roots=roots, aggr_root=tmp / name)
     return counts
 
 

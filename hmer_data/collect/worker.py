@@ -10,7 +10,9 @@ import logging
 import os
 import shutil
 import sys
+import traceback
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +42,8 @@ class ShardWorker:
         self.settings = settings  # planner, full_images, video, keep_failures, max_episode_steps, repo_prefix, fingerprint
         self._recorder = None
         self.held: dict[int, tuple[ShardSpec, list, list[dict[str, Any]]]] = {}
+        # One writer thread, so shards are written in the order they are planned.
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer") if settings.get("overlap_writes") else None
 
     def _rec(self):
         if self._recorder is None:
@@ -103,10 +107,35 @@ class ShardWorker:
         commit(tmp, self.out, spec, manifest)
         return manifest
 
+    def write_then(self, plan: ShardPlan, report: Callable[[str, Any], None]) -> None:
+        """Write a held shard, then ``report("committed", manifest)`` or ``report("error", text)``.
+
+        With ``overlap_writes`` the write runs in the writer thread and this returns at once, so
+        the caller can go on simulating; otherwise it writes before returning.
+        """
+        if plan.index not in self.held:
+            raise KeyError(f"shard {plan.index} is not held by this worker")
+
+        def run() -> None:
+            try:
+                manifest = self.write(plan)
+            except BaseException:
+                report("error", traceback.format_exc())
+            else:
+                report("committed", manifest)
+
+        if self._writer is None:
+            run()
+            return
+        self._writer.submit(run)  # run() reports its own errors
+
     def drop(self, index: int) -> None:
         self.held.pop(index, None)
 
     def close(self) -> None:
+        if self._writer is not None:  # finish (and report) the writes already handed over
+            self._writer.shutdown(wait=True)
+            self._writer = None
         if self._recorder is not None:
             self._recorder.env.close()
             self._recorder = None
@@ -135,7 +164,6 @@ def process_main(worker_id: int, out: str, settings: dict[str, Any], inbox, outb
     """Entry point of a spawned worker process: serve (simulate | write | drop | stop) messages."""
     pin_threads()
     import multiprocessing as mp
-    import traceback
 
     parent = mp.parent_process()
 
@@ -151,7 +179,7 @@ def process_main(worker_id: int, out: str, settings: dict[str, Any], inbox, outb
                     summary = worker.simulate(msg[1], on_trajectory=lambda s: outbox.put(("trajectory", worker_id, s)), alive=alive)
                     outbox.put(("summary", worker_id, summary))
                 elif msg[0] == "write":
-                    outbox.put(("committed", worker_id, worker.write(msg[1])))
+                    worker.write_then(msg[1], lambda kind, data: outbox.put((kind, worker_id, data)))
                 elif msg[0] == "drop":
                     worker.drop(msg[1])
             except SystemExit:
