@@ -14,6 +14,8 @@ import logging
 import os
 import shutil
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -234,6 +236,24 @@ class Scheduler:
 
 
 # -- merge ----------------------------------------------------------------------------------------------
+@contextmanager
+def _datasets_cache(path: Path) -> Iterator[None]:
+    """Point the ``datasets`` cache into the merge folder meanwhile.
+
+    ``aggregate_datasets`` reads image datasets through ``datasets.Dataset.from_parquet``, which
+    copies every file it reads into the user's cache (~1 GB per 1,000 trajectories of ``pick``,
+    never cleaned); here the copies go with the merge folder.
+    """
+    import datasets
+
+    old = datasets.config.HF_DATASETS_CACHE
+    datasets.config.HF_DATASETS_CACHE = path
+    try:
+        yield
+    finally:
+        datasets.config.HF_DATASETS_CACHE = old
+
+
 def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict[str, dict[str, int]]:
     """Aggregate the planned shards into OUT/{nav,pick,place,full} (replacing an earlier merge)."""
     from lerobot.datasets.aggregate import aggregate_datasets
@@ -256,8 +276,9 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
             logger.warning("no %s episodes in this run: %s is not written", name, out / name)
             continue
         repo_id = f"{cfg.repo_prefix}_{name}"
-        with fast_embed():
+        with fast_embed(), _datasets_cache(tmp / ".hf-cache"):
             aggregate_datasets(repo_ids=[repo_id] * len(roots), aggr_repo_id=repo_id, roots=roots, aggr_root=tmp / name)
+    shutil.rmtree(tmp / ".hf-cache", ignore_errors=True)
     return counts
 
 
