@@ -446,9 +446,16 @@ def test_too_few_successes_is_an_error(tmp_path):
 
 
 # -- parallel, crash and resume (subprocesses) -------------------------------------------------------------
-def test_two_workers_and_smaller_shards_give_the_same_datasets(reference_run, tmp_path):
+def test_two_workers_and_smaller_shards_give_the_same_datasets(reference_run, tmp_path, monkeypatch):
+    import datasets
+
+    user_cache = tmp_path / "user-datasets-cache"
+    monkeypatch.setattr(datasets.config, "HF_DATASETS_CACHE", user_cache)
     out = tmp_path / reference_run.name  # same folder name: same repo ids in the metadata
     s = _collect(_cfg(out, workers=2, shard_size=1))  # two spawned workers, one seed each
+    # merging the image dataset goes through Dataset.from_parquet; its copies must not stay behind
+    assert not user_cache.exists() or not any(user_cache.rglob("*.arrow"))
+    assert not (out / ".merge-tmp").exists()
     assert s["shards"] == [{"index": 0, "name": "shard-00000", "seeds": [0, 1]}, {"index": 1, "name": "shard-00001", "seeds": [1, 2]}]
     _assert_same_datasets(out, reference_run)
 

@@ -304,3 +304,18 @@ def test_load_knocked_off_in_transport_is_recovered(quiet_env):
     assert state["done"], "the fault was never injected"
     assert result.retries.get("dropped_load", 0) >= 1, result.events
     assert result.success, (result.failure_reason, result.events)
+
+
+def test_transport_subtask_starts_loaded_and_the_rule_based_navigator_delivers():
+    """The transport sub-task hands the truck over at nav_to_slot with the load lifted and clamped."""
+    from hmer_data.eval import subtasks
+
+    subtasks._init("rule-based", None)
+    try:
+        obs, info = subtasks._handover_to_transport(subtasks._w["env"], TUNING.start)
+        assert obs is not None
+        assert info["stage"] == Stage.CARRYING.value and info["predicates"]["clamp"]
+        result = subtasks._episode(("transport", TUNING.start))
+    finally:
+        subtasks._w.pop("env").close()
+    assert result["success"] and result["skill_status"] == "done" and result["steps"] > 0

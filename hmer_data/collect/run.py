@@ -363,9 +363,11 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
         progress.close()
         pool.close()
     elapsed = time.perf_counter() - t0
+    t_merge = time.perf_counter()
     counts = merge(cfg, sel, sched.committed)
     summary = run_summary(cfg, sel, counts)
-    summary["wall_time_s"] = round(elapsed, 2)
+    summary["wall_time_s"] = round(elapsed, 2)  # simulating and writing the shards of this invocation
+    summary["merge_time_s"] = round(time.perf_counter() - t_merge, 2)
     summary["reused_shards"] = [i for i in sched.reused if i in sel.plans]
     write_dataset_docs(cfg, summary, cfg.out / ".merge-tmp")
     install_merged(cfg.out)

@@ -4,10 +4,13 @@
 
 A sub-task reset (``env.reset(seed, options={"task": ...})``) starts the truck where the planner
 would hand over to that expert: ``nav`` far from the pick zone with the goal its approach pose,
-``pick`` at the approach pose facing the load, ``place`` loaded in front of the slot. An episode
-succeeds when the expert reaches its sub-goal without a collision:
+``pick`` at the approach pose facing the load, ``place`` loaded in front of the slot. ``transport``
+is the navigation expert with the load on board: the full task runs under the rule-based planner
+until it hands over to ``nav_to_slot``, then the method's navigation expert drives to the slot
+approach pose. An episode succeeds when the expert reaches its sub-goal without a collision:
 
 - nav: the skill says it is done and the truck is within 0.3 m and 6 degrees of the goal pose;
+- transport: the same, with the load still lifted and clamped (a load set down is ``dropped``);
 - pick: the load is lifted and clamped (stage ``carrying``);
 - place: the env's own success (the load released in the slot within tolerance).
 
@@ -30,9 +33,10 @@ from tqdm import tqdm
 from hmer_data.eval.seeds import evaluation_seeds, tuning_seeds
 from hmer_data.eval.stats import wilson_interval
 
-TASKS = ("nav", "pick", "place")
-GOAL_OF = {"nav": "pick_approach", "pick": None, "place": None}
-MAX_STEPS = {"nav": 900, "pick": 900, "place": 900}
+TASKS = ("nav", "transport", "pick", "place")
+GOAL_OF = {"nav": "pick_approach", "transport": "slot_approach", "pick": None, "place": None}
+MAX_STEPS = {"nav": 900, "transport": 900, "pick": 900, "place": 900}
+HANDOVER_STEPS = 2400  # the rule-based planner's budget to reach nav_to_slot in a transport episode
 
 _w: dict[str, Any] = {}
 
@@ -42,10 +46,12 @@ def _init(method: str, checkpoints: str | None) -> None:
     import gymnasium as gym
 
     import hmer_data.envs  # noqa: F401
+    from hmer_data.eval.methods import make_planner
     from hmer_data.planner.rule_based import rule_based_skills
 
     env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
     cfg = env.unwrapped.cfg
+    _w["handover"] = make_planner("rule-based-fsm", cfg)  # brings the load to the transport start
     if method == "rule-based":
         skills = rule_based_skills(cfg)
     else:
@@ -63,8 +69,14 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
     from hmer_data.planner.runner import skill_obs
 
     task, seed = args
-    env, skill = _w["env"], _w["skills"][Expert(task)]
-    obs, info = env.reset(seed=seed, options={"task": task})
+    env, skill = _w["env"], _w["skills"][Expert.NAV if task == "transport" else Expert(task)]
+    if task == "transport":
+        obs, info = _handover_to_transport(env, seed)
+        if obs is None:
+            return {"task": task, "seed": seed, "success": False, "collision": False, "steps": 0,
+                    "skill_status": "no_handover", "failure_reason": info.get("failure_reason", "")}  # fmt: skip
+    else:
+        obs, info = env.reset(seed=seed, options={"task": task})
     env.unwrapped.request_camera(task == "pick")
     goal = GOAL_OF[task]
     skill.reset(tuple(info["targets"][goal]) if goal else None)
@@ -78,11 +90,16 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
         if term or trunc:
             break
     collision = bool(info.get("collision", False))
-    if task == "nav":
+    status = "done" if skill.status.done else (skill.status.reason or "running")
+    if task in ("nav", "transport"):
         x, y, yaw = info["privileged"]["base_pose"]
         gx, gy, gyaw = info["targets"][goal]
         near = math.hypot(x - gx, y - gy) < 0.3 and abs(math.remainder(yaw - gyaw, 2 * math.pi)) < math.radians(6)
         success = skill.status.done and near
+        if task == "transport":
+            loaded = info["stage"] == Stage.CARRYING.value and info["predicates"]["clamp"]
+            success = success and loaded
+            status = status if loaded else "dropped"
     elif task == "pick":
         success = info["stage"] == Stage.CARRYING.value and info["predicates"]["clamp"]
     else:
@@ -93,9 +110,30 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
         "success": bool(success and not collision),
         "collision": collision,
         "steps": steps,
-        "skill_status": "done" if skill.status.done else (skill.status.reason or "running"),
+        "skill_status": status,
         "failure_reason": info.get("failure_reason", ""),
     }
+
+
+def _handover_to_transport(env, seed: int):
+    """Run the full task under the rule-based planner until it enters nav_to_slot; (None, info) if it never does."""
+    from hmer_data.planner.fsm import FsmState
+    from hmer_data.planner.runner import skill_obs
+
+    planner = _w["handover"]
+    obs, info = env.reset(seed=seed)
+    planner.reset(info)
+    for _ in range(HANDOVER_STEPS):
+        env.unwrapped.request_camera(planner.wants_camera)
+        action, expert = planner.act(skill_obs(obs, info), info)
+        if planner.state == FsmState.NAV_TO_SLOT:
+            return obs, info
+        if expert is None:
+            break
+        obs, _, term, trunc, info = env.step(action)
+        if term or trunc:
+            break
+    return None, info
 
 
 def run(method: str, seeds: list[int], checkpoints: str | None, workers: int, tasks: tuple[str, ...] = TASKS) -> list[dict]:
