@@ -155,10 +155,6 @@ class RenderConfig:
     """Fail if a re-simulated low-dimensional observation differs from the recorded one."""
     progress: bool = True
     """Show a tqdm progress bar."""
-    overlap_writes: bool = True
-    """Write a finished shard in a background thread of its worker while the worker simulates the
-    next one (MuJoCo, the renderer and the PNG/parquet encoders release the GIL). Faster when there
-    are cores to spare beyond one per worker; the datasets are the same either way."""
 
     def validate(self) -> None:
         if self.height <= 0 or self.width <= 0:

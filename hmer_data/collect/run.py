@@ -266,17 +266,17 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
     tmp.mkdir()
     counts: dict[str, dict[str, int]] = {}
     order = sorted(sel.plans)
-    for name in DATASETS:
-        roots = [shards_root(out) / f"shard-{i:05d}" / name for i in order if committed[i]["datasets"][name]["episodes"] > 0]
-        counts[name] = {
-            "episodes": sum(committed[i]["datasets"][name]["episodes"] for i in order),
-            "frames": sum(committed[i]["datasets"][name]["frames"] for i in order),
-        }
-        if not roots:
-            logger.warning("no %s episodes in this run: %s is not written", name, out / name)
-            continue
-        repo_id = f"{cfg.repo_prefix}_{name}"
-        with fast_embed(), _datasets_cache(tmp / ".hf-cache"):
+    with fast_embed(), _datasets_cache(tmp / ".hf-cache"):
+        for name in DATASETS:
+            roots = [shards_root(out) / f"shard-{i:05d}" / name for i in order if committed[i]["datasets"][name]["episodes"] > 0]
+            counts[name] = {
+                "episodes": sum(committed[i]["datasets"][name]["episodes"] for i in order),
+                "frames": sum(committed[i]["datasets"][name]["frames"] for i in order),
+            }
+            if not roots:
+                logger.warning("no %s episodes in this run: %s is not written", name, out / name)
+                continue
+            repo_id = f"{cfg.repo_prefix}_{name}"
             aggregate_datasets(repo_ids=[repo_id] * len(roots), aggr_repo_id=repo_id, roots=roots, aggr_root=tmp / name)
     shutil.rmtree(tmp / ".hf-cache", ignore_errors=True)
     return counts

@@ -163,8 +163,8 @@ def _embed_images_batched(dataset):
 def fast_embed() -> Iterator[None]:
     """Use :func:`_embed_images_batched` in LeRobot's dataset writer and parquet helpers meanwhile.
 
-    ``aggregate_datasets`` re-embeds every image row of a file it appends to. Merging two 50-trajectory shards of ``pick`` took 93.6 s with the row-by-row embed and 7.3 s
-    with this one.
+    ``aggregate_datasets`` re-embeds every image row of a file it appends to. Merging two
+    50-trajectory shards of ``pick`` took 93.6 s with the row-by-row embed and 7.3 s with this one.
     """
     from lerobot.datasets import dataset_writer, io_utils
 
