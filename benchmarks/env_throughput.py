@@ -10,8 +10,11 @@ which keeps the load carried and collision-free for the measured window. Rows:
 2. one env, no camera: the ``env.step`` loop;
 3. physics floor with camera: row 1 + one 84x84 ``FrontCamera.render()``;
 4. one env with ``camera=True, camera_always=True``;
-5. ``AsyncVectorEnv`` (spawn) with ``num_envs`` workers, no camera: total steps/s over all envs;
-6. the same with the camera.
+5. ``SharedMemoryVectorEnv`` (``hmer_data.envs.vector``) with ``num_envs`` envs, no camera: total
+   steps/s over all envs (env 0 in this process, the others in spawned workers);
+6. the same with the camera;
+7. and 8. gymnasium's ``AsyncVectorEnv`` (spawn) with ``num_envs`` workers, without and with the
+   camera, for comparison.
 
 Paired rows (1/2, 3/4) are interleaved repeat by repeat (alternating order) so that background
 load on a shared machine hits both alike; each row's figure is the median over ``repeats``.
@@ -34,7 +37,6 @@ import pstats
 import statistics
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -46,18 +48,20 @@ import tyro
 
 import hmer_data.envs  # noqa: F401  (registers the env id)
 from hmer_data.envs import ENV_ID, EnvConfig
+from hmer_data.envs.vector import SharedMemoryVectorEnv, single_thread_children
 
 PLACE = {"task": "place"}
-RowName = Literal["floor", "env", "floor_cam", "env_cam", "vec", "vec_cam"]
-ROWS: tuple[RowName, ...] = ("floor", "env", "floor_cam", "env_cam", "vec", "vec_cam")
+RowName = Literal["floor", "env", "floor_cam", "env_cam", "vec", "vec_cam", "async", "async_cam"]
+ROWS: tuple[RowName, ...] = ("floor", "env", "floor_cam", "env_cam", "vec", "vec_cam", "async", "async_cam")
 FLOOR_OF = {"env": "floor", "env_cam": "floor_cam"}
-SINGLE_OF = {"vec": "env", "vec_cam": "env_cam"}
+SINGLE_OF = {"vec": "env", "vec_cam": "env_cam", "async": "env", "async_cam": "env_cam"}
+VECTOR_ROWS = {"vec": (False, False), "vec_cam": (True, False), "async": (False, True), "async_cam": (True, True)}
+"""row -> (camera, gymnasium's AsyncVectorEnv instead of SharedMemoryVectorEnv)"""
 PAPER_STEPS_PER_HOUR = 2.5e5  # interaction steps per hour, on 32 Gazebo instances
 PAPER_INSTANCES = 32
 TARGET_ENV_OVER_FLOOR = 0.8
 TARGET_STEPS_PER_S = 400.0
 TARGET_VEC_SPEEDUP = 1.6
-WORKER_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 
 
 @dataclass
@@ -82,7 +86,7 @@ class Config:
     period: int = 10
     """Control steps forward, then as many backward, and so on."""
     rows: tuple[RowName, ...] = ROWS
-    """Which rows to run (subset of floor, env, floor_cam, env_cam, vec, vec_cam)."""
+    """Which rows to run (subset of floor, env, floor_cam, env_cam, vec, vec_cam, async, async_cam)."""
     render_threads: int = 1
     """LP_NUM_THREADS for llvmpipe in this process (1: a single-core figure); 0 leaves the environment alone."""
     profile: Literal["auto", "always", "never"] = "auto"
@@ -264,21 +268,6 @@ def make_place_env(camera: bool, info: str = "full") -> gym.Env:
     return PlaceResets(gym.make(ENV_ID, info=info, **kw))
 
 
-@contextmanager
-def worker_environment():
-    """Spawned workers inherit os.environ, so these are set before the worker imports anything."""
-    saved = {k: os.environ.get(k) for k in WORKER_ENV}
-    os.environ.update(WORKER_ENV)
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 def _proc_cpu_s(pid: int) -> float:
     """utime + stime of a process from /proc (Linux; NaN elsewhere), 1/CLK_TCK resolution."""
     try:
@@ -289,16 +278,22 @@ def _proc_cpu_s(pid: int) -> float:
 
 
 def _workers_cpu_s(envs) -> float:
-    return sum(_proc_cpu_s(p.pid) for p in envs.processes)
+    pids = envs.worker_pids if isinstance(envs, SharedMemoryVectorEnv) else [p.pid for p in envs.processes]
+    return sum(_proc_cpu_s(pid) for pid in pids)
 
 
-def run_vector(cfg: Config, camera: bool, actions: np.ndarray, warm: np.ndarray) -> RowResult:
-    n = cfg.num_envs
-    label = f"{n}-env AsyncVectorEnv (spawn, {cfg.vec_info} info){', camera every step' if camera else ', no camera'}"
-    row = RowResult("vec_cam" if camera else "vec", label)
+def run_vector(cfg: Config, name: str, actions: np.ndarray, warm: np.ndarray) -> RowResult:
+    n, (camera, use_async) = cfg.num_envs, VECTOR_ROWS[name]
+    kind = "AsyncVectorEnv (spawn" if use_async else "SharedMemoryVectorEnv (env 0 here"
+    label = f"{n}-env {kind}, {cfg.vec_info} info){', camera every step' if camera else ', no camera'}"
+    row = RowResult(name, label)
     t_start = time.perf_counter()
-    with worker_environment():
-        envs = gym.vector.AsyncVectorEnv([functools.partial(make_place_env, camera, cfg.vec_info)] * n, context="spawn")
+    fns = [functools.partial(make_place_env, camera, cfg.vec_info)] * n
+    if use_async:
+        with single_thread_children():
+            envs = gym.vector.AsyncVectorEnv(fns, context="spawn")
+    else:
+        envs = SharedMemoryVectorEnv(fns)
     try:
         envs.reset(seed=cfg.seed, options=PLACE)
         row.extra["startup_s"] = time.perf_counter() - t_start
@@ -546,7 +541,7 @@ def detail_lines(cfg: Config, info: dict[str, Any], rows: dict[str, RowResult]) 
             f"Contention check, row 2: wall / CPU time = {wall_over_cpu:.2f} (1.00: the process had its core to itself; "
             "above 1: other processes took it; CPU time still rises when a busy sibling shares caches)."
         )
-    for v in ("vec", "vec_cam"):
+    for v in VECTOR_ROWS:
         if v in rows:
             ex = rows[v].extra
             lines.append(
@@ -605,7 +600,7 @@ def build_report(
         "",
         "Notes: 'vs floor' = rows 2/1 and 4/3 on wall-clock steps/s; 'vs floor, CPU' = the same on CPU time per step "
         "(robust to other processes taking the core); 'CPU ms/step' sums this process and, for vector rows, the workers "
-        "(/proc, 10 ms ticks) per env step. 'vector speedup' = rows 5/2 and 6/4 (total steps/s over all envs). "
+        "(/proc, 10 ms ticks) per env step. 'vector speedup' = rows 5/2, 6/4, 7/2, 8/4 (total steps/s over all envs). "
         "For floor rows 'carrying' is the share of repeats still carrying, collision- and warning-free at the end of the window; "
         "for env rows it is the share of timed steps with info['stage'] == 'carrying'. Vector envs autoreset in "
         "NEXT_STEP mode through a wrapper whose reset defaults to task=place; reset steps, if any, are counted as steps.",
@@ -621,7 +616,7 @@ def build_report(
     for name, what in (
         ("env", "one env, no camera, one core"),
         ("env_cam", "one env, camera every step, one core"),
-        ("vec", f"{cfg.num_envs}-env vector, no camera"),
+        ("vec", f"{cfg.num_envs}-env SharedMemoryVectorEnv, no camera"),
     ):
         if name in med:
             lines.append(
@@ -677,9 +672,9 @@ def main(cfg: Config) -> None:
             fr, er = run_pair(cfg, camera, actions, warm, want)
             rows.update({k: v for k, v, w in ((f, fr, want[0]), (e, er, want[1])) if w})
             print(f"[{time.perf_counter() - t0:5.1f} s] {f}/{e} done", file=sys.stderr)
-    for camera, name in ((False, "vec"), (True, "vec_cam")):
+    for name in VECTOR_ROWS:
         if name in cfg.rows:
-            rows[name] = run_vector(cfg, camera, actions, warm)
+            rows[name] = run_vector(cfg, name, actions, warm)
             print(f"[{time.perf_counter() - t0:5.1f} s] {name} done", file=sys.stderr)
     rows = {k: rows[k] for k in ROWS if k in rows}
 

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import os
 import queue
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from hmer_data.collect.worker import THREAD_ENV, ShardWorker, process_main
+from hmer_data.collect.worker import ShardWorker, process_main
+from hmer_data.envs.vector import SINGLE_THREAD_ENV, single_thread_children
 
 Event = tuple[str, int, Any]
 
@@ -58,21 +58,6 @@ class InProcessPool:
         self.worker.close()
 
 
-@contextmanager
-def _child_env(extra: dict[str, str]):
-    """Environment variables the spawned children start with (restored here afterwards)."""
-    old = {k: os.environ.get(k) for k in extra}
-    os.environ.update(extra)
-    try:
-        yield
-    finally:
-        for k, v in old.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-
-
 class ProcessPool:
     """``size`` spawned processes, one inbox each and one shared outbox."""
 
@@ -85,7 +70,7 @@ class ProcessPool:
         self.outbox = ctx.Queue()
         self.inboxes = [ctx.Queue() for _ in range(size)]
         self.procs = []
-        with _child_env({**THREAD_ENV, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}):
+        with single_thread_children({"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}):
             for w in range(size):
                 p = ctx.Process(target=process_main, args=(w, str(out), settings, self.inboxes[w], self.outbox), daemon=True)
                 p.start()
@@ -128,7 +113,7 @@ class RayPool:
         if self.started_ray:
             ray.init(
                 address=os.environ.get("RAY_ADDRESS") or None,
-                runtime_env={"env_vars": {**THREAD_ENV, "MUJOCO_GL": "egl"}},
+                runtime_env={"env_vars": {**SINGLE_THREAD_ENV, "MUJOCO_GL": "egl"}},
                 log_to_driver=False,
             )
         actor = ray.remote(num_cpus=1)(ShardWorker)

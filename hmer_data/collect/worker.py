@@ -17,13 +17,12 @@ from pathlib import Path
 from typing import Any
 
 from hmer_data.collect.shards import ShardPlan, ShardSpec, commit, shards_root, temp_shard_dir
-
-THREAD_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+from hmer_data.envs.vector import SINGLE_THREAD_ENV
 
 
 def pin_threads() -> None:
     """One thread per worker: set before heavy imports where possible, and for torch if loaded."""
-    for k, v in THREAD_ENV.items():
+    for k, v in SINGLE_THREAD_ENV.items():
         os.environ.setdefault(k, v)
     os.environ.setdefault("MUJOCO_GL", "egl")
     if "torch" in sys.modules:

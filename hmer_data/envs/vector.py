@@ -1,0 +1,468 @@
+"""A gymnasium vector env for millisecond steps: one process per core, lock-step via shared memory.
+
+``ForkliftWarehouse-v0`` steps in ~1.1 ms on one core. Behind gymnasium's ``AsyncVectorEnv`` every
+vector step pays a pickled pipe round trip per worker and, on a VM, the wake-up of a halted vCPU:
+together as much as the step itself, so two envs ran *slower* than one (0.78x, ``BENCHMARKS.md``).
+Threads do not help: MuJoCo releases the GIL inside ``mj_step``, but the Python rest of two steps
+started at the same instant then fights over the GIL (1.9 ms per step instead of 1.1). This vector
+env removes both costs:
+
+- **Sub-environment 0 steps in the calling process**, overlapping the workers, so ``num_envs`` envs
+  use ``num_envs`` processes, one per core, and nothing else needs a core during a step.
+- **Actions, observations, rewards and flags travel through shared memory**; the info dict is
+  pickled into a per-worker shared buffer (a pipe carries only what does not fit, and the rare
+  commands: ``reset``, ``call``, ``get_attr``, ``set_attr``, ``close``).
+- **Hand-offs spin for ``spin_s`` seconds before they block** on a semaphore, so a worker that
+  finished its step is still awake when the next action arrives (the vCPU never halts between two
+  steps), and a caller that takes long between steps (a policy update) does not keep the workers
+  burning a core.
+
+Spinning pays only while every process has its own core: the default ``spin_s`` is 0 when
+``num_envs`` exceeds the CPUs this process may use. The API is gymnasium's ``VectorEnv``: batched
+observations, ``_add_info`` infos, the three autoreset modes, ``reset_mask``, ``call``/``get_attr``/
+``set_attr``. Sub-environment factories must pickle (module-level functions or ``functools.partial``
+of them), as for ``AsyncVectorEnv(context="spawn")``::
+
+    envs = SharedMemoryVectorEnv([functools.partial(gym.make, ENV_ID, info="compact")] * 2)
+    obs, info = envs.reset(seed=0)
+    obs, reward, terminated, truncated, info = envs.step(envs.action_space.sample())
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import os
+import pickle
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space, create_shared_memory, read_from_shared_memory
+
+__all__ = ["SINGLE_THREAD_ENV", "SharedMemoryVectorEnv", "single_thread_children"]
+
+SINGLE_THREAD_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+"""Environment of a child process that should use one core: llvmpipe (the software renderer) and the
+BLAS libraries otherwise start a thread per CPU in every process."""
+
+# Control block: one int64 row per sub-environment.
+_REQ, _DONE, _CMD, _STATUS, _INFO_LEN, _WORKER_SLEEPS, _CALLER_SLEEPS, _TERM, _TRUNC = range(9)
+_CTL_WIDTH = 9
+# Commands (``_CMD``); every one but STEP carries its arguments over the pipe.
+_STEP, _RESET, _CALL, _SET_ATTR, _CLOSE = range(5)
+# Status (``_STATUS``) of a finished command.
+_OK, _OK_PIPE, _FAILED = range(3)  # _OK_PIPE: the result (or the step's info) follows on the pipe
+
+_BLOCK_POLL_S = 0.005
+"""While blocked, waiters re-check the flag this often: a wake-up lost between the flag and the
+semaphore costs at most this, never a hang, and a dead peer is noticed within it."""
+
+
+@contextmanager
+def single_thread_children(extra: dict[str, str] | None = None) -> Iterator[None]:
+    """Set :data:`SINGLE_THREAD_ENV` (and ``extra``) while children are spawned; they inherit it."""
+    env = {**SINGLE_THREAD_ENV, **(extra or {})}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _wait(ctl: np.ndarray, field: int, target: int, sleeps: int, sem: Any, spin_s: float, peer_alive: Callable[[], bool]) -> None:
+    """Return once ``ctl[field] >= target``: spin for ``spin_s``, then block on ``sem``."""
+    if ctl[field] >= target:
+        return
+    deadline = time.perf_counter() + spin_s
+    while time.perf_counter() < deadline:
+        if ctl[field] >= target:
+            return
+    ctl[sleeps] = 1
+    try:
+        while ctl[field] < target:
+            sem.acquire(timeout=_BLOCK_POLL_S)
+            if ctl[field] < target and not peer_alive():
+                raise ConnectionError("the other side of a SharedMemoryVectorEnv hand-off has exited")
+    finally:
+        ctl[sleeps] = 0
+
+
+def _post(ctl: np.ndarray, field: int, value: int, sleeps: int, sem: Any) -> None:
+    """Set ``ctl[field] = value`` and wake the waiter if it went to sleep."""
+    ctl[field] = value
+    if ctl[sleeps]:
+        sem.release()
+
+
+class _Autoreset:
+    """One sub-environment's step under an autoreset mode (the same code in the caller and the workers)."""
+
+    def __init__(self, env: gym.Env, mode: AutoresetMode):
+        self.env, self.mode, self.needs_reset = env, mode, False
+
+    def reset(self, seed: int | None, options: dict[str, Any] | None) -> tuple[Any, dict]:
+        self.needs_reset = False
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict]:
+        if self.mode == AutoresetMode.NEXT_STEP and self.needs_reset:
+            obs, info = self.env.reset()
+            self.needs_reset = False
+            return obs, 0.0, False, False, info
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        done = bool(terminated or truncated)
+        if self.mode == AutoresetMode.NEXT_STEP:
+            self.needs_reset = done
+        elif self.mode == AutoresetMode.SAME_STEP and done:
+            final_obs, final_info = obs, info
+            obs, info = self.env.reset()
+            info = {**info, "final_obs": final_obs, "final_info": final_info}
+        return obs, float(reward), bool(terminated), bool(truncated), info
+
+    def call(self, name: str, args: tuple, kwargs: dict) -> Any:
+        attr = self.env.get_wrapper_attr(name)
+        return attr(*args, **kwargs) if callable(attr) else attr
+
+    def set_attr(self, name: str, value: Any) -> None:
+        self.env.set_wrapper_attr(name, value)
+
+
+def _worker_main(index: int, env_fn: Callable[[], gym.Env], mode: AutoresetMode, conn: Any, shm: dict[str, Any], spin_s: float) -> None:
+    """A worker process: build the env, report its spaces, then serve commands until CLOSE."""
+    parent = os.getppid()
+    sems = shm["worker_sems"][index], shm["caller_sems"][index]
+    try:
+        env = env_fn()
+        conn.send((True, (env.observation_space, env.action_space, dict(env.metadata))))
+    except BaseException as e:  # noqa: BLE001 -- reported to the caller, which raises it
+        conn.send((False, e))
+        return
+    obs_space, n = env.observation_space, shm["num_envs"]
+    runner = _Autoreset(env, mode)
+    ctl = np.frombuffer(shm["ctl"], dtype=np.int64).reshape(n, _CTL_WIDTH)[index]
+    actions = read_from_shared_memory(env.action_space, shm["actions"], n)
+    obs_view = read_from_shared_memory(obs_space, shm["obs"], n)
+    rewards = np.frombuffer(shm["rewards"], dtype=np.float64)
+    info_buf = np.frombuffer(shm["info"], dtype=np.uint8).reshape(n, -1)[index]
+    seq = 0
+    while True:
+        seq += 1
+        _wait(ctl, _REQ, seq, _WORKER_SLEEPS, sems[0], spin_s, lambda: os.getppid() == parent)
+        cmd, status, result = int(ctl[_CMD]), _OK, None
+        try:
+            if cmd == _STEP:
+                action = _row(actions, index)
+                obs, rewards[index], term, trunc, info = runner.step(action)
+                ctl[_TERM], ctl[_TRUNC] = term, trunc
+                _put(obs_view, index, obs)
+                data = pickle.dumps(info, protocol=pickle.HIGHEST_PROTOCOL)
+                if len(data) <= len(info_buf):
+                    info_buf[: len(data)] = np.frombuffer(data, dtype=np.uint8)
+                    ctl[_INFO_LEN] = len(data)
+                else:
+                    status, result = _OK_PIPE, info
+            else:
+                args = conn.recv()
+                result = {_RESET: runner.reset, _CALL: runner.call, _SET_ATTR: runner.set_attr, _CLOSE: lambda: env.close()}[cmd](*args)
+                status = _OK_PIPE
+        except BaseException as e:  # noqa: BLE001
+            status, result = _FAILED, e
+        ctl[_STATUS] = status
+        # Post before a pipe send: a result larger than the pipe's buffer would otherwise block
+        # the worker until the caller reads, while the caller waits for the post.
+        _post(ctl, _DONE, seq, _CALLER_SLEEPS, sems[1])
+        if status != _OK:
+            conn.send(result)
+        if cmd == _CLOSE:
+            return
+
+
+# The batched structures below are the numpy views that ``read_from_shared_memory`` returns (dicts
+# and tuples of arrays with a leading env axis); gymnasium's generic writers re-wrap the buffer on
+# every call, which costs more than the copy on a millisecond step.
+def _put(batched: Any, index: int, value: Any) -> None:
+    """Write one sub-environment's ``value`` into row ``index`` of ``batched``."""
+    if isinstance(batched, dict):
+        for k, v in batched.items():
+            _put(v, index, value[k])
+    elif isinstance(batched, tuple):
+        for b, v in zip(batched, value, strict=True):
+            _put(b, index, v)
+    else:
+        batched[index] = value
+
+
+def _assign(batched: Any, value: Any) -> None:
+    """Copy a whole batch ``value`` into ``batched``."""
+    if isinstance(batched, dict):
+        for k, v in batched.items():
+            _assign(v, value[k])
+    elif isinstance(batched, tuple):
+        for b, v in zip(batched, value, strict=True):
+            _assign(b, v)
+    else:
+        np.copyto(batched, value, casting="same_kind")
+
+
+def _copy(batched: Any) -> Any:
+    if isinstance(batched, dict):
+        return {k: _copy(v) for k, v in batched.items()}
+    if isinstance(batched, tuple):
+        return tuple(_copy(v) for v in batched)
+    return batched.copy()
+
+
+def _row(batched: Any, index: int) -> Any:
+    """A copy of row ``index`` of a batched (dict / tuple / array) structure in shared memory."""
+    if isinstance(batched, dict):
+        return {k: _row(v, index) for k, v in batched.items()}
+    if isinstance(batched, tuple):
+        return tuple(_row(v, index) for v in batched)
+    return np.array(batched[index])
+
+
+class SharedMemoryVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` copies of an env in lock-step: env 0 here, each other one in a spawned process.
+
+    Args:
+        env_fns: one factory per sub-environment; ``env_fns[0]`` runs here, the rest in workers
+            (so they must pickle).
+        copy: return copies of the batched observations (otherwise views that the next step overwrites).
+        autoreset_mode: gymnasium's autoreset mode (``NEXT_STEP`` by default, as in gymnasium 1.x).
+        spin_s: how long a hand-off busy-waits before it blocks [s]; ``None``: 2 ms if every process
+            has a core of its own (``num_envs`` <= usable CPUs), else 0.
+        info_bytes: shared buffer per worker for the pickled info dict of a step; a larger info goes
+            over the pipe (slower, still correct).
+        worker_env: environment variables for the worker processes (default :data:`SINGLE_THREAD_ENV`).
+    """
+
+    def __init__(
+        self,
+        env_fns: Sequence[Callable[[], gym.Env]],
+        copy: bool = True,
+        autoreset_mode: str | AutoresetMode = AutoresetMode.NEXT_STEP,
+        spin_s: float | None = None,
+        info_bytes: int = 1 << 16,
+        worker_env: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__()
+        if len(env_fns) == 0:
+            raise ValueError("SharedMemoryVectorEnv needs at least one env factory")
+        if spin_s is not None and spin_s < 0:
+            raise ValueError(f"spin_s must be >= 0, got {spin_s}")
+        self.num_envs = n = len(env_fns)
+        self.copy = copy
+        self.autoreset_mode = AutoresetMode(autoreset_mode)
+        self.spin_s = (0.002 if n <= len(os.sched_getaffinity(0)) else 0.0) if spin_s is None else float(spin_s)
+        self._procs: list[Any] = []
+        self._conns: list[Any] = []
+        self._local = _Autoreset(env_fns[0](), self.autoreset_mode)
+        env0 = self._local.env
+        self.single_observation_space, self.single_action_space = env0.observation_space, env0.action_space
+        self.observation_space = batch_space(self.single_observation_space, n)
+        self.action_space = batch_space(self.single_action_space, n)
+        self.metadata = {**env0.metadata, "autoreset_mode": self.autoreset_mode}
+        self.render_mode = env0.render_mode
+
+        ctx = mp.get_context("spawn")
+        self._shm = {
+            "num_envs": n,
+            "obs": create_shared_memory(self.single_observation_space, n, ctx),
+            "actions": create_shared_memory(self.single_action_space, n, ctx),
+            "rewards": ctx.RawArray("d", n),
+            "ctl": ctx.RawArray("q", n * _CTL_WIDTH),
+            "info": ctx.RawArray("B", n * info_bytes),
+            "worker_sems": [ctx.Semaphore(0) for _ in range(n)],
+            "caller_sems": [ctx.Semaphore(0) for _ in range(n)],
+        }
+        self._ctl = np.frombuffer(self._shm["ctl"], dtype=np.int64).reshape(n, _CTL_WIDTH)
+        self._rewards = np.frombuffer(self._shm["rewards"], dtype=np.float64)
+        self._info = np.frombuffer(self._shm["info"], dtype=np.uint8).reshape(n, -1)
+        self._obs = read_from_shared_memory(self.single_observation_space, self._shm["obs"], n)
+        self._actions = read_from_shared_memory(self.single_action_space, self._shm["actions"], n)
+        self._seq = [0] * n
+        try:
+            with single_thread_children(worker_env):
+                for i in range(1, n):
+                    ours, theirs = ctx.Pipe()
+                    p = ctx.Process(
+                        target=_worker_main,
+                        args=(i, env_fns[i], self.autoreset_mode, theirs, self._shm, self.spin_s),
+                        name=f"SharedMemoryVectorEnv-{i}",
+                        daemon=True,
+                    )
+                    p.start()
+                    theirs.close()
+                    self._procs.append(p)
+                    self._conns.append(ours)
+            for i, conn in enumerate(self._conns, start=1):
+                ok, result = conn.recv()
+                if not ok:
+                    raise RuntimeError(f"sub-environment {i} failed to build: {result!r}") from result
+                if result[0] != self.single_observation_space or result[1] != self.single_action_space:
+                    raise RuntimeError(f"sub-environment {i} has other observation or action spaces than sub-environment 0")
+        except BaseException:
+            self._kill()
+            self._local.env.close()
+            raise
+
+    @property
+    def worker_pids(self) -> tuple[int, ...]:
+        """Process ids of the workers that run sub-environments 1..num_envs-1."""
+        return tuple(p.pid for p in self._procs)
+
+    # -- hand-offs ----------------------------------------------------------------------------------
+    def _request(self, i: int, cmd: int, args: tuple | None = None) -> None:
+        """Start command ``cmd`` on worker ``i`` (``i >= 1``)."""
+        if args is not None:
+            self._conns[i - 1].send(args)
+        self._seq[i] += 1
+        self._ctl[i, _CMD] = cmd
+        _post(self._ctl[i], _REQ, self._seq[i], _WORKER_SLEEPS, self._shm["worker_sems"][i])
+
+    def _finish(self, indices: Sequence[int], what: str) -> dict[int, tuple[int, Any]]:
+        """Wait for the current command of every worker in ``indices``.
+
+        Returns ``{i: (status, result from the pipe or None)}``. Every worker is drained before the
+        first failure is raised, so that no reply is left behind for the next command.
+        """
+        out: dict[int, tuple[int, Any]] = {}
+        failures: list[RuntimeError] = []
+        for i in indices:
+            proc = self._procs[i - 1]
+            try:
+                _wait(self._ctl[i], _DONE, self._seq[i], _CALLER_SLEEPS, self._shm["caller_sems"][i], self.spin_s, proc.is_alive)
+            except ConnectionError:
+                failures.append(RuntimeError(f"sub-environment {i}'s worker exited (exit code {proc.exitcode}) during {what}"))
+                continue
+            status = int(self._ctl[i, _STATUS])
+            result = self._conns[i - 1].recv() if status != _OK else None
+            if status == _FAILED:
+                err = RuntimeError(f"sub-environment {i} raised during {what}: {result!r}")
+                err.__cause__ = result
+                failures.append(err)
+            out[i] = status, result
+        if failures:
+            raise failures[0]
+        return out
+
+    def _check_open(self) -> None:
+        if self.closed:
+            raise RuntimeError("SharedMemoryVectorEnv is closed")
+
+    # -- VectorEnv API ------------------------------------------------------------------------------
+    def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """Step every sub-environment with its row of ``actions``; autoreset as ``autoreset_mode`` says."""
+        self._check_open()
+        _assign(self._actions, actions)
+        for i in range(1, self.num_envs):
+            self._request(i, _STEP)
+        obs0, reward0, term0, trunc0, info0 = self._local.step(_row(self._actions, 0))  # overlaps the workers
+        _put(self._obs, 0, obs0)
+        self._rewards[0], self._ctl[0, _TERM], self._ctl[0, _TRUNC] = reward0, term0, trunc0
+        infos = self._add_info({}, info0, 0)
+        for i, (status, piped) in self._finish(range(1, self.num_envs), "step").items():
+            info = pickle.loads(self._info[i, : self._ctl[i, _INFO_LEN]].tobytes()) if status == _OK else piped
+            infos = self._add_info(infos, info, i)
+        return (
+            self._observations(),
+            self._rewards.copy(),
+            self._ctl[:, _TERM].astype(bool),
+            self._ctl[:, _TRUNC].astype(bool),
+            infos,
+        )
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset every sub-environment (or those in ``options["reset_mask"]``); seeds as ``SyncVectorEnv``."""
+        self._check_open()
+        if seed is None:
+            seeds: list[int | None] = [None] * self.num_envs
+        elif isinstance(seed, int | np.integer):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"got {len(seeds)} seeds for num_envs={self.num_envs}")
+        options = dict(options) if options is not None else None
+        mask = np.ones(self.num_envs, dtype=bool)
+        if options is not None and "reset_mask" in options:
+            mask = np.asarray(options.pop("reset_mask"))
+            if mask.shape != (self.num_envs,) or mask.dtype != np.bool_ or not mask.any():
+                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},) with a True")
+        idx = [int(i) for i in np.flatnonzero(mask)]
+        for i in idx[1:] if idx[0] == 0 else idx:
+            self._request(i, _RESET, (seeds[i], options))
+        results = {}
+        if idx[0] == 0:
+            results[0] = self._local.reset(seeds[0], options)
+        results.update({i: r for i, (_, r) in self._finish([i for i in idx if i], "reset").items()})
+        infos: dict[str, Any] = {}
+        for i in idx:
+            obs, info = results[i]
+            _put(self._obs, i, obs)
+            self._ctl[i, _TERM] = self._ctl[i, _TRUNC] = 0
+            infos = self._add_info(infos, info, i)
+        return self._observations(), infos
+
+    def _observations(self) -> Any:
+        return _copy(self._obs) if self.copy else self._obs
+
+    def _all(self, cmd: int, per_env: Sequence[tuple], local: Callable[..., Any], what: str) -> tuple[Any, ...]:
+        self._check_open()
+        for i in range(1, self.num_envs):
+            self._request(i, cmd, per_env[i])
+        first = local(*per_env[0])
+        rest = self._finish(range(1, self.num_envs), what)
+        return (first, *(rest[i][1] for i in range(1, self.num_envs)))
+
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        """Call ``name`` (or read it, if not callable) on every sub-environment."""
+        return self._all(_CALL, [(name, args, kwargs)] * self.num_envs, self._local.call, f"call({name!r})")
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        """``name`` of every sub-environment."""
+        return self.call(name)
+
+    def set_attr(self, name: str, values: list[Any] | tuple[Any, ...] | Any) -> None:
+        """Set ``name`` on every sub-environment (one value for all, or one per env)."""
+        if not isinstance(values, list | tuple):
+            values = [values] * self.num_envs
+        if len(values) != self.num_envs:
+            raise ValueError(f"got {len(values)} values for num_envs={self.num_envs}")
+        self._all(_SET_ATTR, [(name, v) for v in values], self._local.set_attr, f"set_attr({name!r})")
+
+    def render(self) -> tuple[Any, ...] | None:
+        """Every sub-environment's ``render()``."""
+        return self.call("render")
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Close every sub-environment and stop the workers."""
+        try:
+            alive = [i for i, p in enumerate(self._procs, start=1) if p.is_alive()]
+            for i in alive:
+                self._request(i, _CLOSE, ())
+            with contextlib.suppress(RuntimeError):  # a worker that failed to close is stopped below
+                self._finish(alive, "close")
+            self._local.env.close()
+        finally:
+            self._kill(grace_s=5.0)
+
+    def _kill(self, grace_s: float = 0.0) -> None:
+        for p in self._procs:
+            p.join(timeout=grace_s)
+            if p.is_alive():
+                p.terminate()
+                p.join(timeout=5)
+        for c in self._conns:
+            c.close()
+        self._procs, self._conns = [], []

@@ -1,0 +1,142 @@
+"""``SharedMemoryVectorEnv``: the batches of gymnasium's ``SyncVectorEnv``, and errors, not hangs."""
+
+from __future__ import annotations
+
+import functools
+import os
+import signal
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from hmer_data.envs import ENV_ID, EnvConfig
+from hmer_data.envs.vector import SharedMemoryVectorEnv
+
+EPISODE_STEPS = 25
+"""Short episodes, so that a 60-step rollout truncates and autoresets every env twice."""
+
+
+def short_env(**overrides) -> gym.Env:
+    """A module-level factory (it has to pickle into the spawned workers)."""
+    return gym.make(ENV_ID, config=EnvConfig(max_episode_steps=EPISODE_STEPS, **overrides))
+
+
+class FailsAtStep(gym.Wrapper):
+    """Raises on its ``n``-th step."""
+
+    def __init__(self, env: gym.Env, n: int):
+        super().__init__(env)
+        self.n, self.count = n, 0
+
+    def step(self, action):
+        self.count += 1
+        if self.count == self.n:
+            raise ValueError(f"step {self.n} fails on purpose")
+        return self.env.step(action)
+
+
+def failing_env(n: int) -> gym.Env:
+    return FailsAtStep(short_env(), n)
+
+
+def broken_env() -> gym.Env:
+    raise OSError("this factory cannot build its env")
+
+
+def rollout(envs: gym.vector.VectorEnv, steps: int, seed: int) -> list:
+    """reset + ``steps`` steps of fixed pseudo-random actions; every return value, in order."""
+    rng = np.random.default_rng(seed)
+    out = [envs.reset(seed=seed)]
+    for _ in range(steps):
+        a = rng.uniform(-1.0, 1.0, (envs.num_envs, 4)).astype(np.float32)
+        a[:, 0] *= 0.3  # stay clear of the racks for most of an episode
+        out.append(envs.step(a))
+    return out
+
+
+@pytest.mark.parametrize(
+    ("spin_s", "info_bytes"),
+    [(None, 1 << 16), (0.0, 16)],
+    ids=["spin-then-block, info in shared memory", "block at once, info over the pipe"],
+)
+def test_same_batches_as_sync_vector_env(spin_s, info_bytes):
+    fns = [short_env] * 2
+    sync = gym.vector.SyncVectorEnv(fns)
+    shm = SharedMemoryVectorEnv(fns, spin_s=spin_s, info_bytes=info_bytes)
+    try:
+        assert shm.observation_space == sync.observation_space
+        assert shm.action_space == sync.action_space
+        expected, got = rollout(sync, 60, seed=3), rollout(shm, 60, seed=3)
+    finally:
+        sync.close()
+        shm.close()
+    truncations = np.sum([r[3] for r in expected[1:]], axis=0)
+    assert (truncations >= 2).all(), "the rollout must cross autoresets in every env"
+    for t, (e, g) in enumerate(zip(expected, got, strict=True)):
+        np.testing.assert_equal(g, e, err_msg=f"return {t} differs")
+
+
+def test_camera_frames_match_sync_vector_env():
+    fns = [functools.partial(short_env, camera=True, camera_always=True)] * 2
+    sync, shm = gym.vector.SyncVectorEnv(fns), SharedMemoryVectorEnv(fns)
+    try:
+        expected, got = rollout(sync, 5, seed=11), rollout(shm, 5, seed=11)
+    finally:
+        sync.close()
+        shm.close()
+    key = "observation.images.front"
+    assert expected[-1][0][key].any(), "frames must not be blank"
+    for e, g in zip(expected, got, strict=True):
+        np.testing.assert_array_equal(g[0][key], e[0][key])
+
+
+def test_reset_mask_and_attributes():
+    envs = SharedMemoryVectorEnv([short_env] * 2)
+    try:
+        obs, _ = envs.reset(seed=0)
+        envs.step(np.zeros((2, 4), np.float32))
+        before = envs.step(np.zeros((2, 4), np.float32))[0]
+        after, info = envs.reset(seed=[None, 7], options={"reset_mask": np.array([False, True])})
+        for k in obs:
+            np.testing.assert_array_equal(after[k][0], before[k][0])  # env 0 untouched
+        assert list(info["_stage"]) == [False, True]
+        assert envs.get_attr("spec")[1].id == ENV_ID
+        envs.set_attr("tag", [10, 20])
+        assert envs.get_attr("tag") == (10, 20)
+        states = envs.call("get_handover_state")
+        assert len(states) == 2 and not np.array_equal(states[0]["physics"], states[1]["physics"])
+    finally:
+        envs.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        envs.step(np.zeros((2, 4), np.float32))
+
+
+def test_a_failing_step_names_its_sub_environment():
+    envs = SharedMemoryVectorEnv([short_env, functools.partial(failing_env, 3)])
+    try:
+        envs.reset(seed=0)
+        envs.step(np.zeros((2, 4), np.float32))
+        envs.step(np.zeros((2, 4), np.float32))
+        with pytest.raises(RuntimeError, match=r"sub-environment 1 raised during step: ValueError.*on purpose"):
+            envs.step(np.zeros((2, 4), np.float32))
+        envs.step(np.zeros((2, 4), np.float32))  # the worker survives its env's exception
+    finally:
+        envs.close()
+
+
+def test_a_dead_worker_raises_instead_of_hanging():
+    envs = SharedMemoryVectorEnv([short_env] * 2)
+    try:
+        envs.reset(seed=0)
+        os.kill(envs.worker_pids[0], signal.SIGKILL)
+        with pytest.raises(RuntimeError, match="sub-environment 1's worker exited"):
+            for _ in range(100):
+                envs.step(np.zeros((2, 4), np.float32))
+    finally:
+        envs.close()
+
+
+def test_a_factory_that_fails_is_reported():
+    with pytest.raises(RuntimeError, match="sub-environment 1 failed to build"):
+        SharedMemoryVectorEnv([short_env, broken_env])
