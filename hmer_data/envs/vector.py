@@ -79,6 +79,10 @@ def single_thread_children(extra: dict[str, str] | None = None) -> Iterator[None
                 os.environ[k] = v
 
 
+def _usable_cpus() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def _wait(ctl: np.ndarray, field: int, target: int, sleeps: int, sem: Any, spin_s: float, peer_alive: Callable[[], bool]) -> None:
     """Return once ``ctl[field] >= target``: spin for ``spin_s``, then block on ``sem``."""
     if ctl[field] >= target:
@@ -157,7 +161,11 @@ def _worker_main(index: int, env_fn: Callable[[], gym.Env], mode: AutoresetMode,
     seq = 0
     while True:
         seq += 1
-        _wait(ctl, _REQ, seq, _WORKER_SLEEPS, sems[0], spin_s, lambda: os.getppid() == parent)
+        try:
+            _wait(ctl, _REQ, seq, _WORKER_SLEEPS, sems[0], spin_s, lambda: os.getppid() == parent)
+        except ConnectionError:  # the caller died without closing: nobody is left to serve
+            env.close()
+            return
         cmd, status, result = int(ctl[_CMD]), _OK, None
         try:
             if cmd == _STEP:
@@ -263,7 +271,7 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
         self.num_envs = n = len(env_fns)
         self.copy = copy
         self.autoreset_mode = AutoresetMode(autoreset_mode)
-        self.spin_s = (0.002 if n <= len(os.sched_getaffinity(0)) else 0.0) if spin_s is None else float(spin_s)
+        self.spin_s = (0.002 if n <= _usable_cpus() else 0.0) if spin_s is None else float(spin_s)
         self._procs: list[Any] = []
         self._conns: list[Any] = []
         self._local = _Autoreset(env_fns[0](), self.autoreset_mode)
