@@ -319,3 +319,29 @@ def test_transport_subtask_starts_loaded_and_the_rule_based_navigator_delivers()
     finally:
         subtasks._w.pop("env").close()
     assert result["success"] and result["skill_status"] == "done" and result["steps"] > 0
+
+
+def test_subtasks_cli_writes_its_outputs_and_refuses_bad_input(tmp_path):
+    """``python -m hmer_data.eval.subtasks`` in a subprocess: outputs beside the resolved config,
+    a one-line error for a missing checkpoint folder and for an output folder already used."""
+    import json
+    import subprocess
+    import sys
+
+    cli = [sys.executable, "-m", "hmer_data.eval.subtasks"]
+    out = tmp_path / "sub"
+    args = ["--methods", "rule-based", "--tasks", "place", "--episodes", "2", "--split", "tuning", "--workers", "1", "--out", str(out)]
+    done = subprocess.run([*cli, *args], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads((out / "subtasks.json").read_text())["summary"]["rule-based"]
+    assert list(summary) == ["place"] and summary["place"]["episodes"] == 2
+    assert sum(summary["place"]["outcomes"].values()) == 2
+    config = json.loads((out / "config.json").read_text())
+    assert config["config"]["tasks"] == ["place"] and config["seeds"] == [TUNING.start, TUNING.start + 1]
+    assert "| place | rule-based |" in (out / "table.md").read_text()
+
+    again = subprocess.run([*cli, *args], capture_output=True, text=True, timeout=120)
+    assert again.returncode == 2 and "not empty" in again.stderr
+    no_ckpt = subprocess.run([*cli, "--methods", "bc", "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+    assert no_ckpt.returncode == 2 and "needs --checkpoints" in no_ckpt.stderr
+    assert not (tmp_path / "x").exists()

@@ -14,24 +14,27 @@ approach pose. An episode succeeds when the expert reaches its sub-goal without 
 - pick: the load is lifted and clamped (stage ``carrying``);
 - place: the env's own success (the load released in the slot within tolerance).
 
-Writes ``subtasks.json`` and prints a markdown table (success rate with Wilson 95% interval,
-collisions, mean steps).
+Writes ``subtasks.json``, ``table.md`` (success rate with Wilson 95% interval, collisions, mean
+steps, how the skill ended) and the resolved ``config.json`` into ``--out``, and prints the table.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import multiprocessing as mp
 import os
+import sys
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+import tyro
 from tqdm import tqdm
 
 from hmer_data.eval.seeds import evaluation_seeds, tuning_seeds
 from hmer_data.eval.stats import wilson_interval
+from hmer_data.provenance import provenance
 
 TASKS = ("nav", "transport", "pick", "place")
 GOAL_OF = {"nav": "pick_approach", "transport": "slot_approach", "pick": None, "place": None}
@@ -175,31 +178,91 @@ def summarise(results: list[dict]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description="Each expert alone on its sub-task resets: rule-based against BC.")
-    ap.add_argument("--checkpoints", type=Path, required=True, help="folder with {nav,pick,place}/best from hmer-train-bc")
-    ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--split", choices=["evaluation", "tuning"], default="evaluation")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--methods", nargs="+", default=["rule-based", "bc"])
-    ap.add_argument("--out", type=Path, default=None, help="write subtasks.json here")
-    a = ap.parse_args()
-    seeds = (evaluation_seeds if a.split == "evaluation" else tuning_seeds)(a.episodes)
-    summary = {m: summarise(run(m, seeds, str(a.checkpoints), a.workers)) for m in a.methods}
-    print(f"\nSub-task resets, {a.episodes} {a.split} seeds each\n")
-    print("| expert | method | success | 95% CI | collisions | mean steps | how the skill ended |")
-    print("|---|---|---|---|---|---|---|")
-    for task in TASKS:
-        for m in a.methods:
+@dataclass
+class SubtaskConfig:
+    """Each expert alone on its sub-task resets: rule-based against BC, on the same seeds."""
+
+    checkpoints: Path | None = None
+    """Folder of hmer-train-bc outputs, DIR/{nav,pick,place}/best (needed for method bc)."""
+    episodes: int = 50
+    """Seeds per sub-task and method."""
+    split: Literal["evaluation", "tuning"] = "evaluation"
+    """Which shipped scenario list the seeds come from."""
+    workers: int = max(1, min(2, os.cpu_count() or 1))
+    """Processes running episodes in parallel."""
+    methods: tuple[Literal["rule-based", "bc"], ...] = ("rule-based", "bc")
+    """Which experts: the rule-based skills, the BC policies, or both."""
+    tasks: tuple[Literal["nav", "transport", "pick", "place"], ...] = TASKS
+    """Which sub-tasks."""
+    out: Path = Path("reports/subtasks")
+    """Output folder; refused if it exists and is not empty, unless --force."""
+    force: bool = False
+    """Allow writing into a non-empty output folder (files with the same names are replaced)."""
+
+    def __post_init__(self) -> None:
+        if self.episodes <= 0:
+            raise ValueError("--episodes must be positive")
+        if self.workers <= 0:
+            raise ValueError("--workers must be positive")
+        if not self.methods or len(set(self.methods)) != len(self.methods):
+            raise ValueError("--methods: one or more, each once")
+        if not self.tasks or len(set(self.tasks)) != len(self.tasks):
+            raise ValueError("--tasks: one or more, each once")
+        if "bc" in self.methods:
+            if self.checkpoints is None:
+                raise ValueError("method bc needs --checkpoints (a folder of hmer-train-bc outputs)")
+            from hmer_data.policies.skill import policy_dir
+
+            # Checked here: a policy missing inside a worker process would only surface there.
+            for kind in ("nav", "pick", "place"):
+                try:
+                    policy_dir(self.checkpoints, kind)
+                except FileNotFoundError as e:
+                    raise ValueError(str(e)) from None
+
+
+def table_markdown(summary: dict[str, dict[str, dict[str, Any]]], methods: tuple[str, ...], tasks: tuple[str, ...]) -> str:
+    lines = [
+        "| expert | method | success | 95% CI | collisions | mean steps | how the skill ended |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for task in tasks:
+        for m in methods:
             s = summary[m][task]
             lo, hi = s["success_ci95"]
-            print(
+            lines.append(
                 f"| {task} | {m} | {s['success_rate']:.1%} | [{lo:.1%}, {hi:.1%}] | {s['collision_rate']:.1%} | {s['mean_steps']:.0f} | "
                 f"{', '.join(f'{k} {v}' for k, v in s['outcomes'].items())} |"
             )
-    if a.out is not None:
-        a.out.mkdir(parents=True, exist_ok=True)
-        (a.out / "subtasks.json").write_text(json.dumps({"split": a.split, "episodes": a.episodes, "summary": summary}, indent=2))
+    return "\n".join(lines) + "\n"
+
+
+def evaluate_subtasks(cfg: SubtaskConfig) -> dict[str, Any]:
+    """Run every method on every sub-task and write the outputs; returns the summary per method."""
+    out = cfg.out
+    if out.exists() and any(out.iterdir()) and not cfg.force:
+        raise FileExistsError(f"{out} exists and is not empty; choose another --out or pass --force")
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = (evaluation_seeds if cfg.split == "evaluation" else tuning_seeds)(cfg.episodes)
+    (out / "config.json").write_text(
+        json.dumps({"config": asdict(cfg), "seeds": [seeds[0], seeds[-1]], "provenance": provenance()}, indent=2, default=str)
+    )
+    ckpt = None if cfg.checkpoints is None else str(cfg.checkpoints)
+    summary = {m: summarise(run(m, seeds, ckpt, cfg.workers, cfg.tasks)) for m in cfg.methods}
+    doc = {"split": cfg.split, "episodes": cfg.episodes, "summary": summary}
+    (out / "subtasks.json").write_text(json.dumps(doc, indent=2))
+    table = f"Sub-task resets, {cfg.episodes} {cfg.split} seeds each\n\n" + table_markdown(summary, cfg.methods, cfg.tasks)
+    (out / "table.md").write_text(table)
+    print(f"\n{table}")
+    return doc
+
+
+def main() -> None:
+    try:
+        evaluate_subtasks(tyro.cli(SubtaskConfig))
+    except (ValueError, FileExistsError, FileNotFoundError) as e:
+        print(f"hmer_data.eval.subtasks: error: {e}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":
