@@ -104,6 +104,9 @@ def test_reset_mask_and_attributes():
         assert envs.get_attr("spec")[1].id == ENV_ID
         envs.set_attr("tag", [10, 20])
         assert envs.get_attr("tag") == (10, 20)
+        with pytest.raises(RuntimeError, match="sub-environment 1 raised during get_attr.*does not pickle"):
+            envs.get_attr("get_handover_state")  # read, not called: a bound method of an env in another process
+        assert envs.get_attr("tag") == (10, 20)  # the worker survives a result that does not pickle
         states = envs.call("get_handover_state")
         assert len(states) == 2 and not np.array_equal(states[0]["physics"], states[1]["physics"])
     finally:

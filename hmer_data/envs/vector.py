@@ -54,7 +54,7 @@ BLAS libraries otherwise start a thread per CPU in every process."""
 _REQ, _DONE, _CMD, _STATUS, _INFO_LEN, _WORKER_SLEEPS, _CALLER_SLEEPS, _TERM, _TRUNC = range(9)
 _CTL_WIDTH = 9
 # Commands (``_CMD``); every one but STEP carries its arguments over the pipe.
-_STEP, _RESET, _CALL, _SET_ATTR, _CLOSE = range(5)
+_STEP, _RESET, _CALL, _GET_ATTR, _SET_ATTR, _CLOSE = range(6)
 # Status (``_STATUS``) of a finished command.
 _OK, _OK_PIPE, _FAILED = range(3)  # _OK_PIPE: the result (or the step's info) follows on the pipe
 
@@ -91,6 +91,8 @@ def _wait(ctl: np.ndarray, field: int, target: int, sleeps: int, sem: Any, spin_
     while time.perf_counter() < deadline:
         if ctl[field] >= target:
             return
+        # On a 2-vCPU VM a bare spin loop slowed an env stepping on the other vCPU by 10%, one that yields by 5%.
+        os.sched_yield()
     ctl[sleeps] = 1
     try:
         while ctl[field] < target:
@@ -137,6 +139,9 @@ class _Autoreset:
         attr = self.env.get_wrapper_attr(name)
         return attr(*args, **kwargs) if callable(attr) else attr
 
+    def get_attr(self, name: str) -> Any:
+        return self.env.get_wrapper_attr(name)
+
     def set_attr(self, name: str, value: Any) -> None:
         self.env.set_wrapper_attr(name, value)
 
@@ -181,62 +186,55 @@ def _worker_main(index: int, env_fn: Callable[[], gym.Env], mode: AutoresetMode,
                     status, result = _OK_PIPE, info
             else:
                 args = conn.recv()
-                result = {_RESET: runner.reset, _CALL: runner.call, _SET_ATTR: runner.set_attr, _CLOSE: lambda: env.close()}[cmd](*args)
+                handler = {
+                    _RESET: runner.reset,
+                    _CALL: runner.call,
+                    _GET_ATTR: runner.get_attr,
+                    _SET_ATTR: runner.set_attr,
+                    _CLOSE: env.close,
+                }
+                result = handler[cmd](*args)
                 status = _OK_PIPE
         except BaseException as e:  # noqa: BLE001
             status, result = _FAILED, e
+        payload = b""
+        if status != _OK:  # pickled here, so that a result that does not pickle is reported, not fatal
+            try:
+                payload = pickle.dumps(result, protocol=pickle.HIGHEST_PROTOCOL)
+            except Exception as e:  # noqa: BLE001
+                status, payload = _FAILED, pickle.dumps(RuntimeError(f"its result does not pickle: {e!r}"))
         ctl[_STATUS] = status
         # Post before a pipe send: a result larger than the pipe's buffer would otherwise block
         # the worker until the caller reads, while the caller waits for the post.
         _post(ctl, _DONE, seq, _CALLER_SLEEPS, sems[1])
         if status != _OK:
-            conn.send(result)
+            conn.send_bytes(payload)
         if cmd == _CLOSE:
             return
 
 
-# The batched structures below are the numpy views that ``read_from_shared_memory`` returns (dicts
-# and tuples of arrays with a leading env axis); gymnasium's generic writers re-wrap the buffer on
-# every call, which costs more than the copy on a millisecond step.
+def _map(fn: Callable[..., Any], batched: Any, *others: Any) -> Any:
+    """``fn`` over the arrays of a batched structure (and the matching parts of ``others``).
+
+    The batched structures are the numpy views that ``read_from_shared_memory`` returns: dicts and
+    tuples of arrays with a leading env axis. gymnasium's generic readers and writers re-wrap the
+    buffer on every call, which costs more than the copy itself on a millisecond step.
+    """
+    if isinstance(batched, dict):
+        return {k: _map(fn, v, *(o[k] for o in others)) for k, v in batched.items()}
+    if isinstance(batched, tuple):
+        return tuple(_map(fn, *parts) for parts in zip(batched, *others, strict=True))
+    return fn(batched, *others)
+
+
 def _put(batched: Any, index: int, value: Any) -> None:
     """Write one sub-environment's ``value`` into row ``index`` of ``batched``."""
-    if isinstance(batched, dict):
-        for k, v in batched.items():
-            _put(v, index, value[k])
-    elif isinstance(batched, tuple):
-        for b, v in zip(batched, value, strict=True):
-            _put(b, index, v)
-    else:
-        batched[index] = value
-
-
-def _assign(batched: Any, value: Any) -> None:
-    """Copy a whole batch ``value`` into ``batched``."""
-    if isinstance(batched, dict):
-        for k, v in batched.items():
-            _assign(v, value[k])
-    elif isinstance(batched, tuple):
-        for b, v in zip(batched, value, strict=True):
-            _assign(b, v)
-    else:
-        np.copyto(batched, value, casting="same_kind")
-
-
-def _copy(batched: Any) -> Any:
-    if isinstance(batched, dict):
-        return {k: _copy(v) for k, v in batched.items()}
-    if isinstance(batched, tuple):
-        return tuple(_copy(v) for v in batched)
-    return batched.copy()
+    _map(lambda b, v: b.__setitem__(index, v), batched, value)
 
 
 def _row(batched: Any, index: int) -> Any:
-    """A copy of row ``index`` of a batched (dict / tuple / array) structure in shared memory."""
-    if isinstance(batched, dict):
-        return {k: _row(v, index) for k, v in batched.items()}
-    if isinstance(batched, tuple):
-        return tuple(_row(v, index) for v in batched)
-    return np.array(batched[index])
+    """A copy of row ``index`` of ``batched``."""
+    return _map(lambda b: np.array(b[index]), batched)
 
 
 class SharedMemoryVectorEnv(gym.vector.VectorEnv):
@@ -354,7 +352,7 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
                 failures.append(RuntimeError(f"sub-environment {i}'s worker exited (exit code {proc.exitcode}) during {what}"))
                 continue
             status = int(self._ctl[i, _STATUS])
-            result = self._conns[i - 1].recv() if status != _OK else None
+            result = pickle.loads(self._conns[i - 1].recv_bytes()) if status != _OK else None
             if status == _FAILED:
                 err = RuntimeError(f"sub-environment {i} raised during {what}: {result!r}")
                 err.__cause__ = result
@@ -372,7 +370,7 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
     def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Step every sub-environment with its row of ``actions``; autoreset as ``autoreset_mode`` says."""
         self._check_open()
-        _assign(self._actions, actions)
+        _map(lambda b, v: np.copyto(b, v, casting="same_kind"), self._actions, actions)
         for i in range(1, self.num_envs):
             self._request(i, _STEP)
         obs0, reward0, term0, trunc0, info0 = self._local.step(_row(self._actions, 0))  # overlaps the workers
@@ -423,7 +421,7 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
         return self._observations(), infos
 
     def _observations(self) -> Any:
-        return _copy(self._obs) if self.copy else self._obs
+        return _map(np.copy, self._obs) if self.copy else self._obs
 
     def _all(self, cmd: int, per_env: Sequence[tuple], local: Callable[..., Any], what: str) -> tuple[Any, ...]:
         self._check_open()
@@ -438,8 +436,8 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
         return self._all(_CALL, [(name, args, kwargs)] * self.num_envs, self._local.call, f"call({name!r})")
 
     def get_attr(self, name: str) -> tuple[Any, ...]:
-        """``name`` of every sub-environment."""
-        return self.call(name)
+        """``name`` of every sub-environment (read, never called)."""
+        return self._all(_GET_ATTR, [(name,)] * self.num_envs, self._local.get_attr, f"get_attr({name!r})")
 
     def set_attr(self, name: str, values: list[Any] | tuple[Any, ...] | Any) -> None:
         """Set ``name`` on every sub-environment (one value for all, or one per env)."""
