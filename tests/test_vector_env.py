@@ -44,6 +44,10 @@ def broken_env() -> gym.Env:
     raise OSError("this factory cannot build its env")
 
 
+def exiting_env() -> gym.Env:
+    os._exit(3)  # dies without a word, as a worker whose imports fail does
+
+
 def rollout(envs: gym.vector.VectorEnv, steps: int, seed: int) -> list:
     """reset + ``steps`` steps of fixed pseudo-random actions; every return value, in order."""
     rng = np.random.default_rng(seed)
@@ -128,6 +132,24 @@ def test_a_failing_step_names_its_sub_environment():
         envs.close()
 
 
+@pytest.mark.parametrize("info_bytes", [1 << 16, 16], ids=["info in shared memory", "info over the pipe"])
+def test_a_failing_step_in_the_caller_leaves_no_reply_behind(info_bytes):
+    """Sub-environment 0 steps in the caller: when it raises, the workers' replies are still collected."""
+    envs = SharedMemoryVectorEnv([functools.partial(failing_env, 3), short_env], info_bytes=info_bytes)
+    zeros = np.zeros((2, 4), np.float32)
+    try:
+        envs.reset(seed=0)
+        envs.step(zeros)
+        t2 = envs.step(zeros)[4]["cycle_time_s"][1]
+        with pytest.raises(ValueError, match="on purpose"):
+            envs.step(zeros)  # sub-environment 1 still takes its third step
+        t4 = envs.step(zeros)[4]["cycle_time_s"][1]
+        # a reply left in the pipe would make every later step return the previous step's info
+        assert t4 - t2 == pytest.approx(2 / EnvConfig().control_hz)
+    finally:
+        envs.close()
+
+
 def test_a_dead_worker_raises_instead_of_hanging():
     envs = SharedMemoryVectorEnv([short_env] * 2)
     try:
@@ -143,3 +165,8 @@ def test_a_dead_worker_raises_instead_of_hanging():
 def test_a_factory_that_fails_is_reported():
     with pytest.raises(RuntimeError, match="sub-environment 1 failed to build"):
         SharedMemoryVectorEnv([short_env, broken_env])
+
+
+def test_a_worker_that_dies_while_building_is_reported():
+    with pytest.raises(RuntimeError, match=r"sub-environment 1's worker exited \(exit code 3\) before building"):
+        SharedMemoryVectorEnv([short_env, exiting_env])

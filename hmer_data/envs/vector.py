@@ -311,8 +311,16 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
                     theirs.close()
                     self._procs.append(p)
                     self._conns.append(ours)
-            for i, conn in enumerate(self._conns, start=1):
-                ok, result = conn.recv()
+            for i, (conn, proc) in enumerate(zip(self._conns, self._procs, strict=True), start=1):
+                try:
+                    ok, result = conn.recv()
+                except EOFError:
+                    proc.join(timeout=1.0)
+                    raise RuntimeError(
+                        f"sub-environment {i}'s worker exited (exit code {proc.exitcode}) before building its env; "
+                        "its error is on stderr (a script that builds the vector env at import time needs "
+                        "an `if __name__ == '__main__':` guard: the workers are spawned and import it)"
+                    ) from None
                 if not ok:
                     raise RuntimeError(f"sub-environment {i} failed to build: {result!r}") from result
                 if result[0] != self.single_observation_space or result[1] != self.single_action_space:
@@ -373,7 +381,13 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
         _map(lambda b, v: np.copyto(b, v, casting="same_kind"), self._actions, actions)
         for i in range(1, self.num_envs):
             self._request(i, _STEP)
-        obs0, reward0, term0, trunc0, info0 = self._local.step(_row(self._actions, 0))  # overlaps the workers
+        try:
+            obs0, reward0, term0, trunc0, info0 = self._local.step(_row(self._actions, 0))  # overlaps the workers
+        except BaseException:
+            # Collect the workers' replies first, so that none is left behind for the next command.
+            with contextlib.suppress(RuntimeError):
+                self._finish(range(1, self.num_envs), "step")
+            raise
         _put(self._obs, 0, obs0)
         self._rewards[0], self._ctl[0, _TERM], self._ctl[0, _TRUNC] = reward0, term0, trunc0
         infos = self._add_info({}, info0, 0)
