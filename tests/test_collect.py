@@ -445,6 +445,35 @@ def test_too_few_successes_is_an_error(tmp_path):
         _collect(_cfg(tmp_path / "few", trajectories=1, max_seeds=1, max_episode_steps=20))
 
 
+def test_linear_features_builds_the_same_features(reference_run):
+    """The merge's linear ``datasets.Features.__init__`` gives the original's features and flags."""
+    import copy
+
+    import pyarrow.parquet as pq
+
+    from datasets import Features, Image, List, Value
+    from hmer_data.collect.upstream import linear_features
+
+    files = [next((reference_run / n / sub).glob("*/*.parquet")) for n in DATASETS for sub in ("meta/episodes", "data")]
+    schemas = [pq.read_schema(f) for f in files]
+    old_style = {"a": [Value("float32")], "b": {"c": [[Value("int64")]]}, "img": Image()}  # datasets < 4 lists
+
+    def build() -> list:
+        out = [Features.from_arrow_schema(s) for s in schemas] + [Features(old_style)]
+        return out + [copy.deepcopy(f) for f in out]
+
+    original = Features.__init__
+    want = build()
+    with linear_features():
+        got = build()
+    assert Features.__init__ is original
+    for w, g in zip(want, got, strict=True):
+        assert dict(g) == dict(w)
+        assert g._column_requires_decoding == w._column_requires_decoding
+    assert got[len(schemas)]["b"] == {"c": List(List(Value("int64")))}
+    assert sum(any(f._column_requires_decoding.values()) for f in want) >= 2  # pick's images and `img`: not all False
+
+
 # -- parallel, crash and resume (subprocesses) -------------------------------------------------------------
 def test_two_workers_and_smaller_shards_give_the_same_datasets(reference_run, tmp_path, monkeypatch):
     import datasets

@@ -20,7 +20,7 @@ from hmer_data.collect.cards import read_provenance, write_docs
 from hmer_data.collect.columns import read_columns
 from hmer_data.collect.config import CollectError, ConfigError, RenderConfig
 from hmer_data.collect.features import FPS, IMAGE_RENDERED, LOW_DIM_OBS, ROBOT_TYPE, SEED, TASKS, full_features
-from hmer_data.collect.writer import fast_embed
+from hmer_data.collect.upstream import fast_embed
 from hmer_data.keys import ACTION, OBS_IMAGE_FRONT
 
 

@@ -14,8 +14,6 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -236,29 +234,11 @@ class Scheduler:
 
 
 # -- merge ----------------------------------------------------------------------------------------------
-@contextmanager
-def _datasets_cache(path: Path) -> Iterator[None]:
-    """Point the ``datasets`` cache into the merge folder meanwhile.
-
-    ``aggregate_datasets`` reads image datasets through ``datasets.Dataset.from_parquet``, which
-    copies every file it reads into the user's cache (~1 GB per 1,000 trajectories of ``pick``,
-    never cleaned); here the copies go with the merge folder.
-    """
-    import datasets
-
-    old = datasets.config.HF_DATASETS_CACHE
-    datasets.config.HF_DATASETS_CACHE = path
-    try:
-        yield
-    finally:
-        datasets.config.HF_DATASETS_CACHE = old
-
-
 def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict[str, dict[str, int]]:
     """Aggregate the planned shards into OUT/{nav,pick,place,full} (replacing an earlier merge)."""
     from lerobot.datasets.aggregate import aggregate_datasets
 
-    from hmer_data.collect.writer import fast_embed
+    from hmer_data.collect.upstream import datasets_cache_in, fast_embed, linear_features
 
     out = cfg.out
     tmp = out / ".merge-tmp"
@@ -266,7 +246,7 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
     tmp.mkdir()
     counts: dict[str, dict[str, int]] = {}
     order = sorted(sel.plans)
-    with fast_embed(), _datasets_cache(tmp / ".hf-cache"):
+    with fast_embed(), linear_features(), datasets_cache_in(tmp / ".hf-cache"):
         for name in DATASETS:
             roots = [shards_root(out) / f"shard-{i:05d}" / name for i in order if committed[i]["datasets"][name]["episodes"] > 0]
             counts[name] = {

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +37,7 @@ from hmer_data.collect.features import (
     features_for,
 )
 from hmer_data.collect.recorder import Trajectory
+from hmer_data.collect.upstream import fast_embed
 from hmer_data.keys import ACTION, EXPERTS, OBS_IMAGE_FRONT, Expert
 
 logger = logging.getLogger(__name__)
@@ -138,42 +138,6 @@ def phase_episodes(traj: Trajectory, trajectory_index: int, frame_offset: int):
             )
             frames.append(frame)
         yield seg.expert, frames
-
-
-def _embed_images_batched(dataset):
-    """``lerobot.datasets.io_utils.embed_images``, on whole tables instead of row by row.
-
-    LeRobot 0.6 embeds image bytes with ``datasets.map(embed_table_storage, batched=False)``: about
-    10 ms a row for datasets with ~25 columns, on every dataset, images or not, which costs more than
-    simulating the step. The batched call does the same per-table work once; a dataset without
-    image columns has nothing to embed.
-    """
-    from datasets.table import embed_table_storage
-
-    import datasets
-
-    if not any(isinstance(f, datasets.Image) for f in dataset.features.values()):
-        return dataset
-    fmt = dataset.format
-    out = dataset.with_format("arrow").map(embed_table_storage, batched=True, batch_size=1000)
-    return out.with_format(**fmt)
-
-
-@contextmanager
-def fast_embed() -> Iterator[None]:
-    """Use :func:`_embed_images_batched` in LeRobot's dataset writer and parquet helpers meanwhile.
-
-    ``aggregate_datasets`` re-embeds every image row of a file it appends to. Merging two
-    50-trajectory shards of ``pick`` took 93.6 s with the row-by-row embed and 7.3 s with this one.
-    """
-    from lerobot.datasets import dataset_writer, io_utils
-
-    originals = (dataset_writer.embed_images, io_utils.embed_images)
-    dataset_writer.embed_images = io_utils.embed_images = _embed_images_batched
-    try:
-        yield
-    finally:
-        dataset_writer.embed_images, io_utils.embed_images = originals
 
 
 class DatasetSet:
