@@ -343,10 +343,16 @@ def test_provenance_and_cards(reference_run):
             assert needle in card, (name, needle)
 
 
-def test_render_adds_images_by_resimulation(reference_run, tmp_path):
+def test_render_adds_images_by_resimulation(reference_run, tmp_path, monkeypatch):
     import shutil
 
+    import pyarrow as pa
+
+    import datasets
     from hmer_data.collect.render import render
+
+    user_cache = tmp_path / "user-datasets-cache"
+    monkeypatch.setattr(datasets.config, "HF_DATASETS_CACHE", user_cache)
 
     run = tmp_path / reference_run.name
     run.mkdir()
@@ -354,6 +360,10 @@ def test_render_adds_images_by_resimulation(reference_run, tmp_path):
         shutil.copytree(reference_run / name, run / name)
     shutil.copy(reference_run / "collect.json", run / "collect.json")
     out = render(RenderConfig(run=run, episodes=(0,), progress=False))
+    # render reads full's rows from its parquet files: no copy of them lands in the user's cache
+    for f in user_cache.rglob("*.arrow") if user_cache.exists() else ():
+        with pa.memory_map(str(f)) as src:
+            assert ACTION not in pa.ipc.open_stream(src).schema.names, f"{f} holds a copy of full's data"
     ds = _load(run, "full_images")
     assert ds.num_episodes == 1 and ds.meta.features[OBS_IMAGE_FRONT]["dtype"] == "image"
     full = _columns(_load(run, "full"))

@@ -20,12 +20,13 @@ from hmer_data.collect.cards import read_provenance, write_docs
 from hmer_data.collect.columns import read_columns
 from hmer_data.collect.config import CollectError, ConfigError, RenderConfig
 from hmer_data.collect.features import FPS, IMAGE_RENDERED, LOW_DIM_OBS, ROBOT_TYPE, SEED, TASKS, full_features
-from hmer_data.collect.upstream import fast_embed
+from hmer_data.collect.upstream import fast_embed, linear_features
 from hmer_data.keys import ACTION, OBS_IMAGE_FRONT
 
 
-def episode_ranges(ds) -> list[tuple[int, int]]:
-    eps = ds.meta.episodes
+def episode_ranges(meta) -> list[tuple[int, int]]:
+    """``[(first row, end row)]`` of every episode, from a ``LeRobotDatasetMetadata``."""
+    eps = meta.episodes
     return [(int(a), int(b)) for a, b in zip(eps["dataset_from_index"], eps["dataset_to_index"], strict=True)]
 
 
@@ -53,6 +54,7 @@ def replay(env, seed: int, actions: np.ndarray, rendered: np.ndarray | None = No
 def render(cfg: RenderConfig) -> Path:
     """Write RUN/NAME: ``full`` plus re-rendered images at every step. Returns the new folder."""
     cfg.validate()
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from hmer_data.collect.recorder import make_env
@@ -67,8 +69,11 @@ def render(cfg: RenderConfig) -> Path:
     prov = read_provenance(src_root)
     run_cfg = prov["config"]
     prefix = f"{run_cfg['namespace']}/{Path(run_cfg['out']).resolve().name}"
-    src = LeRobotDataset(f"{prefix}_full", root=src_root)
-    feats = {k: v for k, v in src.meta.features.items() if k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")}
+    # The metadata only: LeRobotDataset would copy all of full's data into the user's datasets cache
+    # (1.2 GB per 1,000 trajectories); the columns are read straight from the parquet files below.
+    with linear_features():
+        src = LeRobotDatasetMetadata(f"{prefix}_full", root=src_root)
+    feats = {k: v for k, v in src.features.items() if k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")}
     keys = [k for k, v in feats.items() if v["dtype"] not in ("image", "video")]
     cols = read_columns(src_root, keys)
     ranges = episode_ranges(src)
