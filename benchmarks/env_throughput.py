@@ -16,8 +16,9 @@ which keeps the load carried and collision-free for the measured window. Rows:
 7. and 8. gymnasium's ``AsyncVectorEnv`` (spawn) with ``num_envs`` workers, without and with the
    camera, for comparison.
 
-Paired rows (1/2, 3/4) are interleaved repeat by repeat (alternating order) so that background
-load on a shared machine hits both alike; each row's figure is the median over ``repeats``.
+The rows without the camera (1, 2, 5, 7) are interleaved repeat by repeat, in an order that
+rotates each repeat, and so are the rows with it (3, 4, 6, 8), so that background load on a shared
+machine hits every row of a ratio alike; each row's figure is the median over ``repeats``.
 
 Run: ``MUJOCO_GL=egl .venv/bin/python benchmarks/env_throughput.py [--out FILE.md] [--json FILE.json]``
 """
@@ -87,8 +88,9 @@ class Config:
     """Control steps forward, then as many backward, and so on."""
     rows: tuple[RowName, ...] = ROWS
     """Which rows to run (subset of floor, env, floor_cam, env_cam, vec, vec_cam, async, async_cam)."""
-    render_threads: int = 1
-    """LP_NUM_THREADS for llvmpipe in this process (1: a single-core figure); 0 leaves the environment alone."""
+    render_threads: int | None = 0
+    """LP_NUM_THREADS for llvmpipe in this process: 0 (hmer_data's default) rasterizes in the calling
+    thread, a single-core figure; None leaves the environment alone."""
     profile: Literal["auto", "always", "never"] = "auto"
     """cProfile the one-env step loop: 'auto' does it when a target is missed."""
     profile_steps: int = 400
@@ -209,49 +211,61 @@ def env_loop(env, seed: int, actions: np.ndarray) -> tuple[float, float, int, in
     return n / elapsed, 1e3 * cpu / n, carrying, resets, 1e3 * in_step / n
 
 
-def run_pair(cfg: Config, camera: bool, actions: np.ndarray, warm: np.ndarray, want: tuple[bool, bool]) -> tuple[RowResult, RowResult]:
-    """Rows floor/env (or floor_cam/env_cam) on one env instance, interleaved per repeat."""
-    kw = {"camera": True, "camera_always": True} if camera else {}
-    env = gym.make(ENV_ID, **kw)
-    u = env.unwrapped
-    suffix = ", 84x84 camera every step" if camera else ", no camera"
-    floor = RowResult(
-        "floor_cam" if camera else "floor", f"physics floor (mj_step x{u.cfg.substeps} + 360-ray multiRay{' + render' if camera else ''})"
-    )
-    one = RowResult("env_cam" if camera else "env", f"one env{suffix}")
-    ctrls, warm_ctrls = ctrl_of(u, actions), ctrl_of(u, warm)
-    if want[0]:
-        floor_loop(env, cfg.seed, warm_ctrls, camera)
-    if want[1]:
-        env_loop(env, cfg.seed, warm)
-    floor_ok, t_step, t_ray, t_in, carry, n_env = 0, [], [], [], 0, 0
-    for r in range(cfg.repeats):
-        seed = cfg.seed + r
-        for which in ("floor", "env") if r % 2 == 0 else ("env", "floor"):
-            if which == "floor" and want[0]:
-                sps, cpu, ok, ts, tr = floor_loop(env, seed, ctrls, camera)
-                floor.steps_per_s.append(sps)
-                floor.cpu_ms_per_step.append(cpu)
-                floor_ok += ok
-                t_step.append(ts)
-                t_ray.append(tr)
-            elif which == "env" and want[1]:
-                sps, cpu, c, resets, ms_in = env_loop(env, seed, actions)
-                t_in.append(ms_in)
-                one.steps_per_s.append(sps)
-                one.cpu_ms_per_step.append(cpu)
-                carry += c
-                n_env += len(actions)
-                one.resets += resets
-    if want[0]:
-        floor.carrying_frac = floor_ok / cfg.repeats
-        floor.extra = {"ms_mj_step": statistics.median(t_step), "ms_lidar_scan": statistics.median(t_ray)}
-    if want[1]:
-        one.carrying_frac = carry / max(n_env, 1)
-        vals = [v for v in t_in if v == v]
-        one.extra = {"ms_mj_step": statistics.median(vals) if vals else float("nan")}
-    env.close()
-    return floor, one
+class PairRows:
+    """Rows floor/env (or floor_cam/env_cam) on one env instance, one timed repeat per :meth:`once`."""
+
+    def __init__(self, cfg: Config, camera: bool, actions: np.ndarray, warm: np.ndarray, want: tuple[bool, bool]):
+        kw = {"camera": True, "camera_always": True} if camera else {}
+        self.cfg, self.camera, self.actions = cfg, camera, actions
+        self.env = env = gym.make(ENV_ID, **kw)
+        u = env.unwrapped
+        suffix = ", 84x84 camera every step" if camera else ", no camera"
+        self.floor = RowResult(
+            "floor_cam" if camera else "floor",
+            f"physics floor (mj_step x{u.cfg.substeps} + 360-ray multiRay{' + render' if camera else ''})",
+        )
+        self.one = RowResult("env_cam" if camera else "env", f"one env{suffix}")
+        self.ctrls = ctrl_of(u, actions)
+        if want[0]:
+            floor_loop(env, cfg.seed, ctrl_of(u, warm), camera)
+        if want[1]:
+            env_loop(env, cfg.seed, warm)
+        self.floor_ok, self.t_step, self.t_ray, self.t_in, self.carry, self.n_env = 0, [], [], [], 0, 0
+
+    def once(self, which: str, r: int) -> None:
+        """One timed repeat of row ``which`` (floor or env)."""
+        seed = self.cfg.seed + r
+        if which == self.floor.name:
+            sps, cpu, ok, ts, tr = floor_loop(self.env, seed, self.ctrls, self.camera)
+            self.floor.steps_per_s.append(sps)
+            self.floor.cpu_ms_per_step.append(cpu)
+            self.floor_ok += ok
+            self.t_step.append(ts)
+            self.t_ray.append(tr)
+        else:
+            sps, cpu, c, resets, ms_in = env_loop(self.env, seed, self.actions)
+            self.t_in.append(ms_in)
+            self.one.steps_per_s.append(sps)
+            self.one.cpu_ms_per_step.append(cpu)
+            self.carry += c
+            self.n_env += len(self.actions)
+            self.one.resets += resets
+
+    def results(self) -> dict[str, RowResult]:
+        out = {}
+        if self.floor.steps_per_s:
+            self.floor.carrying_frac = self.floor_ok / len(self.floor.steps_per_s)
+            self.floor.extra = {"ms_mj_step": statistics.median(self.t_step), "ms_lidar_scan": statistics.median(self.t_ray)}
+            out[self.floor.name] = self.floor
+        if self.one.steps_per_s:
+            self.one.carrying_frac = self.carry / max(self.n_env, 1)
+            vals = [v for v in self.t_in if v == v]
+            self.one.extra = {"ms_mj_step": statistics.median(vals) if vals else float("nan")}
+            out[self.one.name] = self.one
+        return out
+
+    def close(self) -> None:
+        self.env.close()
 
 
 # -- vector env -------------------------------------------------------------------------------------
@@ -282,47 +296,86 @@ def _workers_cpu_s(envs) -> float:
     return sum(_proc_cpu_s(pid) for pid in pids)
 
 
-def run_vector(cfg: Config, name: str, actions: np.ndarray, warm: np.ndarray) -> RowResult:
-    n, (camera, use_async) = cfg.num_envs, VECTOR_ROWS[name]
-    kind = "AsyncVectorEnv (spawn" if use_async else "SharedMemoryVectorEnv (env 0 here"
-    label = f"{n}-env {kind}, {cfg.vec_info} info){', camera every step' if camera else ', no camera'}"
-    row = RowResult(name, label)
-    t_start = time.perf_counter()
-    fns = [functools.partial(make_place_env, camera, cfg.vec_info)] * n
-    if use_async:
-        with single_thread_children():
-            envs = gym.vector.AsyncVectorEnv(fns, context="spawn")
-    else:
-        envs = SharedMemoryVectorEnv(fns)
+class VectorRow:
+    """One vector-env row (SharedMemoryVectorEnv or AsyncVectorEnv), one timed repeat per :meth:`once`."""
+
+    def __init__(self, cfg: Config, name: str, actions: np.ndarray, warm: np.ndarray):
+        n, (camera, use_async) = cfg.num_envs, VECTOR_ROWS[name]
+        kind = "AsyncVectorEnv (spawn" if use_async else "SharedMemoryVectorEnv (env 0 here"
+        label = f"{n}-env {kind}, {cfg.vec_info} info){', camera every step' if camera else ', no camera'}"
+        self.cfg, self.n, self.row = cfg, n, RowResult(name, label)
+        t_start = time.perf_counter()
+        fns = [functools.partial(make_place_env, camera, cfg.vec_info)] * n
+        if use_async:
+            with single_thread_children():
+                self.envs = gym.vector.AsyncVectorEnv(fns, context="spawn")
+        else:
+            self.envs = SharedMemoryVectorEnv(fns)
+        try:
+            self.envs.reset(seed=cfg.seed, options=PLACE)
+            self.row.extra["startup_s"] = time.perf_counter() - t_start
+            self.row.extra["autoreset_mode"] = str(self.envs.metadata.get("autoreset_mode"))
+            for a in warm:
+                self.envs.step(np.tile(a, (n, 1)))
+        except BaseException:
+            self.envs.close()
+            raise
+        self.batch = np.repeat(actions[:, None, :], n, axis=1)
+        self.carry = self.total = self.autoreset_steps = 0
+
+    def once(self, name: str, r: int) -> None:
+        """One timed repeat (``name`` is this row's, for the same call as :meth:`PairRows.once`)."""
+        envs, n, row = self.envs, self.n, self.row
+        envs.reset(seed=self.cfg.seed + r, options=PLACE)
+        prev_done = np.zeros(n, dtype=bool)
+        w0, c0 = _workers_cpu_s(envs), time.process_time()
+        t0 = time.perf_counter()
+        for a in self.batch:
+            _, _, term, trunc, info = envs.step(a)
+            self.autoreset_steps += int(prev_done.sum())  # NEXT_STEP: this step only reset those envs
+            self.carry += int(np.sum(info["stage"] == "carrying"))
+            prev_done = term | trunc
+            row.resets += int(prev_done.sum())
+        row.steps_per_s.append(len(self.batch) * n / (time.perf_counter() - t0))
+        parent_cpu, workers_cpu = time.process_time() - c0, _workers_cpu_s(envs) - w0
+        row.cpu_ms_per_step.append(1e3 * (parent_cpu + workers_cpu) / (len(self.batch) * n))
+        row.extra.setdefault("parent_cpu_ms_per_step", []).append(1e3 * parent_cpu / (len(self.batch) * n))
+        self.total += len(self.batch) * n
+
+    def results(self) -> dict[str, RowResult]:
+        self.row.carrying_frac = self.carry / max(self.total, 1)
+        self.row.extra["autoreset_steps_counted"] = self.autoreset_steps
+        return {self.row.name: self.row}
+
+    def close(self) -> None:
+        self.envs.close()
+
+
+def run_group(cfg: Config, camera: bool, actions: np.ndarray, warm: np.ndarray, t0: float) -> dict[str, RowResult]:
+    """Every requested row without (or with) the camera, interleaved repeat by repeat in rotating order."""
+    floor, one = ("floor_cam", "env_cam") if camera else ("floor", "env")
+    names = [k for k in ROWS if k in cfg.rows and (k in (floor, one) or (k in VECTOR_ROWS and VECTOR_ROWS[k][0] == camera))]
+    if not names:
+        return {}
+    runners: dict[str, Any] = {}
     try:
-        envs.reset(seed=cfg.seed, options=PLACE)
-        row.extra["startup_s"] = time.perf_counter() - t_start
-        row.extra["autoreset_mode"] = str(envs.metadata.get("autoreset_mode"))
-        for a in warm:
-            envs.step(np.tile(a, (n, 1)))
-        carry = total = autoreset_steps = 0
+        if floor in names or one in names:
+            pair = PairRows(cfg, camera, actions, warm, (floor in names, one in names))
+            runners.update({k: pair for k in (floor, one) if k in names})
+        for k in names:
+            if k in VECTOR_ROWS:
+                runners[k] = VectorRow(cfg, k, actions, warm)
         for r in range(cfg.repeats):
-            envs.reset(seed=cfg.seed + r, options=PLACE)
-            batch = np.repeat(actions[:, None, :], n, axis=1)
-            prev_done = np.zeros(n, dtype=bool)
-            w0, c0 = _workers_cpu_s(envs), time.process_time()
-            t0 = time.perf_counter()
-            for a in batch:
-                _, _, term, trunc, info = envs.step(a)
-                autoreset_steps += int(prev_done.sum())  # NEXT_STEP: this step only reset those envs
-                carry += int(np.sum(info["stage"] == "carrying"))
-                prev_done = term | trunc
-                row.resets += int(prev_done.sum())
-            row.steps_per_s.append(len(batch) * n / (time.perf_counter() - t0))
-            parent_cpu, workers_cpu = time.process_time() - c0, _workers_cpu_s(envs) - w0
-            row.cpu_ms_per_step.append(1e3 * (parent_cpu + workers_cpu) / (len(batch) * n))
-            row.extra.setdefault("parent_cpu_ms_per_step", []).append(1e3 * parent_cpu / (len(batch) * n))
-            total += len(batch) * n
-        row.carrying_frac = carry / max(total, 1)
-        row.extra["autoreset_steps_counted"] = autoreset_steps
+            for k in names[r % len(names) :] + names[: r % len(names)]:  # no row always runs first
+                runners[k].once(k, r)
+        out: dict[str, RowResult] = {}
+        for runner in {id(x): x for x in runners.values()}.values():
+            out.update(runner.results())
     finally:
-        envs.close()
-    return row
+        for runner in {id(x): x for x in runners.values()}.values():
+            runner.close()
+    print(f"[{time.perf_counter() - t0:5.1f} s] {', '.join(names)} done", file=sys.stderr)
+    return out
 
 
 # -- profiling --------------------------------------------------------------------------------------
@@ -659,23 +712,15 @@ def main(cfg: Config) -> None:
     unknown = set(cfg.rows) - set(ROWS)
     if unknown:
         raise SystemExit(f"unknown rows {sorted(unknown)}; choose from {ROWS}")
-    if cfg.render_threads > 0:
+    if cfg.render_threads is not None:
         os.environ["LP_NUM_THREADS"] = str(cfg.render_threads)  # before the first EGL context
     info = machine_info()
     t0 = time.perf_counter()
     actions = action_pattern(cfg.steps, cfg.speed, cfg.period)
     warm = action_pattern(cfg.warmup, cfg.speed, cfg.period)
     rows: dict[str, RowResult] = {}
-    for camera, (f, e) in ((False, ("floor", "env")), (True, ("floor_cam", "env_cam"))):
-        want = (f in cfg.rows, e in cfg.rows)
-        if any(want):
-            fr, er = run_pair(cfg, camera, actions, warm, want)
-            rows.update({k: v for k, v, w in ((f, fr, want[0]), (e, er, want[1])) if w})
-            print(f"[{time.perf_counter() - t0:5.1f} s] {f}/{e} done", file=sys.stderr)
-    for name in VECTOR_ROWS:
-        if name in cfg.rows:
-            rows[name] = run_vector(cfg, name, actions, warm)
-            print(f"[{time.perf_counter() - t0:5.1f} s] {name} done", file=sys.stderr)
+    for camera in (False, True):
+        rows.update(run_group(cfg, camera, actions, warm, t0))
     rows = {k: rows[k] for k in ROWS if k in rows}
 
     missed = (

@@ -46,9 +46,10 @@ from gymnasium.vector.utils import batch_space, create_shared_memory, read_from_
 
 __all__ = ["SINGLE_THREAD_ENV", "SharedMemoryVectorEnv", "single_thread_children"]
 
-SINGLE_THREAD_ENV = {"LP_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+SINGLE_THREAD_ENV = {"LP_NUM_THREADS": "0", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 """Environment of a child process that should use one core: llvmpipe (the software renderer) and the
-BLAS libraries otherwise start a thread per CPU in every process."""
+BLAS libraries otherwise start a thread per CPU in every process (``LP_NUM_THREADS=0``: llvmpipe
+rasterizes in the calling thread, as ``hmer_data`` sets by default)."""
 
 # Control block: one int64 row per sub-environment.
 _REQ, _DONE, _CMD, _STATUS, _INFO_LEN, _WORKER_SLEEPS, _CALLER_SLEEPS, _TERM, _TRUNC = range(9)
