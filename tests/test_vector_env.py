@@ -40,6 +40,24 @@ def failing_env(n: int) -> gym.Env:
     return FailsAtStep(short_env(), n)
 
 
+class FailsAtReset(gym.Wrapper):
+    """Raises on its ``n``-th reset."""
+
+    def __init__(self, env: gym.Env, n: int):
+        super().__init__(env)
+        self.n, self.count = n, 0
+
+    def reset(self, **kwargs):
+        self.count += 1
+        if self.count == self.n:
+            raise ValueError(f"reset {self.n} fails on purpose")
+        return self.env.reset(**kwargs)
+
+
+def failing_reset_env(n: int) -> gym.Env:
+    return FailsAtReset(short_env(), n)
+
+
 def broken_env() -> gym.Env:
     raise OSError("this factory cannot build its env")
 
@@ -148,6 +166,27 @@ def test_a_failing_step_in_the_caller_leaves_no_reply_behind(info_bytes):
         assert t4 - t2 == pytest.approx(2 / EnvConfig().control_hz)
     finally:
         envs.close()
+
+
+def test_a_failing_call_or_reset_in_the_caller_leaves_no_reply_behind():
+    """The same for the commands that answer over the pipe: no answer may come one command late."""
+    envs = SharedMemoryVectorEnv([functools.partial(failing_reset_env, 2), short_env])
+    sync = gym.vector.SyncVectorEnv([short_env] * 2)
+    try:
+        envs.reset(seed=0)
+        with pytest.raises(AttributeError):
+            envs.call("no_such_attribute")  # every env raises; env 0, in this process, first
+        envs.set_attr("tag", [1, 2])
+        assert envs.get_attr("tag") == (1, 2)
+        with pytest.raises(ValueError, match="reset 2 fails on purpose"):
+            envs.reset(seed=1)  # sub-environment 1 still resets
+        obs, _ = envs.reset(seed=3)
+        want, _ = sync.reset(seed=3)
+        for k in want:
+            assert np.array_equal(obs[k], want[k]), k
+    finally:
+        envs.close()
+        sync.close()
 
 
 def test_a_dead_worker_raises_instead_of_hanging():

@@ -371,6 +371,21 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
             raise failures[0]
         return out
 
+    def _overlapped(self, indices: Sequence[int], what: str, local: Callable[[], Any]) -> tuple[Any, dict[int, tuple[int, Any]]]:
+        """Run ``local()`` (sub-environment 0) while the workers in ``indices`` run their command.
+
+        Returns its result and :meth:`_finish`'s. When ``local()`` raises, the workers' replies are still collected before the error goes on:
+        a reply left in a pipe would be read as the answer to the next command, and every answer
+        after it would be one command late.
+        """
+        try:
+            first = local()
+        except BaseException:
+            with contextlib.suppress(RuntimeError):
+                self._finish(indices, what)
+            raise
+        return first, self._finish(indices, what)
+
     def _check_open(self) -> None:
         if self.closed:
             raise RuntimeError("SharedMemoryVectorEnv is closed")
@@ -382,17 +397,15 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
         _map(lambda b, v: np.copyto(b, v, casting="same_kind"), self._actions, actions)
         for i in range(1, self.num_envs):
             self._request(i, _STEP)
-        try:
-            obs0, reward0, term0, trunc0, info0 = self._local.step(_row(self._actions, 0))  # overlaps the workers
-        except BaseException:
-            # Collect the workers' replies first, so that none is left behind for the next command.
-            with contextlib.suppress(RuntimeError):
-                self._finish(range(1, self.num_envs), "step")
-            raise
-        _put(self._obs, 0, obs0)
-        self._rewards[0], self._ctl[0, _TERM], self._ctl[0, _TRUNC] = reward0, term0, trunc0
-        infos = self._add_info({}, info0, 0)
-        for i, (status, piped) in self._finish(range(1, self.num_envs), "step").items():
+
+        def step0() -> dict[str, Any]:
+            obs0, reward0, term0, trunc0, info0 = self._local.step(_row(self._actions, 0))
+            _put(self._obs, 0, obs0)
+            self._rewards[0], self._ctl[0, _TERM], self._ctl[0, _TRUNC] = reward0, term0, trunc0
+            return self._add_info({}, info0, 0)
+
+        infos, replies = self._overlapped(range(1, self.num_envs), "step", step0)
+        for i, (status, piped) in replies.items():
             info = pickle.loads(self._info[i, : self._ctl[i, _INFO_LEN]].tobytes()) if status == _OK else piped
             infos = self._add_info(infos, info, i)
         return (
@@ -423,10 +436,12 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
         idx = [int(i) for i in np.flatnonzero(mask)]
         for i in idx[1:] if idx[0] == 0 else idx:
             self._request(i, _RESET, (seeds[i], options))
-        results = {}
+        first, replies = self._overlapped(
+            [i for i in idx if i], "reset", lambda: self._local.reset(seeds[0], options) if idx[0] == 0 else None
+        )
+        results = {i: r for i, (_, r) in replies.items()}
         if idx[0] == 0:
-            results[0] = self._local.reset(seeds[0], options)
-        results.update({i: r for i, (_, r) in self._finish([i for i in idx if i], "reset").items()})
+            results[0] = first
         infos: dict[str, Any] = {}
         for i in idx:
             obs, info = results[i]
@@ -442,8 +457,7 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
         self._check_open()
         for i in range(1, self.num_envs):
             self._request(i, cmd, per_env[i])
-        first = local(*per_env[0])
-        rest = self._finish(range(1, self.num_envs), what)
+        first, rest = self._overlapped(range(1, self.num_envs), what, lambda: local(*per_env[0]))
         return (first, *(rest[i][1] for i in range(1, self.num_envs)))
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
