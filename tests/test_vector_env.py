@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import functools
+import multiprocessing
 import os
 import signal
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -56,6 +58,19 @@ class FailsAtReset(gym.Wrapper):
 
 def failing_reset_env(n: int) -> gym.Env:
     return FailsAtReset(short_env(), n)
+
+
+class SlowInWorkers(gym.Wrapper):
+    """``slow(x)`` returns ``x``; in a worker process only after a pause."""
+
+    def slow(self, x):
+        if multiprocessing.current_process().name != "MainProcess":
+            time.sleep(0.5)
+        return x
+
+
+def slow_env() -> gym.Env:
+    return SlowInWorkers(short_env())
 
 
 def broken_env() -> gym.Env:
@@ -187,6 +202,28 @@ def test_a_failing_call_or_reset_in_the_caller_leaves_no_reply_behind():
     finally:
         envs.close()
         sync.close()
+
+
+def test_an_interrupted_wait_leaves_no_answer_for_the_next_command():
+    """Ctrl-C while the caller waits for a worker: the late reply is not taken for the next one."""
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    envs = SharedMemoryVectorEnv([slow_env] * 2)
+    old = signal.signal(signal.SIGALRM, interrupt)
+    try:
+        envs.reset(seed=0)
+        signal.setitimer(signal.ITIMER_REAL, 0.1)
+        with pytest.raises(KeyboardInterrupt):
+            envs.call("slow", "late")  # the worker answers 0.4 s after the interrupt
+        envs.set_attr("tag", [1, 2])
+        assert envs.get_attr("tag") == (1, 2)
+        assert envs.call("slow", "now") == ("now", "now")
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+        envs.close()
 
 
 def test_a_dead_worker_raises_instead_of_hanging():

@@ -209,7 +209,7 @@ def _worker_main(index: int, env_fn: Callable[[], gym.Env], mode: AutoresetMode,
         # the worker until the caller reads, while the caller waits for the post.
         _post(ctl, _DONE, seq, _CALLER_SLEEPS, sems[1])
         if status != _OK:
-            conn.send_bytes(payload)
+            conn.send_bytes(seq.to_bytes(8, "little") + payload)  # tagged: see SharedMemoryVectorEnv._reply
         if cmd == _CLOSE:
             return
 
@@ -361,7 +361,7 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
                 failures.append(RuntimeError(f"sub-environment {i}'s worker exited (exit code {proc.exitcode}) during {what}"))
                 continue
             status = int(self._ctl[i, _STATUS])
-            result = pickle.loads(self._conns[i - 1].recv_bytes()) if status != _OK else None
+            result = self._reply(i) if status != _OK else None
             if status == _FAILED:
                 err = RuntimeError(f"sub-environment {i} raised during {what}: {result!r}")
                 err.__cause__ = result
@@ -370,6 +370,19 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
         if failures:
             raise failures[0]
         return out
+
+    def _reply(self, i: int) -> Any:
+        """Worker ``i``'s pipe reply to its current command.
+
+        Every reply carries the number of the command it answers. Replies to earlier commands,
+        left in the pipe when a wait for them was interrupted (Ctrl-C), are dropped here, so that
+        no answer is taken for the next command's.
+        """
+        conn = self._conns[i - 1]
+        while True:
+            data = conn.recv_bytes()
+            if int.from_bytes(data[:8], "little") == self._seq[i]:
+                return pickle.loads(data[8:])
 
     def _overlapped(self, indices: Sequence[int], what: str, local: Callable[[], Any]) -> tuple[Any, dict[int, tuple[int, Any]]]:
         """Run ``local()`` (sub-environment 0) while the workers in ``indices`` run their command.
