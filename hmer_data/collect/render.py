@@ -70,7 +70,7 @@ def render(cfg: RenderConfig) -> Path:
     run_cfg = prov["config"]
     prefix = f"{run_cfg['namespace']}/{Path(run_cfg['out']).resolve().name}"
     # The metadata only: LeRobotDataset would copy all of full's data into the user's datasets cache
-    # (1.2 GB per 1,000 trajectories); the columns are read straight from the parquet files below.
+    # (1.3 GB for 1,000 trajectories); the columns are read straight from the parquet files below.
     with linear_features():
         src = LeRobotDatasetMetadata(f"{prefix}_full", root=src_root)
     feats = {k: v for k, v in src.features.items() if k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")}

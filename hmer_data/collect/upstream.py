@@ -1,7 +1,7 @@
 """Workarounds for costs in LeRobot 0.6 and ``datasets`` 4.x, in force only while our code calls them.
 
-Each is a context manager that swaps one upstream function for an equivalent one and restores it
-on exit; the datasets they produce are the same (the collection tests compare whole runs).
+Each is a context manager that swaps one upstream function (or setting) for an equivalent one and
+restores it on exit; the datasets they produce are the same (the collection tests compare whole runs).
 """
 
 from __future__ import annotations
