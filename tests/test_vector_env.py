@@ -226,6 +226,66 @@ def test_an_interrupted_wait_leaves_no_answer_for_the_next_command():
         envs.close()
 
 
+INTERRUPTED_REQUESTS = """
+import functools
+from multiprocessing.connection import Connection
+
+import gymnasium as gym
+import numpy as np
+
+from hmer_data.envs import ENV_ID, EnvConfig
+from hmer_data.envs.vector import SharedMemoryVectorEnv
+
+real_send, cut = Connection.send, {}
+
+
+def send(self, obj):  # a Ctrl-C just before, or just after, a request's arguments go out
+    if cut.pop("before", False):
+        raise KeyboardInterrupt
+    real_send(self, obj)
+    if cut.pop("after", False):
+        raise KeyboardInterrupt
+
+
+if __name__ == "__main__":
+    Connection.send = send
+    make = functools.partial(gym.make, ENV_ID, config=EnvConfig(max_episode_steps=25))
+    envs = SharedMemoryVectorEnv([make] * 2)
+    sync = gym.vector.SyncVectorEnv([make] * 2)
+    envs.reset(seed=0)
+    interrupted = 0
+    for where, value in (("after", 7), ("before", 8)):
+        cut[where] = True
+        try:
+            envs.set_attr("tag", [value, value])
+        except KeyboardInterrupt:
+            interrupted += 1
+        envs.set_attr("tag", [1, 2])
+        assert envs.get_attr("tag") == (1, 2), (where, envs.get_attr("tag"))
+        cut[where] = True
+        try:
+            envs.reset(seed=5)
+        except KeyboardInterrupt:
+            interrupted += 1
+        obs, _ = envs.reset(seed=3)
+        want, _ = sync.reset(seed=3)
+        assert all(np.array_equal(obs[k], want[k]) for k in want), where
+    envs.close()
+    print("ok" if interrupted == 4 else f"only {interrupted} of 4 requests were cut short")
+"""
+
+
+def test_a_request_cut_short_by_ctrl_c_is_skipped(tmp_path):
+    """A Ctrl-C inside a request, before or after its arguments are sent: later requests get their own answers."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "interrupted_requests.py"
+    script.write_text(INTERRUPTED_REQUESTS)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
+
+
 def test_a_dead_worker_raises_instead_of_hanging():
     envs = SharedMemoryVectorEnv([short_env] * 2)
     try:

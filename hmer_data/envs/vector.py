@@ -51,11 +51,13 @@ SINGLE_THREAD_ENV = {"LP_NUM_THREADS": "0", "OMP_NUM_THREADS": "1", "MKL_NUM_THR
 BLAS libraries otherwise start a thread per CPU in every process (``LP_NUM_THREADS=0``: llvmpipe
 rasterizes in the calling thread, as ``hmer_data`` sets by default)."""
 
-# Control block: one int64 row per sub-environment.
-_REQ, _DONE, _CMD, _STATUS, _INFO_LEN, _WORKER_SLEEPS, _CALLER_SLEEPS, _TERM, _TRUNC = range(9)
-_CTL_WIDTH = 9
-# Commands (``_CMD``); every one but STEP carries its arguments over the pipe.
+# Control block: one int64 row per sub-environment. A request is one word, ``_REQ`` = number x
+# ``_N_CMDS`` + command, so that a worker never reads a command and a number from two requests.
+_REQ, _DONE, _STATUS, _INFO_LEN, _WORKER_SLEEPS, _CALLER_SLEEPS, _TERM, _TRUNC = range(8)
+_CTL_WIDTH = 8
+# Commands; every one but STEP carries its arguments over the pipe, tagged with the request's number.
 _STEP, _RESET, _CALL, _GET_ATTR, _SET_ATTR, _CLOSE = range(6)
+_N_CMDS = 8
 # Status (``_STATUS``) of a finished command.
 _OK, _OK_PIPE, _FAILED = range(3)  # _OK_PIPE: the result (or the step's info) follows on the pipe
 
@@ -166,13 +168,13 @@ def _worker_main(index: int, env_fn: Callable[[], gym.Env], mode: AutoresetMode,
     info_buf = np.frombuffer(shm["info"], dtype=np.uint8).reshape(n, -1)[index]
     seq = 0
     while True:
-        seq += 1
         try:
-            _wait(ctl, _REQ, seq, _WORKER_SLEEPS, sems[0], spin_s, lambda: os.getppid() == parent)
+            _wait(ctl, _REQ, (seq + 1) * _N_CMDS, _WORKER_SLEEPS, sems[0], spin_s, lambda: os.getppid() == parent)
         except ConnectionError:  # the caller died without closing: nobody is left to serve
             env.close()
             return
-        cmd, status, result = int(ctl[_CMD]), _OK, None
+        # The newest request: numbers that a Ctrl-C in the caller cut short are skipped.
+        (seq, cmd), status, result = divmod(int(ctl[_REQ]), _N_CMDS), _OK, None
         try:
             if cmd == _STEP:
                 action = _row(actions, index)
@@ -186,7 +188,9 @@ def _worker_main(index: int, env_fn: Callable[[], gym.Env], mode: AutoresetMode,
                 else:
                     status, result = _OK_PIPE, info
             else:
-                args = conn.recv()
+                tag, args = conn.recv()
+                while tag != seq:  # arguments of a request that was never posted
+                    tag, args = conn.recv()
                 handler = {
                     _RESET: runner.reset,
                     _CALL: runner.call,
@@ -338,12 +342,15 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
 
     # -- hand-offs ----------------------------------------------------------------------------------
     def _request(self, i: int, cmd: int, args: tuple | None = None) -> None:
-        """Start command ``cmd`` on worker ``i`` (``i >= 1``)."""
-        if args is not None:
-            self._conns[i - 1].send(args)
+        """Start command ``cmd`` on worker ``i`` (``i >= 1``).
+
+        The number is taken first, so that one a Ctrl-C interrupts here is never used again.
+        """
         self._seq[i] += 1
-        self._ctl[i, _CMD] = cmd
-        _post(self._ctl[i], _REQ, self._seq[i], _WORKER_SLEEPS, self._shm["worker_sems"][i])
+        seq = self._seq[i]
+        if args is not None:
+            self._conns[i - 1].send((seq, args))
+        _post(self._ctl[i], _REQ, seq * _N_CMDS + cmd, _WORKER_SLEEPS, self._shm["worker_sems"][i])
 
     def _finish(self, indices: Sequence[int], what: str) -> dict[int, tuple[int, Any]]:
         """Wait for the current command of every worker in ``indices``.
