@@ -357,22 +357,24 @@ def run_group(cfg: Config, camera: bool, actions: np.ndarray, warm: np.ndarray, 
     names = [k for k in ROWS if k in cfg.rows and (k in (floor, one) or (k in VECTOR_ROWS and VECTOR_ROWS[k][0] == camera))]
     if not names:
         return {}
-    runners: dict[str, Any] = {}
+    runners: dict[str, Any] = {}  # row -> its runner (floor and env share one)
+    owned: list[Any] = []  # each runner once, to collect and close
     try:
         if floor in names or one in names:
-            pair = PairRows(cfg, camera, actions, warm, (floor in names, one in names))
-            runners.update({k: pair for k in (floor, one) if k in names})
+            owned.append(PairRows(cfg, camera, actions, warm, (floor in names, one in names)))
+            runners.update({k: owned[-1] for k in (floor, one) if k in names})
         for k in names:
             if k in VECTOR_ROWS:
-                runners[k] = VectorRow(cfg, k, actions, warm)
+                owned.append(VectorRow(cfg, k, actions, warm))
+                runners[k] = owned[-1]
         for r in range(cfg.repeats):
             for k in names[r % len(names) :] + names[: r % len(names)]:  # no row always runs first
                 runners[k].once(k, r)
         out: dict[str, RowResult] = {}
-        for runner in {id(x): x for x in runners.values()}.values():
+        for runner in owned:
             out.update(runner.results())
     finally:
-        for runner in {id(x): x for x in runners.values()}.values():
+        for runner in owned:
             runner.close()
     print(f"[{time.perf_counter() - t0:5.1f} s] {', '.join(names)} done", file=sys.stderr)
     return out

@@ -166,6 +166,7 @@ def _worker_main(index: int, env_fn: Callable[[], gym.Env], mode: AutoresetMode,
     obs_view = read_from_shared_memory(obs_space, shm["obs"], n)
     rewards = np.frombuffer(shm["rewards"], dtype=np.float64)
     info_buf = np.frombuffer(shm["info"], dtype=np.uint8).reshape(n, -1)[index]
+    handlers = {_RESET: runner.reset, _CALL: runner.call, _GET_ATTR: runner.get_attr, _SET_ATTR: runner.set_attr, _CLOSE: env.close}
     seq = 0
     while True:
         try:
@@ -191,14 +192,7 @@ def _worker_main(index: int, env_fn: Callable[[], gym.Env], mode: AutoresetMode,
                 tag, args = conn.recv()
                 while tag != seq:  # arguments of a request that was never posted
                     tag, args = conn.recv()
-                handler = {
-                    _RESET: runner.reset,
-                    _CALL: runner.call,
-                    _GET_ATTR: runner.get_attr,
-                    _SET_ATTR: runner.set_attr,
-                    _CLOSE: env.close,
-                }
-                result = handler[cmd](*args)
+                result = handlers[cmd](*args)
                 status = _OK_PIPE
         except BaseException as e:  # noqa: BLE001
             status, result = _FAILED, e
@@ -394,9 +388,10 @@ class SharedMemoryVectorEnv(gym.vector.VectorEnv):
     def _overlapped(self, indices: Sequence[int], what: str, local: Callable[[], Any]) -> tuple[Any, dict[int, tuple[int, Any]]]:
         """Run ``local()`` (sub-environment 0) while the workers in ``indices`` run their command.
 
-        Returns its result and :meth:`_finish`'s. When ``local()`` raises, the workers' replies are still collected before the error goes on:
-        a reply left in a pipe would be read as the answer to the next command, and every answer
-        after it would be one command late.
+        Returns its result and :meth:`_finish`'s. When ``local()`` raises, the workers are still
+        waited for before the error goes on: the tags of :meth:`_reply` keep late pipe replies
+        apart, but a worker still stepping could read the next command's actions from shared
+        memory, or write its observation after the next command's.
         """
         try:
             first = local()
