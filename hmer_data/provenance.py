@@ -43,6 +43,15 @@ def model_hash() -> str:
     return hashlib.sha256(build_mjcf().encode()).hexdigest()[:16]
 
 
+def refuse_nonempty(out: Path, force: bool) -> None:
+    """Raise ``FileExistsError`` if ``out`` exists and is not empty, unless ``force``.
+
+    The CLIs that write into ``--out`` call it first: nothing a user made is written over unasked.
+    """
+    if out.exists() and any(out.iterdir()) and not force:
+        raise FileExistsError(f"{out} exists and is not empty; choose another --out or pass --force")
+
+
 def provenance(extra: dict[str, Any] | None = None) -> dict[str, Any]:
     from hmer_data.envs.forklift_env import ENV_ID, ENV_VERSION
 

@@ -15,7 +15,7 @@ import tyro
 from hmer_data.eval import evaluate, report
 from hmer_data.eval.methods import AVAILABLE, LEARNED
 from hmer_data.eval.seeds import evaluation_seeds, tuning_seeds
-from hmer_data.provenance import provenance
+from hmer_data.provenance import provenance, refuse_nonempty
 
 logger = logging.getLogger("hmer-eval")
 
@@ -78,8 +78,7 @@ class EvalConfig:
 
 def run(cfg: EvalConfig) -> dict:
     out = cfg.out
-    if out.exists() and any(out.iterdir()) and not cfg.force:
-        raise FileExistsError(f"{out} exists and is not empty; choose another --out or pass --force")
+    refuse_nonempty(out, cfg.force)
     out.mkdir(parents=True, exist_ok=True)
     seeds = (evaluation_seeds if cfg.split == "evaluation" else tuning_seeds)(cfg.episodes, cfg.seed)
     (out / "config.json").write_text(

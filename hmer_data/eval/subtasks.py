@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from hmer_data.eval.seeds import evaluation_seeds, tuning_seeds
 from hmer_data.eval.stats import wilson_interval
-from hmer_data.provenance import provenance
+from hmer_data.provenance import provenance, refuse_nonempty
 
 TASKS = ("nav", "transport", "pick", "place")
 GOAL_OF = {"nav": "pick_approach", "transport": "slot_approach", "pick": None, "place": None}
@@ -240,8 +240,7 @@ def table_markdown(summary: dict[str, dict[str, dict[str, Any]]], methods: tuple
 def evaluate_subtasks(cfg: SubtaskConfig) -> dict[str, Any]:
     """Run every method on every sub-task and write the outputs; returns the summary per method."""
     out = cfg.out
-    if out.exists() and any(out.iterdir()) and not cfg.force:
-        raise FileExistsError(f"{out} exists and is not empty; choose another --out or pass --force")
+    refuse_nonempty(out, cfg.force)
     out.mkdir(parents=True, exist_ok=True)
     seeds = (evaluation_seeds if cfg.split == "evaluation" else tuning_seeds)(cfg.episodes)
     (out / "config.json").write_text(

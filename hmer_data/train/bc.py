@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from hmer_data.keys import ACTION
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config
-from hmer_data.provenance import provenance
+from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
 
 
@@ -141,8 +141,7 @@ def plot_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 def train(cfg: BCConfig) -> dict[str, Any]:
     """Run BC; returns the summary (also written to ``OUT/summary.json``)."""
     out = Path(cfg.out)
-    if out.exists() and any(out.iterdir()) and not cfg.force:
-        raise BCDataError(f"{out} exists and is not empty; choose another --out or pass --force")
+    refuse_nonempty(out, cfg.force)
     t_load = time.perf_counter()
     data = load_bc_data(cfg.dataset, cfg.expert, cfg.include_recovery, cfg.image_cache_gb, cfg.max_trajectories)
     t_load = time.perf_counter() - t_load

@@ -26,7 +26,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg = tyro.cli(BCConfig, args=args, prog=PROG)
         s = train(cfg)
-    except (BCDataError, FileNotFoundError) as e:
+    except (BCDataError, FileNotFoundError, FileExistsError) as e:
         print(f"{PROG}: error: {(str(e).strip() or type(e).__name__).splitlines()[0]}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
