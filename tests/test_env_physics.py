@@ -163,6 +163,35 @@ def test_unclamped_load_lifts_and_stays_on_tines(make_env, seed):
     assert ph.pallet_pos()[2] - z0 >= 0.10
 
 
+def test_resting_pallet_stands_on_its_four_feet(make_env):
+    """The floor meets the pallet only where the pallet asks for it (its feet, deck and bale), so a
+    pallet at rest has four sphere-plane contacts and none under its stringers; turned over, it
+    still lands on the floor."""
+    env = make_env(**NOISE_OFF)
+    ph = env.unwrapped.physics
+    m = ph.model
+    env.reset(seed=2, options={"task": "pick"})
+    z0 = float(ph.pallet_pos()[2])
+    for _ in range(5):
+        step_ok(env, STOP)
+    g1, g2 = ph.contact_pairs()
+    other = [int(b if a == ph.geom_floor else a) for a, b in zip(g1, g2, strict=True) if ph.geom_floor in (a, b)]
+    with_floor = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in other}
+    assert with_floor == {f"foot_{i}" for i in range(4)}, f"floor contacts: {sorted(with_floor)}"
+    assert len(g1) == 4
+    assert abs(float(ph.pallet_pos()[2]) - z0) < 1e-3, "the pallet sank into the floor"
+    # Upside down, half a metre up: it falls onto its bale and stays above the floor.
+    pos = ph.pallet_pos().copy()
+    ph.set_pallet_pose(np.array([pos[0], pos[1], 0.5 + 2 * L.BALE_HALF[2] + L.PALLET_DECK_Z[1]]), np.array([0.0, 1.0, 0.0, 0.0]))
+    ph.forward()
+    ph.step(2000)  # two seconds of physics alone (the env would end the episode: cargo tipped)
+    assert ph.is_finite()
+    lowest = min(float(ph.data.geom_xpos[g][2]) for g in ph.pallet_geoms)
+    assert lowest > 0.0, f"a pallet geom's centre is {lowest:.3f} m, below the floor"
+    _, g2 = ph.contact_pairs()
+    assert len(g2) > 0
+
+
 @pytest.mark.parametrize("lifted", [False, True], ids=["on_floor", "lifted"])
 def test_clamp_engagement_does_not_move_load(make_env, lifted):
     env = make_env(**NOISE_OFF)

@@ -2,12 +2,13 @@
 
 Collision classes (contype / conaffinity bits) keep the contact search to the pairs that matter:
 the pallet touches everything, the vehicle touches static geometry and the pallet, the floor only
-touches the pallet. The pallet stands on the floor on four small feet under its outer stringers (four
-cheap sphere-plane contacts instead of twelve box-plane ones); its other geoms meet the floor only if
-it topples. While the clamp's weld holds the load, its contacts with the vehicle are switched off (the
-weld already fixes the relative pose) and it keeps colliding with the world. Moving obstacles take
-part in no contact at all: they are moved kinematically and collisions with them are detected
-geometrically by the task (no infinite-mass shoves).
+touches the pallet. The floor's own conaffinity is 0, so it meets exactly the geoms whose conaffinity
+names FLOOR. The pallet stands on the floor on four small feet under its outer stringers (four cheap
+sphere-plane contacts instead of twelve box-plane ones: the stringers do not name FLOOR); its deck
+and bale meet the floor only if it topples. While the clamp's weld holds the load, its contacts with
+the vehicle are switched off (the weld already fixes the relative pose) and it keeps colliding with
+the world. Moving obstacles take part in no contact at all: they are moved kinematically and
+collisions with them are detected geometrically by the task (no infinite-mass shoves).
 
 Geom groups (for LiDAR filtering and rendering): 0 static world, 1 forklift, 2 moving obstacles,
 3 pallet and bale, 4 floor markings.
@@ -171,7 +172,8 @@ def build_mjcf(layout: L.WarehouseLayout = L.V0_LAYOUT, offscreen: tuple[int, in
     <light name="sun" pos="0 0 12" dir="0 0 -1" directional="true" castshadow="false" diffuse="0.5 0.5 0.5"/>
     <camera name="overview" pos="0 -17 17" xyaxes="1 0 0 0 0.7 0.7" fovy="55"/>
     <camera name="top" pos="0 0 26" xyaxes="1 0 0 0 1 0" fovy="45"/>
-    <geom name="floor" type="plane" size="{e} {e} 0.1" material="floor_mat" friction="0.8" contype="{FLOOR}" conaffinity="{PALLET}" group="{GROUP_STATIC}"/>
+    <!-- A plane's third size is its render grid: 0.1 m drew 40,000 quads a frame, half of an 84x84 frame's time under llvmpipe. -->
+    <geom name="floor" type="plane" size="{e} {e} 1" material="floor_mat" friction="0.8" contype="{FLOOR}" conaffinity="0" group="{GROUP_STATIC}"/>
     {_static_world(layout)}
     {_forklift((0.0, 0.0, 0.0))}
     {_pallet((layout.pick_zone_center[0], layout.pick_zone_center[1], 0.0))}
