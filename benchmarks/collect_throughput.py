@@ -202,7 +202,8 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
     ratio_w = fps_c / fps_w
     fps_c0 = f / m["t_collect_serial"]
     ratio_s = fps_c / fps_s
-    hours = PROJECT_TRAJECTORIES * coll_per_traj / cfg.project_workers / 3600
+    # The collection ran with cfg.workers workers; sim and write alone ran in one process.
+    hours = PROJECT_TRAJECTORIES * coll_per_traj * cfg.workers / cfg.project_workers / 3600
     hours_sum = PROJECT_TRAJECTORIES * (sim_per_traj + write_per_traj) / cfg.project_workers / 3600
     lines = [
         "# hmer-collect throughput",
@@ -237,14 +238,21 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
         "",
         "Where the time goes, per kept trajectory: "
         f"simulation {sim_per_traj:.2f} s, writing {write_per_traj:.2f} s, "
-        f"collection {coll_per_traj:.2f} s (of which {max(coll_per_traj - sim_per_traj - write_per_traj, 0):.2f} s is neither: "
-        f"merge, cards, env construction ({m['t_env']:.1f} s once); the scheduling loop alone took {m['t_collect_loop']:.1f} s).",
+        f"collection {coll_per_traj:.2f} s ("
+        + (
+            f"of which {max(coll_per_traj - sim_per_traj - write_per_traj, 0):.2f} s is neither: merge, cards, env construction "
+            f"({m['t_env']:.1f} s once)"
+            if cfg.workers == 1
+            else f"{cfg.workers} workers, each simulating and writing its own shards"
+        )
+        + f"; the scheduling loop alone took {m['t_collect_loop']:.1f} s, the rest is the merge and the cards).",
         "",
         f"**Projection** (not measured) for {PROJECT_TRAJECTORIES:,} trajectories with {cfg.project_workers} workers on this machine: "
-        f"{hours:.1f} h from the collection's {coll_per_traj:.2f} s per trajectory / {cfg.project_workers} "
-        f"({hours_sum:.1f} h from simulation + writing alone), assuming linear scaling over workers "
-        f"(one core each) and the success rate of this sample; the final merge of "
-        f"{-(-PROJECT_TRAJECTORIES // 50)} shards of hmer-collect's default 50 seeds (about a second each) is not included.",
+        f"{hours:.1f} h from the collection's {coll_per_traj:.2f} s per trajectory with {cfg.workers} worker(s), "
+        f"x {cfg.workers} / {cfg.project_workers} ({hours_sum:.1f} h from simulation + writing alone, / {cfg.project_workers}), "
+        f"assuming linear scaling over workers (one core each) and the success rate of this sample; the final merge of "
+        f"{-(-PROJECT_TRAJECTORIES // 50)} shards of hmer-collect's default 50 seeds is not included (it grows faster than "
+        f"the run: LeRobot's appends rewrite files of up to 100 MB).",
         "",
     ]
     return "\n".join(lines)
