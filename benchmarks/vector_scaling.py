@@ -39,7 +39,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from env_throughput import PLACE, TARGET_VEC_SPEEDUP, action_pattern, make_place_env  # noqa: E402
+from env_throughput import PLACE, TARGET_VEC_SPEEDUP, action_pattern, env_loop, make_place_env  # noqa: E402
 
 from hmer_data.envs.vector import SharedMemoryVectorEnv, single_thread_children  # noqa: E402
 
@@ -71,14 +71,9 @@ class Config:
 
 
 def _run(env, seed: int, actions: np.ndarray) -> tuple[float, float]:
-    """Reset to the place task and step ``actions``: (wall s, CPU s)."""
-    env.reset(seed=seed, options=PLACE)
-    c0, t0 = time.process_time(), time.perf_counter()
-    for a in actions:
-        _, _, term, trunc, _ = env.step(a)
-        if term or trunc:  # the pattern keeps the load carried; a reset would still be a step
-            env.reset(seed=seed + 10_000, options=PLACE)
-    return time.perf_counter() - t0, time.process_time() - c0
+    """``env_throughput.env_loop`` (the same timed loop as its one-env row): (wall s, CPU s)."""
+    steps_per_s, cpu_ms, *_ = env_loop(env, seed, actions)
+    return len(actions) / steps_per_s, cpu_ms * len(actions) / 1e3
 
 
 def _free_worker(index: int, conn, barrier, warm: np.ndarray, actions: np.ndarray) -> None:
