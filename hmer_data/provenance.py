@@ -47,7 +47,10 @@ def refuse_nonempty(out: Path, force: bool) -> None:
     """Raise ``FileExistsError`` if ``out`` exists and is not empty, unless ``force``.
 
     The CLIs that write into ``--out`` call it first: nothing a user made is written over unasked.
+    A file at ``out`` is refused even with ``force``: the output is a folder.
     """
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out} is a file, not a folder; choose another --out")
     if out.exists() and any(out.iterdir()) and not force:
         raise FileExistsError(f"{out} exists and is not empty; choose another --out or pass --force")
 

@@ -332,3 +332,21 @@ def test_train_bc_refuses_a_non_empty_output(bc_run, tmp_path):
     r = _cli("--dataset", str(bc_run), "--expert", "place", "--out", str(tmp_path / "out"), "--epochs", "1", "--no-progress")
     assert r.returncode == 2 and "not empty" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert (tmp_path / "out" / "mine.txt").read_text() == "keep me"
+
+
+def test_refuse_nonempty_keeps_what_is_there(tmp_path):
+    from hmer_data.provenance import refuse_nonempty
+
+    refuse_nonempty(tmp_path / "new", force=False)  # absent: fine
+    (tmp_path / "empty").mkdir()
+    refuse_nonempty(tmp_path / "empty", force=False)
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "mine.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="not empty"):
+        refuse_nonempty(tmp_path / "full", force=False)
+    refuse_nonempty(tmp_path / "full", force=True)
+    (tmp_path / "a_file").write_text("keep me")
+    for force in (False, True):
+        with pytest.raises(FileExistsError, match="is a file"):
+            refuse_nonempty(tmp_path / "a_file", force=force)
+    assert (tmp_path / "a_file").read_text() == "keep me"
