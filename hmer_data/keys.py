@@ -17,6 +17,16 @@ OBS_GOAL = "observation.goal"
 OBS_POSE_ERROR = "observation.pose_error"
 ACTION = "action"
 
+# Fields of the observation pipeline (``hmer_data.planner.pipeline``): what perception and memory add
+# to the sensors for one expert. The demonstrator and the learned expert act on the same record.
+OBS_LIDAR_DYNAMIC = "observation.lidar_dynamic"  # the scan without returns from the static map
+OBS_PATH = "observation.path"  # the planner's A* path ahead, in the truck's frame
+OBS_NAV_GOAL = "observation.nav_goal"  # the planner's goal for navigation, in the truck's frame
+OBS_CLEARANCE = "observation.clearance"  # the static map's free space around the truck
+OBS_POSE_ERROR_FILTERED = "observation.pose_error_filtered"  # low-pass filtered pose error of the load
+OBS_PLACE_MEMORY = "observation.place_memory"
+OBS_TARGET = "observation.target"  # the perceived pallet relative to the seated pose (picking)
+
 # Named indices of the vectors above. Units in brackets.
 ACTION_NAMES = ("v", "omega", "h_dot", "clamp")  # all in [-1, 1], scaled by the env
 STATE_NAMES = (
@@ -43,6 +53,37 @@ POSE_ERROR_NAMES = (
     "dpitch",
     "dyaw",
     "valid",  # 1.0 while a load is on the forks, else 0.0 (and the rest zeros)
+)
+
+# The nav record. Frame: the truck's drive axle (its rotation centre), x forward, y left.
+PATH_NAMES = (
+    "x_1",  # the path point PATH_AHEAD_M[0] ahead along the path [m] (pure-pursuit look-ahead)
+    "y_1",
+    "x_2",  # PATH_AHEAD_M[1] ahead
+    "y_2",
+    "x_3",  # PATH_AHEAD_M[2] ahead
+    "y_3",
+    "valid",  # 1.0 if the planner has a path to the goal, else 0.0 (and the rest zeros)
+)
+PATH_AHEAD_M = (1.4, 2.5, 4.0)
+NAV_GOAL_NAMES = (
+    "dx",  # the goal pose's drive axle, forward of ours [m]
+    "dy",  # and to the left [m]
+    "sin_dyaw",  # heading error to the goal heading
+    "cos_dyaw",
+)
+CLEARANCE_NAMES = (
+    "here",  # distance from the drive axle to the static map [m]
+    "ahead",  # the same 0.6 m ahead of the axle
+    "behind",  # and 0.6 m behind it
+)
+PLACE_MEMORY_NAMES = ("retreat_m",)  # distance backed out since the clamp opened (0 while it is closed) [m]
+TARGET_NAMES = (
+    "along",  # truck base minus its seated pose, along the pallet axis (negative: short of it) [m]
+    "lateral",  # truck base offset from the pallet axis, to the axis' left [m]
+    "dyaw",  # truck heading minus the pallet axis [rad]
+    "face_m",  # LiDAR range to the load's face straight ahead [m] (lidar_max_range if none)
+    "valid",  # 1.0 once the pallet has been measured, else 0.0 (and the rest zeros)
 )
 
 LIDAR_BEAMS = 360

@@ -200,9 +200,16 @@ class SemanticTaskPlanner:
             return motion.action(self.env_cfg), None
         if self.state == FsmState.BACKOFF:
             assert self.backoff is not None
+            self.skills[self.backoff.expert].observe(obs)  # the record of the expert being recovered
             return self.backoff.act(obs), self.backoff.expert
         expert = EXPERT_OF[self.state]
         return self.skills[expert].act(obs), expert
+
+    @property
+    def record(self) -> dict[str, np.ndarray]:
+        """The acting expert's record of the last step (what its phase dataset stores)."""
+        expert = self.active_expert
+        return {} if expert is None else self.skills[expert].record
 
     def _status(self) -> SkillStatus:
         if self.state == FsmState.BACKOFF:

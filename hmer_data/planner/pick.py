@@ -19,7 +19,7 @@ from hmer_data.envs.geometry import to_frame, wrap_angle
 from hmer_data.envs.layout import Pose2D
 from hmer_data.keys import LOCALISATION_POSE, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_STATE, STATE_NAMES, Expert, index
 from hmer_data.planner import motion
-from hmer_data.planner.skill import SkillStatus
+from hmer_data.planner.skill import PipelineSkill, SkillStatus
 
 _V = index(STATE_NAMES, "v")
 _H = index(STATE_NAMES, "fork_height")
@@ -105,21 +105,20 @@ class PickConfig:
     give_up_s: float = 60.0
 
 
-class RulePicker:
-    """Search -> measure -> align -> insert -> clamp -> lift."""
+class RulePicker(PipelineSkill):
+    """Search -> measure -> align -> insert -> clamp -> lift.
 
-    expert = Expert.PICK
+    Still a state machine over its own measurements (a stored pallet estimate, phase timers,
+    attempt counters), unlike the navigator and the placer, so it has no ``demonstrator_action``.
+    """
 
     def __init__(self, env_cfg: EnvConfig, cfg: PickConfig | None = None):
-        self.env_cfg = env_cfg
         self.cfg = cfg or PickConfig()
-        self.dt = 1.0 / env_cfg.control_hz
-        self.reset(None)
+        super().__init__(Expert.PICK, env_cfg, self.cfg.give_up_s)
 
     def reset(self, goal: Pose2D | None) -> None:
-        self.status = SkillStatus()
+        super().reset(goal)
         self.phase = "search"
-        self.elapsed = 0.0
         self.searched = 0.0
         self.aligns = 0
         self.stalled = 0.0
@@ -133,17 +132,16 @@ class RulePicker:
     def _to(self, phase: str) -> None:
         self.phase, self.phase_t = phase, 0.0
 
-    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        c, cfg = self.cfg, self.env_cfg
-        self.elapsed += self.dt
+    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
         self.phase_t += self.dt
-        if self.elapsed > c.give_up_s:
-            self.status = SkillStatus(failed=True, reason=f"pick_timeout_{self.phase}")
-            return motion.action(cfg)
-        pose: Pose2D = tuple(float(v) for v in obs[LOCALISATION_POSE])  # type: ignore[assignment]
-        state = obs[OBS_STATE]
+        pose: Pose2D = tuple(float(v) for v in record[LOCALISATION_POSE])  # type: ignore[assignment]
         handler = getattr(self, f"_{self.phase}")
-        return handler(obs, pose, state)
+        action = handler(record, pose, record[OBS_STATE])
+        # The clamp as a level (+1 closed, -1 open), as the policies learn it: "keep" is whichever
+        # the clamp already is.
+        keep_closed = action[3] > 0.5 or (action[3] > -0.5 and record[OBS_STATE][_CLAMP] > 0.5)
+        action[3] = 1.0 if keep_closed else -1.0
+        return action, self.status
 
     # -- phases ---------------------------------------------------------------------------------------
     def _search(self, obs, pose, state):

@@ -1,8 +1,9 @@
-"""The Skill interface shared by rule-based and learned experts, and each expert's input.
+"""The Skill interface shared by rule-based and learned experts, and the pipeline that feeds both.
 
-The FSM only ever calls ``reset(goal)`` and ``act(obs)``; it does not know whether a skill is a
-heuristic or a network. Each expert reads its own input, built by one function per expert from
-the env observation; datasets record exactly that input.
+The FSM only ever calls ``reset(goal)``, ``act(obs)`` and (during its own recovery motions)
+``observe(obs)``; it does not know whether a skill is a heuristic or a network. Every skill runs
+its expert's observation pipeline (``planner.pipeline``) on the env observation and acts on the
+resulting record, which is also what the datasets store (``skill.record`` after each call).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from hmer_data.envs.layout import Pose2D
-from hmer_data.keys import OBS_GOAL, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_POSE_ERROR, OBS_STATE, STATE_NAMES, Expert, index
+from hmer_data.keys import Expert
 
 
 @dataclass
@@ -29,29 +30,51 @@ class SkillStatus:
 class Skill(Protocol):
     expert: Expert
     status: SkillStatus
+    record: dict[str, np.ndarray]
 
     def reset(self, goal: Pose2D | None) -> None: ...
+
+    def observe(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
 
 
-# Pick sees its camera plus these ego entries (fork height, v, omega, clamp).
-PICK_STATE = tuple(index(STATE_NAMES, n) for n in ("fork_height", "v", "omega", "clamp"))
+class PipelineSkill:
+    """A skill fed by its expert's pipeline: subclasses say what to do with a record (``decide``)."""
 
+    expert: Expert
+    give_up_s: float = 60.0
 
-def nav_input(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Navigation expert: LiDAR scan, goal in the body frame, ego state."""
-    return {OBS_LIDAR: obs[OBS_LIDAR], OBS_GOAL: obs[OBS_GOAL], OBS_STATE: obs[OBS_STATE]}
+    def __init__(self, expert: Expert, env_cfg, give_up_s: float | None = None):
+        from hmer_data.planner.pipeline import make_pipeline  # the pipeline imports the controllers' helpers
 
+        self.expert, self.env_cfg = Expert(expert), env_cfg
+        self.pipeline = make_pipeline(self.expert, env_cfg)
+        self.dt = 1.0 / env_cfg.control_hz
+        if give_up_s is not None:
+            self.give_up_s = give_up_s
+        self.record: dict[str, np.ndarray] = {}
+        self.reset(None)
 
-def pick_input(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Picking expert: the fork camera image and fork height, v, omega, clamp."""
-    return {OBS_IMAGE_FRONT: obs[OBS_IMAGE_FRONT], OBS_STATE: obs[OBS_STATE][list(PICK_STATE)]}
+    def reset(self, goal: Pose2D | None) -> None:
+        self.goal = goal
+        self.status = SkillStatus()
+        self.elapsed = 0.0
+        self.pipeline.reset(goal)
 
+    def observe(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run the pipeline on one observation without acting (the planner's recovery steps)."""
+        self.record = self.pipeline.update(obs)
+        return self.record
 
-def place_input(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Placing expert: the perceived pose error of the load and the ego state."""
-    return {OBS_POSE_ERROR: obs[OBS_POSE_ERROR], OBS_STATE: obs[OBS_STATE]}
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        rec = self.observe(obs)
+        self.elapsed += self.dt
+        action, status = self.decide(rec)
+        if not (status.done or status.failed) and self.elapsed > self.give_up_s:
+            status = SkillStatus(failed=True, reason=f"{self.expert.value}_timeout")
+        self.status = status
+        return action
 
-
-EXPERT_INPUTS = {Expert.NAV: nav_input, Expert.PICK: pick_input, Expert.PLACE: place_input}
+    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
+        raise NotImplementedError
