@@ -1,7 +1,7 @@
 """The feature schemas of the four datasets, their task strings and the codes of their tags.
 
 One place defines what each dataset holds; the recorder, the writer, the cards and the tests all
-read it from here. Phase datasets hold exactly their expert's input (``hmer_data.planner.skill``),
+read it from here. Phase datasets hold exactly their expert's record (``hmer_data.planner.pipeline``),
 the action, that expert's ``next.*`` signals and the per-frame tags; ``full`` holds everything.
 """
 
@@ -12,21 +12,31 @@ from typing import Any
 from hmer_data.keys import (
     ACTION,
     ACTION_NAMES,
+    CLEARANCE_NAMES,
     EXPERTS,
     GOAL_NAMES,
     IMAGE_SHAPE,
     LIDAR_BEAMS,
+    NAV_GOAL_NAMES,
+    OBS_CLEARANCE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
+    OBS_LIDAR_DYNAMIC,
+    OBS_NAV_GOAL,
+    OBS_PATH,
+    OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
+    OBS_POSE_ERROR_FILTERED,
     OBS_STATE,
+    PATH_NAMES,
+    PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
     Expert,
 )
 from hmer_data.planner.fsm import FsmState
-from hmer_data.planner.skill import PICK_STATE
+from hmer_data.planner.pipeline import RECORD_KEYS
 
 FPS = 10
 ROBOT_TYPE = "hmer_forklift"
@@ -64,7 +74,6 @@ OUTCOME_COMPLETED, OUTCOME_FAILED, OUTCOME_RECOVERY = range(3)
 FSM_STATES: tuple[str, ...] = tuple(s.value for s in FsmState)
 BASE_POSE_NAMES = ("x", "y", "yaw")  # world frame [m, m, rad]
 CARGO_POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")  # pallet body in the world frame [m], unit quaternion
-PICK_STATE_NAMES: tuple[str, ...] = tuple(STATE_NAMES[i] for i in PICK_STATE)
 
 TASKS = {
     Expert.NAV.value: "nav: drive to the goal pose given in observation.goal without touching anything",
@@ -86,11 +95,22 @@ def image_feature(shape: tuple[int, int, int] = IMAGE_SHAPE, video: bool = False
     return {"dtype": "video" if video else "image", "shape": tuple(shape), "names": ["height", "width", "channels"]}
 
 
+_BEAMS = [f"beam_{k}deg" for k in range(LIDAR_BEAMS)]
 OBS_FEATURES = {
-    OBS_LIDAR: {"dtype": "float32", "shape": (LIDAR_BEAMS,), "names": [f"beam_{k}deg" for k in range(LIDAR_BEAMS)]},
+    OBS_LIDAR: {"dtype": "float32", "shape": (LIDAR_BEAMS,), "names": _BEAMS},
     OBS_STATE: _vec(STATE_NAMES),
     OBS_GOAL: _vec(GOAL_NAMES),
     OBS_POSE_ERROR: _vec(POSE_ERROR_NAMES),
+}
+# The pipeline's fields (``planner.pipeline``), stored in the phase datasets.
+RECORD_FEATURES = {
+    **OBS_FEATURES,
+    OBS_LIDAR_DYNAMIC: {"dtype": "float32", "shape": (LIDAR_BEAMS,), "names": _BEAMS},
+    OBS_PATH: _vec(PATH_NAMES),
+    OBS_NAV_GOAL: _vec(NAV_GOAL_NAMES),
+    OBS_CLEARANCE: _vec(CLEARANCE_NAMES),
+    OBS_POSE_ERROR_FILTERED: _vec(POSE_ERROR_NAMES),
+    OBS_PLACE_MEMORY: _vec(PLACE_MEMORY_NAMES),
 }
 LOW_DIM_OBS: tuple[str, ...] = (OBS_LIDAR, OBS_STATE, OBS_GOAL, OBS_POSE_ERROR)
 
@@ -109,15 +129,12 @@ NEXT_FEATURES = {NEXT_REWARD: _scalar("float32"), NEXT_DONE: _scalar("bool"), NE
 
 
 def phase_features(expert: str, video: bool = False) -> dict[str, dict[str, Any]]:
-    """Features of one phase dataset: the expert's input (skill.py), action, next.*, tags."""
-    if expert == Expert.NAV:
-        inputs = {k: OBS_FEATURES[k] for k in (OBS_LIDAR, OBS_GOAL, OBS_STATE)}
-    elif expert == Expert.PICK:
-        inputs = {OBS_IMAGE_FRONT: image_feature(video=video), OBS_STATE: _vec(PICK_STATE_NAMES), IMAGE_RENDERED: _scalar("bool")}
-    elif expert == Expert.PLACE:
-        inputs = {k: OBS_FEATURES[k] for k in (OBS_POSE_ERROR, OBS_STATE)}
-    else:
+    """Features of one phase dataset: the expert's record (``planner.pipeline``), action, next.*, tags."""
+    if expert not in PHASES:
         raise KeyError(f"{expert!r} is not one of {PHASES}")
+    inputs = {k: image_feature(video=video) if k == OBS_IMAGE_FRONT else RECORD_FEATURES[k] for k in RECORD_KEYS[Expert(expert)]}
+    if expert == Expert.PICK:
+        inputs[IMAGE_RENDERED] = _scalar("bool")
     return {
         **inputs,
         ACTION: _vec(ACTION_NAMES),

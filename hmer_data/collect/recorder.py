@@ -25,7 +25,7 @@ from hmer_data.keys import EXPERTS, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.fsm import FsmState, SemanticTaskPlanner
 from hmer_data.planner.rule_based import rule_based_planner
 from hmer_data.planner.runner import run_episode
-from hmer_data.planner.skill import EXPERT_INPUTS
+from hmer_data.planner.pipeline import stored
 
 PLANNER_METHODS = {"fsm": "rule-based-fsm", "sequential": "rule-based"}
 
@@ -63,7 +63,7 @@ class Trajectory:
     image_rendered: np.ndarray  # (T,) bool: the observation's camera image was rendered
     base_pose: np.ndarray  # (T, 3) float32
     cargo_pose: np.ndarray  # (T, 7) float32
-    inputs: list[dict[str, np.ndarray]]  # the acting expert's input per step (skill.py)
+    inputs: list[dict[str, np.ndarray]]  # the acting expert's record per step (planner.pipeline)
     full_images: np.ndarray | None = None  # (T, 84, 84, 3) uint8 fork camera at every step
     segments: list[Segment] = field(default_factory=list)
 
@@ -141,7 +141,7 @@ class TrajectoryRecorder:
         def hook(obs: dict[str, np.ndarray], action: np.ndarray, expert: str | None, info: dict[str, Any]) -> None:
             assert expert is not None
             low = {k: np.array(obs[k], dtype=np.float32, copy=True) for k in LOW_DIM_OBS}
-            inputs = {k: np.array(v, copy=True) for k, v in EXPERT_INPUTS[Expert(expert)](obs).items()}
+            inputs = stored(Expert(expert), planner.record)
             image = None
             if self.full_images:
                 image = np.array(obs[OBS_IMAGE_FRONT], copy=True) if info["image_rendered"] else base.camera.render().copy()

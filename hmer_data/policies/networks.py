@@ -31,14 +31,16 @@ def out_features(module: nn.Module, *shape: int, dtype: torch.dtype = torch.floa
 class LidarCNN(nn.Module):
     """The navigation expert's 1D-CNN over the scan: kernels 8/4/3, strides 4/2/1, Tanh.
 
+    Several scans of the same beams (the raw scan and the moving-obstacle scan) are its channels.
+
     The flattened map (64 channels x 41 positions for 360 beams) is projected to ``embed`` features.
     """
 
-    def __init__(self, beams: int = 360, channels: tuple[int, int, int] = (32, 64, 64), embed: int = 256):
+    def __init__(self, beams: int = 360, channels: tuple[int, int, int] = (32, 64, 64), embed: int = 256, in_channels: int = 1):
         super().__init__()
         c1, c2, c3 = channels
         self.conv = nn.Sequential(
-            nn.Conv1d(1, c1, kernel_size=8, stride=4),
+            nn.Conv1d(in_channels, c1, kernel_size=8, stride=4),
             nn.Tanh(),
             nn.Conv1d(c1, c2, kernel_size=4, stride=2),
             nn.Tanh(),
@@ -46,11 +48,11 @@ class LidarCNN(nn.Module):
             nn.Tanh(),
             nn.Flatten(),
         )
-        self.proj = nn.Sequential(nn.Linear(out_features(self.conv, 1, beams), embed), nn.Tanh())
+        self.proj = nn.Sequential(nn.Linear(out_features(self.conv, in_channels, beams), embed), nn.Tanh())
         self.out_dim = embed
 
-    def forward(self, scan: torch.Tensor) -> torch.Tensor:  # [B, beams], already normalised
-        return self.proj(self.conv(scan.unsqueeze(1)))
+    def forward(self, scan: torch.Tensor) -> torch.Tensor:  # [B, beams] or [B, channels, beams], normalised
+        return self.proj(self.conv(scan.unsqueeze(1) if scan.dim() == 2 else scan))
 
 
 class NatureCNN(nn.Module):

@@ -1,10 +1,11 @@
 """The expert policies: one class for the three experts and the monolithic Flat policy.
 
 A policy is an encoder (per expert, paper Sec. V-B) with separate actor and critic MLP heads. The
-actor is a diagonal Gaussian whose mean comes from the actor head and whose log-std is a
-state-independent parameter, floored at ``log_std_min``: under behavioural cloning the NLL of
-near-deterministic action dimensions (the clamp command is always exactly -1 or +1) would drive the
-log-std to minus infinity and leave PPO nothing to explore with later. The same object serves
+actor is hybrid: a diagonal Gaussian over the continuous actions (v, omega), whose mean comes from
+the actor head and whose log-std is a state-independent parameter floored at ``log_std_min`` (under
+behavioural cloning the NLL of near-deterministic actions would drive it to minus infinity and leave
+PPO nothing to explore with), and a categorical head per discrete action (``DISCRETE_ACTIONS``: the
+lift lower / hold / raise, the clamp open / closed). The same object serves
 BC (``log_prob`` of dataset actions), PPO (sampling, ``evaluate_actions``, ``value``) and the
 planner (deterministic ``act`` inside a :class:`~hmer_data.policies.skill.LearnedSkill`).
 
@@ -30,7 +31,7 @@ import numpy as np
 import torch
 from huggingface_hub import PyTorchModelHubMixin
 from torch import nn
-from torch.distributions import Normal
+from torch.distributions import Categorical, Normal
 
 from hmer_data.keys import (
     ACTION_NAMES,
@@ -40,23 +41,23 @@ from hmer_data.keys import (
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
+    OBS_LIDAR_DYNAMIC,
     OBS_POSE_ERROR,
     OBS_STATE,
     POSE_ERROR_NAMES,
     STATE_NAMES,
+    Expert,
 )
-from hmer_data.planner.skill import PICK_STATE
+from hmer_data.planner.pipeline import RECORD_KEYS
 from hmer_data.policies.networks import LidarCNN, NatureCNN, mlp
 
 FLAT = "flat"
 POLICY_KINDS = ("nav", "pick", "place", FLAT)
 
-# Each policy kind's inputs: feature key -> shape. The phase datasets store exactly these keys
-# (pick's state is the four entries of skill.PICK_STATE); flat reads them from `full`.
+# Each policy kind's inputs: feature key -> shape. An expert reads its pipeline's record, exactly
+# what its phase dataset stores; flat reads the raw observations from `full`.
 INPUTS: dict[str, dict[str, tuple[int, ...]]] = {
-    "nav": {OBS_LIDAR: (LIDAR_BEAMS,), OBS_GOAL: (len(GOAL_NAMES),), OBS_STATE: (len(STATE_NAMES),)},
-    "pick": {OBS_IMAGE_FRONT: IMAGE_SHAPE, OBS_STATE: (len(PICK_STATE),)},
-    "place": {OBS_POSE_ERROR: (len(POSE_ERROR_NAMES),), OBS_STATE: (len(STATE_NAMES),)},
+    **{e.value: dict(RECORD_KEYS[e]) for e in Expert},
     FLAT: {
         OBS_LIDAR: (LIDAR_BEAMS,),
         OBS_IMAGE_FRONT: IMAGE_SHAPE,
@@ -66,6 +67,7 @@ INPUTS: dict[str, dict[str, tuple[int, ...]]] = {
     },
 }
 IMAGE_KEYS = (OBS_IMAGE_FRONT,)
+SCAN_KEYS = (OBS_LIDAR, OBS_LIDAR_DYNAMIC)  # stacked as channels of the 1D-CNN
 
 # Each kind's own action space (paper Sec. I: "each expert ... its specific action space"). The
 # Navigation expert drives the chassis only; the lift and the clamp keep their state while it acts
@@ -79,6 +81,12 @@ OWNED_ACTIONS: dict[str, tuple[str, ...]] = {
     FLAT: ACTION_NAMES,
 }
 HOLD_ACTION = 0.0  # the value of an action an expert does not own
+
+# Discrete action dimensions and the env values of their classes. The lift is lower / hold / raise:
+# "hold" is exact (a Gaussian mean near zero integrates into fork drift, and averages the rare
+# lower/raise pulses away), and the clamp is the paper's discrete clamping trigger, learned as a
+# level (open / closed) rather than as a +-1 pulse inside the env's hysteresis band.
+DISCRETE_ACTIONS: dict[str, tuple[float, ...]] = {"h_dot": (-1.0, 0.0, 1.0), "clamp": (-1.0, 1.0)}
 
 DEFAULTS: dict[str, Any] = {
     "hidden": [256, 256],  # actor and critic heads (paper Table I)
@@ -104,8 +112,55 @@ def policy_config(kind: str, **overrides: Any) -> dict[str, Any]:
     # A list of [key, shape] pairs: the order of the features is part of the model (config.json
     # is written with sorted keys, so a dict would lose it).
     cfg["inputs"] = [[k, list(s)] for k, s in INPUTS[kind].items()]
-    cfg["action_names"] = list(OWNED_ACTIONS[kind])
+    owned = OWNED_ACTIONS[kind]
+    cfg["action_names"] = list(owned)
+    cfg["continuous_actions"] = [n for n in owned if n not in DISCRETE_ACTIONS]
+    cfg["discrete_actions"] = [[n, list(DISCRETE_ACTIONS[n])] for n in owned if n in DISCRETE_ACTIONS]
     return cfg
+
+
+class HybridDistribution:
+    """A diagonal Gaussian over the continuous actions and one categorical per discrete action.
+
+    Actions are env actions ``[B, 4]`` (the columns the policy does not own are ignored); a discrete
+    column is read as the class whose value is nearest. The joint log-prob and entropy are the sums
+    of the parts'.
+    """
+
+    def __init__(self, normal: Normal, cats: list[Categorical], cont_index: torch.Tensor, disc: list[tuple[int, torch.Tensor]]):
+        self.normal, self.cats, self.cont_index, self.disc = normal, cats, cont_index, disc
+
+    def classes(self, actions: torch.Tensor) -> list[torch.Tensor]:
+        """Class index ``[B]`` of each discrete action column."""
+        return [(actions[..., col, None] - vals.to(actions)).abs().argmin(-1) for col, vals in self.disc]
+
+    def log_prob_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The Gaussian's log-prob ``[B]`` (summed over its dimensions) and each categorical's ``[B]``."""
+        cont = actions.index_select(-1, self.cont_index.to(actions.device))
+        return self.normal.log_prob(cont).sum(-1), [c.log_prob(k) for c, k in zip(self.cats, self.classes(actions), strict=True)]
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        g, parts = self.log_prob_parts(actions)
+        return g + sum(parts, torch.zeros_like(g))
+
+    def entropy(self) -> torch.Tensor:
+        h = self.normal.entropy().sum(-1)
+        return h + sum((c.entropy() for c in self.cats), torch.zeros_like(h))
+
+    def _env(self, cont: torch.Tensor, ks: list[torch.Tensor]) -> torch.Tensor:
+        out = torch.full((*cont.shape[:-1], len(ACTION_NAMES)), HOLD_ACTION, dtype=cont.dtype, device=cont.device)
+        out[..., self.cont_index.to(cont.device)] = cont
+        for (col, vals), k in zip(self.disc, ks, strict=True):
+            out[..., col] = vals.to(cont)[k]
+        return out
+
+    def mode(self) -> torch.Tensor:
+        """The most likely env action ``[B, 4]`` (the Gaussian's mean, each categorical's argmax)."""
+        return self._env(self.normal.mean, [c.logits.argmax(-1) for c in self.cats])
+
+    def sample(self) -> torch.Tensor:
+        """A sampled env action ``[B, 4]`` (continuous columns unclipped)."""
+        return self._env(self.normal.sample(), [c.sample() for c in self.cats])
 
 
 def _slot(key: str) -> str:
@@ -137,23 +192,29 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         self.norm = nn.ModuleDict({_slot(k): Normaliser(self.inputs[k][0]) for k in self.low_dim})
         feat = 0
         self.lidar = self.camera = None
-        if OBS_LIDAR in self.inputs:
-            self.lidar = LidarCNN(self.inputs[OBS_LIDAR][0], embed=config["lidar_embed"])
+        self.scan_keys = [k for k in SCAN_KEYS if k in self.inputs]
+        if self.scan_keys:
+            self.lidar = LidarCNN(self.inputs[self.scan_keys[0]][0], embed=config["lidar_embed"], in_channels=len(self.scan_keys))
             feat += self.lidar.out_dim
         if OBS_IMAGE_FRONT in self.inputs:
             self.camera = NatureCNN(tuple(self.inputs[OBS_IMAGE_FRONT]), embed=config["image_embed"])  # type: ignore[arg-type]
             feat += self.camera.out_dim
-        self.vector_keys = [k for k in self.low_dim if k != OBS_LIDAR]
+        self.vector_keys = [k for k in self.low_dim if k not in self.scan_keys]
         feat += sum(self.inputs[k][0] for k in self.vector_keys)
         self.action_names = tuple(config["action_names"])
         unknown = set(self.action_names) - set(ACTION_NAMES)
         if unknown:
             raise ValueError(f"unknown action names {sorted(unknown)}; the env's are {ACTION_NAMES}")
+        # Checkpoints from before the discrete heads have every owned action continuous.
+        self.continuous = tuple(config.get("continuous_actions", self.action_names))
+        self.discrete = [(n, tuple(v)) for n, v in config.get("discrete_actions", [])]
         self.register_buffer("action_index", torch.tensor([ACTION_NAMES.index(n) for n in self.action_names]), persistent=False)
-        n_act = len(self.action_names)
-        self.actor = mlp(feat, config["hidden"], n_act)
+        self.register_buffer("cont_index", torch.tensor([ACTION_NAMES.index(n) for n in self.continuous], dtype=torch.long), persistent=False)
+        self._disc = [(ACTION_NAMES.index(n), torch.tensor(v)) for n, v in self.discrete]
+        self.n_logits = [len(v) for _, v in self.discrete]
+        self.actor = mlp(feat, config["hidden"], len(self.continuous) + sum(self.n_logits))
         self.critic = mlp(feat, config["hidden"], 1)
-        self.log_std_param = nn.Parameter(torch.full((n_act,), float(config["log_std_init"])))
+        self.log_std_param = nn.Parameter(torch.full((len(self.continuous),), float(config["log_std_init"])))
         self.feature_dim = feat
 
     # -- normalisation ------------------------------------------------------------------------------
@@ -177,7 +238,8 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
     def features(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         parts = []
         if self.lidar is not None:
-            parts.append(self.lidar(self.norm[_slot(OBS_LIDAR)](obs[OBS_LIDAR].float())))
+            scans = [self.norm[_slot(k)](obs[k].float()) for k in self.scan_keys]
+            parts.append(self.lidar(torch.stack(scans, dim=1)))  # [B, channels, beams]
         if self.camera is not None:
             parts.append(self.camera(obs[OBS_IMAGE_FRONT]))
         parts += [self.norm[_slot(k)](obs[k].float()) for k in self.vector_keys]
@@ -192,51 +254,62 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         """The columns of env actions ``[B, 4]`` this policy owns ``[B, len(action_names)]``."""
         return env_actions.index_select(-1, self.action_index.to(env_actions.device))
 
+    def continuous_part(self, env_actions: torch.Tensor) -> torch.Tensor:
+        """The continuous columns ``[B, len(continuous)]`` of env actions ``[B, 4]``."""
+        return env_actions.index_select(-1, self.cont_index.to(env_actions.device))
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's raw output ``[B, continuous + logits]`` and the value ``[B]``."""
+        f = self.features(obs)
+        return self.actor(f), self.critic(f).squeeze(-1)
+
+    def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[HybridDistribution, torch.Tensor]:
+        out, value = self(obs)
+        nc = len(self.continuous)
+        mean = out[..., :nc]
+        cats, i = [], nc
+        for n in self.n_logits:
+            cats.append(Categorical(logits=out[..., i : i + n]))
+            i += n
+        normal = Normal(mean, self.log_std.exp().expand_as(mean))
+        return HybridDistribution(normal, cats, self.cont_index, self._disc), value
+
+    def act(self, obs: dict[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
+        """Env actions ``[B, 4]``: the mode (deterministic) or a sample; unowned columns at ``HOLD_ACTION``.
+
+        Continuous columns are unclipped: the env clips to [-1, 1].
+        """
+        dist, _ = self.distribution(obs)
+        return dist.mode() if deterministic else dist.sample()
+
+    def _as_env(self, actions: torch.Tensor) -> torch.Tensor:
+        if actions.shape[-1] == len(ACTION_NAMES):
+            return actions
+        if actions.shape[-1] == len(self.action_names):
+            return self.env_action(actions)
+        raise ValueError(
+            f"actions have {actions.shape[-1]} columns; expected {len(self.action_names)} (owned) or {len(ACTION_NAMES)} (env)"
+        )
+
     def env_action(self, actions: torch.Tensor) -> torch.Tensor:
         """Owned actions ``[B, k]`` as env actions ``[B, 4]``, the others at ``HOLD_ACTION``."""
         full = torch.full((*actions.shape[:-1], len(ACTION_NAMES)), HOLD_ACTION, dtype=actions.dtype, device=actions.device)
         full[..., self.action_index.to(actions.device)] = actions
         return full
 
-    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean of the owned actions ``[B, len(action_names)]`` and value ``[B]``."""
-        f = self.features(obs)
-        return self.actor(f), self.critic(f).squeeze(-1)
-
-    def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[Normal, torch.Tensor]:
-        mean, value = self(obs)
-        return Normal(mean, self.log_std.exp().expand_as(mean)), value
-
-    def act(self, obs: dict[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
-        """The mean of the owned actions (deterministic) or a sample, unclipped.
-
-        The env clips to [-1, 1]; ``env_action`` makes it an env action.
-        """
-        dist, _ = self.distribution(obs)
-        return dist.mean if deterministic else dist.sample()
-
-    def _as_owned(self, actions: torch.Tensor) -> torch.Tensor:
-        if actions.shape[-1] == len(self.action_names):
-            return actions
-        if actions.shape[-1] == len(ACTION_NAMES):
-            return self.owned(actions)
-        raise ValueError(
-            f"actions have {actions.shape[-1]} columns; expected {len(self.action_names)} (owned) or {len(ACTION_NAMES)} (env)"
-        )
-
     def evaluate_actions(self, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Log-probability ``[B]`` and entropy ``[B]`` of ``actions``, and the value ``[B]``.
+        """Joint log-probability ``[B]`` and entropy ``[B]`` of ``actions``, and the value ``[B]``.
 
-        ``actions`` are owned ``[B, k]`` or env ``[B, 4]``: a policy has no density over actions it
+        ``actions`` are env ``[B, 4]`` or owned ``[B, k]``: a policy has no density over actions it
         does not own.
         """
         dist, value = self.distribution(obs)
-        return dist.log_prob(self._as_owned(actions)).sum(-1), dist.entropy().sum(-1), value
+        return dist.log_prob(self._as_env(actions)), dist.entropy(), value
 
     def log_prob(self, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> torch.Tensor:
-        """Log-probability ``[B]`` of owned ``[B, k]`` or env ``[B, 4]`` actions."""
+        """Joint log-probability ``[B]`` of env ``[B, 4]`` or owned ``[B, k]`` actions."""
         dist, _ = self.distribution(obs)
-        return dist.log_prob(self._as_owned(actions)).sum(-1)
+        return dist.log_prob(self._as_env(actions))
 
     def value(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.critic(self.features(obs)).squeeze(-1)

@@ -1,15 +1,14 @@
 """Learned experts as Skills, and the Flat policy as a planner-free controller.
 
-A :class:`LearnedSkill` runs an :class:`ExpertPolicy` on its expert's input (``planner.skill``'s
-``*_input``, exactly what the phase datasets store) and acts with the Gaussian's mean. Networks
-do not say when they are finished, so each skill ends by its sub-task's termination condition,
-read from the observation it is given (the FSM's own predicates decide the transitions):
+A :class:`LearnedSkill` runs an :class:`ExpertPolicy` on its expert's record (the same pipeline as
+the demonstrator's, ``planner.pipeline``, exactly what the phase datasets store) and acts with the
+policy's mode. Networks do not say when they are finished, so each skill ends by its sub-task's
+termination condition, read from the record (the FSM's own predicates decide the transitions):
 
-- nav: the goal (``observation.goal``) is within ``nav_goal_tol_m`` and ``nav_goal_tol_deg`` and
-  the truck has stopped;
+- nav: the planner's goal (``observation.nav_goal``) is within ``nav_goal_tol_m`` and
+  ``nav_goal_tol_deg`` and the truck has stopped;
 - pick: the clamp is latched and the load is lifted to the carry height (fork height, load cell);
-- place: the load left the forks (``pose_error.valid`` dropped), the clamp is open and the truck
-  has backed out ``place_retreat_m``;
+- place: the clamp is open and the truck has backed out ``place_retreat_m`` since it opened;
 
 and fails with ``<expert>_timeout`` after its time budget, which the FSM answers with its
 recoveries. The tolerances are looser than the rule-based skills' own, which stop on exact
@@ -28,28 +27,26 @@ import torch
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.envs.layout import Pose2D
 from hmer_data.keys import (
-    GOAL_NAMES,
-    OBS_GOAL,
-    OBS_POSE_ERROR,
+    NAV_GOAL_NAMES,
+    OBS_NAV_GOAL,
+    OBS_PLACE_MEMORY,
     OBS_STATE,
-    POSE_ERROR_NAMES,
+    PLACE_MEMORY_NAMES,
     STATE_NAMES,
     Expert,
     Stage,
     index,
 )
 from hmer_data.planner.fsm import PlannerLog
-from hmer_data.planner.skill import EXPERT_INPUTS, SkillStatus
+from hmer_data.planner.skill import PipelineSkill, SkillStatus
 from hmer_data.policies.policy import FLAT, INPUTS, ExpertPolicy
 
 _V = index(STATE_NAMES, "v")
 _H = index(STATE_NAMES, "fork_height")
 _CLAMP = index(STATE_NAMES, "clamp")
 _LOAD = index(STATE_NAMES, "load_kg")
-_DIST = index(GOAL_NAMES, "distance")
-_SIN = index(GOAL_NAMES, "sin_dyaw")
-_COS = index(GOAL_NAMES, "cos_dyaw")
-_VALID = index(POSE_ERROR_NAMES, "valid")
+_GX, _GY, _GSIN, _GCOS = (index(NAV_GOAL_NAMES, n) for n in NAV_GOAL_NAMES)
+_RETREAT = index(PLACE_MEMORY_NAMES, "retreat_m")
 
 
 @dataclass
@@ -63,7 +60,7 @@ class LearnedSkillConfig:
     pick_lift_height: float = 0.14  # [m], the demonstrator lifts to 0.15
     pick_min_load_kg: float = 50.0
     pick_give_up_s: float = 60.0
-    place_retreat_m: float = 1.0
+    place_retreat_m: float = 1.4  # the demonstrator's retreat (planner.place)
     place_give_up_s: float = 80.0
 
 
@@ -83,57 +80,34 @@ def load_policy(checkpoints: str | Path, kind: str) -> ExpertPolicy:
     return policy
 
 
-class LearnedSkill:
-    """An expert policy under the Skill interface (``reset(goal)``, ``act(obs)``, ``status``)."""
+class LearnedSkill(PipelineSkill):
+    """An expert policy under the Skill interface, on the same pipeline as the demonstrator."""
 
     def __init__(self, expert: Expert, policy: ExpertPolicy, env_cfg: EnvConfig, cfg: LearnedSkillConfig | None = None):
         if policy.kind != expert.value:
             raise ValueError(f"a {policy.kind} policy cannot act as the {expert.value} expert")
-        self.expert, self.policy, self.env_cfg = expert, policy, env_cfg
+        self.policy = policy
         self.cfg = cfg or LearnedSkillConfig()
-        self.dt = 1.0 / env_cfg.control_hz
-        self.input = EXPERT_INPUTS[expert]
-        self.reset(None)
+        give_up = {Expert.NAV: self.cfg.nav_give_up_s, Expert.PICK: self.cfg.pick_give_up_s, Expert.PLACE: self.cfg.place_give_up_s}
+        super().__init__(expert, env_cfg, give_up[Expert(expert)])
 
-    def reset(self, goal: Pose2D | None) -> None:
-        self.status = SkillStatus()
-        self.goal = goal
-        self.elapsed = 0.0
-        self.travel = 0.0
-        self.had_load = False
-
-    def _finished(self, obs: dict[str, np.ndarray]) -> SkillStatus | None:
-        c, s = self.cfg, obs[OBS_STATE]
+    def _finished(self, rec: dict[str, np.ndarray]) -> bool:
+        c, s = self.cfg, rec[OBS_STATE]
         if self.expert == Expert.NAV:
-            g = obs[OBS_GOAL]
-            dyaw = math.atan2(float(g[_SIN]), float(g[_COS]))
-            if g[_DIST] < c.nav_goal_tol_m and abs(dyaw) < math.radians(c.nav_goal_tol_deg) and abs(s[_V]) < c.nav_stop_speed:
-                return SkillStatus(done=True)
-            give_up = c.nav_give_up_s
-        elif self.expert == Expert.PICK:
-            if s[_CLAMP] > 0.5 and s[_H] >= c.pick_lift_height and s[_LOAD] > c.pick_min_load_kg:
-                return SkillStatus(done=True)
-            give_up = c.pick_give_up_s
-        else:
-            valid = obs[OBS_POSE_ERROR][_VALID] > 0.5
-            self.had_load |= bool(valid)
-            if self.had_load and not valid and s[_CLAMP] < 0.5 and self.travel <= -c.place_retreat_m:
-                return SkillStatus(done=True)
-            give_up = c.place_give_up_s
-        if self.elapsed > give_up:
-            return SkillStatus(failed=True, reason=f"{self.expert.value}_timeout")
-        return None
+            g = rec[OBS_NAV_GOAL]
+            dyaw = math.atan2(float(g[_GSIN]), float(g[_GCOS]))
+            near = math.hypot(float(g[_GX]), float(g[_GY])) < c.nav_goal_tol_m
+            return near and abs(dyaw) < math.radians(c.nav_goal_tol_deg) and abs(s[_V]) < c.nav_stop_speed
+        if self.expert == Expert.PICK:
+            return bool(s[_CLAMP] > 0.5 and s[_H] >= c.pick_lift_height and s[_LOAD] > c.pick_min_load_kg)
+        return bool(s[_CLAMP] < 0.5 and rec[OBS_PLACE_MEMORY][_RETREAT] >= c.place_retreat_m)
 
     @torch.no_grad()
-    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        self.elapsed += self.dt
-        self.travel += float(obs[OBS_STATE][_V]) * self.dt
-        end = self._finished(obs)
-        if end is not None:
-            self.status = end
-            return np.zeros(4, np.float32)
-        a = self.policy.env_action(self.policy.act(self.policy.batch_of_one(self.input(obs)), deterministic=True))[0]
-        return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32)
+    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
+        if self._finished(record):
+            return np.zeros(4, np.float32), SkillStatus(done=True)
+        a = self.policy.act(self.policy.batch_of_one(record), deterministic=True)[0]
+        return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32), SkillStatus()
 
 
 def learned_skills(checkpoints: str | Path, env_cfg: EnvConfig, cfg: LearnedSkillConfig | None = None) -> dict[Expert, LearnedSkill]:
@@ -165,6 +139,6 @@ class FlatController:
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray], info: dict) -> tuple[np.ndarray, Expert]:
         self.log.last_state = str(info["stage"])
-        a = self.policy.env_action(self.policy.act(self.policy.batch_of_one({k: obs[k] for k in self.keys}), deterministic=True))[0]
+        a = self.policy.act(self.policy.batch_of_one({k: obs[k] for k in self.keys}), deterministic=True)[0]
         label = Expert.PLACE if info["stage"] in (Stage.PLACED.value, Stage.RELEASED.value) else Expert.NAV
         return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32), label

@@ -1,13 +1,16 @@
 """Behavioural cloning of one expert (Phase 1 of the hybrid strategy, paper Sec. IV-C).
 
-Minimises the NLL of the demonstrator's actions under the policy's Gaussian (Adam, lr 1e-3,
-50 epochs by default). Validation frames come from held-out source trajectories, so no frame of a
-validation trajectory is ever trained on. The policy is judged by the error of its mean action on
-the validation frames against the best constant predictor (the training actions' mean), since the
-NLL alone rewards a shrinking std as much as a better mean. Only the actions the expert owns are
-cloned (``policy.OWNED_ACTIONS``: the Navigation expert drives v and omega; the lift and clamp hold).
+Minimises the NLL of the demonstrator's continuous actions under the policy's Gaussian plus the
+class-weighted cross-entropy of its discrete ones (the lift's lower / hold / raise, the clamp's
+level; Adam, lr 1e-3, 50 epochs by default). Validation frames come from held-out source
+trajectories, so no frame of a validation trajectory is ever trained on. The policy is judged by the
+error of its mode on the validation frames: the continuous actions' MSE against the best constant
+predictor (the training actions' mean), since the NLL alone rewards a shrinking std as much as a
+better mean, and each discrete action's balanced accuracy; the best epoch minimises their sum
+(``val_score``). Only the actions the expert owns are cloned (``policy.OWNED_ACTIONS``: the
+Navigation expert drives v and omega; the lift and clamp hold).
 
-Writes to ``OUT``: ``best/`` (lowest validation action MSE) and ``last/`` checkpoints,
+Writes to ``OUT``: ``best/`` (lowest ``val_score``) and ``last/`` checkpoints,
 ``metrics.csv`` (one row per epoch), ``curves.png``, ``config.json`` (the resolved config, the data
 and provenance) and ``summary.json``.
 """
@@ -26,7 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from hmer_data.keys import ACTION
+from hmer_data.keys import ACTION, ACTION_NAMES
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config
 from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
@@ -80,33 +83,75 @@ def _device(name: str) -> torch.device:
     return torch.device(name)
 
 
+def class_weights(policy: ExpertPolicy, actions: np.ndarray, power: float = 0.5) -> list[torch.Tensor]:
+    """Per-class weights of each discrete action's cross-entropy, ``(n / (K n_c)) ** power``.
+
+    The lift's "lower" and "raise" and the clamp's change of level are a few frames an episode: at
+    power 0.5 they are weighted up without letting a handful of frames dominate.
+    """
+    out = []
+    for name, values in policy.discrete:
+        col = actions[:, ACTION_NAMES.index(name)]
+        k = np.abs(col[:, None] - np.asarray(values)[None]).argmin(1)
+        n_c = np.bincount(k, minlength=len(values)).astype(np.float64)
+        w = np.where(n_c > 0, (len(k) / (len(values) * np.maximum(n_c, 1.0))) ** power, 0.0)
+        out.append(torch.tensor(w, dtype=torch.float32))
+    return out
+
+
+def bc_loss(policy: ExpertPolicy, batch: dict[str, torch.Tensor], weights: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gaussian NLL of the continuous actions plus weighted cross-entropy of the discrete ones; and the mode's MSE."""
+    dist, _ = policy.distribution(batch)
+    a = batch[ACTION]
+    g, parts = dist.log_prob_parts(a)
+    loss = -g.mean()
+    for lp, k, w in zip(parts, dist.classes(a), weights, strict=True):
+        loss = loss - (w.to(lp.device)[k] * lp).mean()
+    mse = ((dist.normal.mean.detach() - policy.continuous_part(a)) ** 2).mean() if policy.continuous else torch.zeros(())
+    return loss, mse
+
+
 @torch.no_grad()
 def evaluate(
     policy: ExpertPolicy, data: BCData, idx: np.ndarray, batch_size: int, device: torch.device, const: np.ndarray
 ) -> dict[str, float]:
-    """Validation NLL, mean-action MSE (all and per dimension) and the constant predictor's MSE."""
+    """Validation NLL, the mode's error: MSE of the continuous actions (all, per dimension, and the
+    constant predictor's), accuracy and balanced accuracy (mean per-class recall) of each discrete one."""
     if len(idx) == 0:
         return {}
     policy.eval()
     nll = 0.0
-    names = policy.action_names
+    names = policy.continuous
     se = np.zeros(len(names))
     se_const = np.zeros(len(names))
+    confusion = [np.zeros((len(v), len(v))) for _, v in policy.discrete]
     for b in batches(data, idx, batch_size * 4, None):
         b = {k: v.to(device) for k, v in b.items()}
-        a = policy.owned(b[ACTION])
+        a = b[ACTION]
         dist, _ = policy.distribution(b)
-        nll += float(-dist.log_prob(a).sum(-1).sum())
-        se += ((dist.mean - a) ** 2).sum(0).cpu().numpy()
-        se_const += ((a.cpu().numpy() - const) ** 2).sum(0)
+        nll += float(-dist.log_prob(a).sum())
+        cont = policy.continuous_part(a)
+        se += ((dist.normal.mean - cont) ** 2).sum(0).cpu().numpy()
+        se_const += ((cont.cpu().numpy() - const) ** 2).sum(0)
+        for m, cat, k in zip(confusion, dist.cats, dist.classes(a), strict=True):
+            np.add.at(m, (k.cpu().numpy(), cat.logits.argmax(-1).cpu().numpy()), 1)
     n = len(idx)
     out = {
         "val_nll": nll / n,
-        "val_mse": float(se.sum() / (n * len(names))),
-        "val_mse_const": float(se_const.sum() / (n * len(names))),
+        "val_mse": float(se.sum() / (n * max(1, len(names)))),
+        "val_mse_const": float(se_const.sum() / (n * max(1, len(names)))),
     }
     for i, name in enumerate(names):
         out[f"val_mse_{name}"] = float(se[i] / n)
+    errors = []
+    for (name, _), m in zip(policy.discrete, confusion, strict=True):
+        seen = m.sum(1) > 0
+        recall = np.diag(m)[seen] / m.sum(1)[seen]
+        out[f"val_acc_{name}"] = float(np.trace(m) / m.sum())
+        out[f"val_bacc_{name}"] = float(recall.mean())
+        errors.append(1.0 - out[f"val_bacc_{name}"])
+    # One number to pick the best epoch by: the continuous error plus the discrete heads' mean miss rate.
+    out["val_score"] = out["val_mse"] + (float(np.mean(errors)) if errors else 0.0)
     return out
 
 
@@ -156,7 +201,8 @@ def train(cfg: BCConfig) -> dict[str, Any]:
     policy.set_normalisation(data.stats)
     policy.to(device)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
-    const = policy.owned(torch.from_numpy(data.actions[train_idx])).mean(0).numpy()
+    const = policy.continuous_part(torch.from_numpy(data.actions[train_idx])).mean(0).numpy()
+    weights = class_weights(policy, data.actions[train_idx])
 
     data_info = {
         "dataset": str(data.source),
@@ -187,15 +233,13 @@ def train(cfg: BCConfig) -> dict[str, Any]:
             n = 0
             for b in batches(data, train_idx, cfg.batch_size, rng):
                 b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
-                a = policy.owned(b[ACTION])
-                dist, _ = policy.distribution(b)
-                loss = -dist.log_prob(a).sum(-1).mean()
+                loss, mse = bc_loss(policy, b, weights)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
-                m = len(a)
+                m = len(b[ACTION])
                 tot_nll += float(loss.detach()) * m
-                tot_se += float(((dist.mean.detach() - a) ** 2).mean()) * m
+                tot_se += float(mse) * m
                 n += m
                 bar.update(1)
             row: dict[str, Any] = {
@@ -213,7 +257,7 @@ def train(cfg: BCConfig) -> dict[str, Any]:
             writer.writerow(row)
             fh.flush()
             rows.append(row)
-            score = row.get("val_mse", row["train_mse"])
+            score = row.get("val_score", row["train_mse"])
             if score < best:
                 best = score
                 policy.save(out / "best", prov | {"epoch": epoch, "metrics": row})
@@ -221,7 +265,7 @@ def train(cfg: BCConfig) -> dict[str, Any]:
     bar.close()
     policy.save(out / "last", prov | {"epoch": cfg.epochs, "metrics": rows[-1]})
     plot_curves(rows, out / "curves.png", f"BC {cfg.expert}: {len(train_idx)} train / {len(val_idx)} val frames")
-    best_row = min(rows, key=lambda r: r.get("val_mse", r["train_mse"]))
+    best_row = min(rows, key=lambda r: r.get("val_score", r["train_mse"]))
     summary = {
         "expert": cfg.expert,
         "epochs": cfg.epochs,
