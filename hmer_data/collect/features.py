@@ -29,10 +29,12 @@ from hmer_data.keys import (
     OBS_POSE_ERROR,
     OBS_POSE_ERROR_FILTERED,
     OBS_STATE,
+    OBS_TARGET,
     PATH_NAMES,
     PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
+    TARGET_NAMES,
     Expert,
 )
 from hmer_data.planner.fsm import FsmState
@@ -111,6 +113,7 @@ RECORD_FEATURES = {
     OBS_CLEARANCE: _vec(CLEARANCE_NAMES),
     OBS_POSE_ERROR_FILTERED: _vec(POSE_ERROR_NAMES),
     OBS_PLACE_MEMORY: _vec(PLACE_MEMORY_NAMES),
+    OBS_TARGET: _vec(TARGET_NAMES),
 }
 LOW_DIM_OBS: tuple[str, ...] = (OBS_LIDAR, OBS_STATE, OBS_GOAL, OBS_POSE_ERROR)
 

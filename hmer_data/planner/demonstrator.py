@@ -14,20 +14,20 @@ import numpy as np
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.keys import Expert
 from hmer_data.planner.nav import nav_action, nav_status
+from hmer_data.planner.pick import pick_action, pick_status
 from hmer_data.planner.place import place_action, place_status
 from hmer_data.planner.skill import PipelineSkill, SkillStatus
 
 V0 = EnvConfig()
-STATELESS = (Expert.NAV, Expert.PLACE)  # the experts whose demonstrator is a function of the record
-_ACTION = {Expert.NAV: nav_action, Expert.PLACE: place_action}
-_STATUS = {Expert.NAV: nav_status, Expert.PLACE: place_status}
+_ACTION = {Expert.NAV: nav_action, Expert.PICK: pick_action, Expert.PLACE: place_action}
+_STATUS = {Expert.NAV: nav_status, Expert.PICK: pick_status, Expert.PLACE: place_status}
 
 
 def _expert(expert: str | Expert) -> Expert:
-    e = Expert(expert)
-    if e not in STATELESS:
-        raise ValueError(f"the {e.value} demonstrator is not yet a function of its record; these are: {[x.value for x in STATELESS]}")
-    return e
+    try:
+        return Expert(expert)
+    except ValueError:
+        raise ValueError(f"expert must be one of {[e.value for e in Expert]}, got {expert!r}") from None
 
 
 def demonstrator_action(expert: str | Expert, observation: dict[str, np.ndarray], env_cfg: EnvConfig = V0) -> np.ndarray:
@@ -43,7 +43,7 @@ def demonstrator_status(expert: str | Expert, observation: dict[str, np.ndarray]
 class DemonstratorSkill(PipelineSkill):
     """A rule-based expert as a Skill: its pipeline, then ``demonstrator_action`` on the record."""
 
-    GIVE_UP_S = {Expert.NAV: 60.0, Expert.PLACE: 80.0}
+    GIVE_UP_S = {Expert.NAV: 60.0, Expert.PICK: 60.0, Expert.PLACE: 80.0}
 
     def __init__(self, expert: str | Expert, env_cfg: EnvConfig):
         e = _expert(expert)

@@ -1,8 +1,15 @@
-"""Rule-based picking: find the load in the fork camera, fit its face in the LiDAR, insert, lift.
+"""Rule-based picking: perception of the pallet, and a controller on the picking record.
 
-The camera finds the bale and gives its bearing (OpenCV colour segmentation); the LiDAR returns in
-that bearing window give the face line of the bale, hence the pallet's position and heading. The
-true pose of the cargo is never read.
+Perception (run by the pipeline, ``planner.pipeline.PickPipeline``): the camera finds the bale and
+gives its bearing (OpenCV colour segmentation); the LiDAR returns in that bearing window give the
+face line of the bale, hence the pallet's position and heading. The true pose of the cargo is never
+read. The pipeline averages these measurements into a tracked pallet pose on the map and hands the
+controller the truck's pose relative to the seated pose (``observation.target``).
+
+The controller (``pick_action``) is a function of one record: search while the pallet is not
+measured; otherwise drive the drive axle to the standoff point on the pallet's axis, turn onto the
+axis, insert while steering onto it, latch the clamp when the face is reached (creeping until the
+load is seated), then lift to the carry height.
 """
 
 from __future__ import annotations
@@ -17,14 +24,15 @@ from hmer_data.envs import layout as L
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.envs.geometry import to_frame, wrap_angle
 from hmer_data.envs.layout import Pose2D
-from hmer_data.keys import LOCALISATION_POSE, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_STATE, STATE_NAMES, Expert, index
+from hmer_data.keys import OBS_STATE, OBS_TARGET, STATE_NAMES, TARGET_NAMES, index
 from hmer_data.planner import motion
-from hmer_data.planner.skill import PipelineSkill, SkillStatus
+from hmer_data.planner.skill import SkillStatus
 
 _V = index(STATE_NAMES, "v")
 _H = index(STATE_NAMES, "fork_height")
 _CLAMP = index(STATE_NAMES, "clamp")
 _LOAD = index(STATE_NAMES, "load_kg")
+_ALONG, _LAT, _DYAW, _FACE, _VALID = (index(TARGET_NAMES, n) for n in TARGET_NAMES)
 
 SEATED_BASE_OFFSET = L.CARRIAGE_X + L.SEAT_IN_CARRIAGE[0]  # pallet centre ahead of the base when seated
 BALE_FACE_OFFSET = L.PALLET_HALF[0] - L.BALE_HALF[0]  # the bale face sits this far behind the pallet face
@@ -86,86 +94,105 @@ def fit_face(points_world: np.ndarray, heading: float) -> Pose2D | None:
 
 @dataclass(frozen=True)
 class PickConfig:
-    """Tuning of the rule-based picker."""
+    """Tuning of the rule-based picker (perception and controller)."""
 
-    search_rate: float = 0.35  # [rad/s] turning while the bale is not in view
+    search_rate: float = 0.35  # [rad/s] turning while the pallet is not measured
     window_deg: float = 30.0  # LiDAR bearing window around the camera bearing
     max_range: float = 5.0
+    track_until_face_m: float = 0.6  # measurements stop when the face is this close (tines entering)
+    view_tol_deg: float = 25.0  # a fit is kept only if the face was seen within this of head-on...
+    gate_m: float = 0.25  # ...and, once the track has three, within these of the track
+    gate_deg: float = 5.0
     standoff: float = 1.3  # pre-insertion base pose: this far short of the seated pose [m]
-    align_tol_m: float = 0.03
-    align_tol_deg: float = 1.5
-    max_aligns: int = 4
+    at_standoff_m: float = 0.04  # the axle this close to the standoff point: turn onto the axis
+    heading_tol_deg: float = 3.0  # driving to the standoff point: larger errors are turned on the spot
+    insert_tol_m: float = 0.03  # start inserting with the axle this close to the axis...
+    insert_tol_deg: float = 1.5  # ...and the heading this close to it
+    inserted_tol_m: float = 0.08  # keep inserting within these once the tines are in the pockets
+    inserted_tol_deg: float = 4.0
+    tines_in_m: float = 0.35  # past the standoff by this much, the tines are in the pockets
     approach_speed: float = 0.4
     insert_speed: float = 0.25
     seat_margin: float = 0.015  # stop when the face is this close to the seated position [m]
+    creep_speed: float = 0.05  # [m/s] pushing in while the clamp waits for a seated load
     lift_height: float = 0.15
-    stall_s: float = 1.5
-    moved_tol_m: float = 0.05  # during insertion: the pallet moved, start over
-    moved_tol_deg: float = 3.0
-    give_up_s: float = 60.0
 
 
-class RulePicker(PipelineSkill):
-    """Search -> measure -> align -> insert -> clamp -> lift.
+PICK = PickConfig()
+FACE_AT_SEAT = SEATED_BASE_OFFSET - L.BALE_HALF[0] - L.LIDAR_POS[0]  # LiDAR-to-face range when seated
 
-    Still a state machine over its own measurements (a stored pallet estimate, phase timers,
-    attempt counters), unlike the navigator and the placer, so it has no ``demonstrator_action``.
-    """
 
-    def __init__(self, env_cfg: EnvConfig, cfg: PickConfig | None = None):
-        self.cfg = cfg or PickConfig()
-        super().__init__(Expert.PICK, env_cfg, self.cfg.give_up_s)
+def pick_status(rec: dict[str, np.ndarray], c: PickConfig = PICK) -> SkillStatus:
+    """Done when the clamped load is lifted to the carry height; failed if it did not come up."""
+    s = rec[OBS_STATE]
+    if s[_CLAMP] > 0.5 and s[_H] >= c.lift_height - 0.01:
+        return SkillStatus(done=True) if s[_LOAD] > 50.0 else SkillStatus(failed=True, reason="load_not_lifted")
+    return SkillStatus()
 
-    def reset(self, goal: Pose2D | None) -> None:
-        super().reset(goal)
-        self.phase = "search"
-        self.searched = 0.0
-        self.aligns = 0
-        self.stalled = 0.0
-        self.clamp_tries = 0
-        self.phase_t = 0.0
+
+def _insertion_remaining(t: np.ndarray, max_range: float) -> float:
+    remaining = -t[_ALONG]
+    if t[_FACE] < max_range - 1e-3:
+        remaining = min(remaining, t[_FACE] - FACE_AT_SEAT)
+    return remaining
+
+
+def pick_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: PickConfig = PICK) -> np.ndarray:
+    """The rule-based picker's action on one record (the clamp as a level: +1 closed, -1 open)."""
+    s = rec[OBS_STATE].astype(np.float64)
+    t = rec[OBS_TARGET].astype(np.float64)
+    if s[_CLAMP] > 0.5:  # latched: lift to the carry height, then hold
+        lift = env_cfg.h_dot_max if s[_H] < c.lift_height - 0.01 else 0.0
+        return motion.action(env_cfg, h_dot=lift, clamp=1.0)
+    if t[_VALID] < 0.5:
+        return motion.action(env_cfg, omega=c.search_rate, clamp=-1.0)
+    along, lateral, dyaw = t[_ALONG], t[_LAT], t[_DYAW]
+    axle_lat = lateral + L.DRIVE_AXLE_X * math.sin(dyaw)  # turning on the spot keeps the axle in place
+    tines_in = along > -c.standoff + c.tines_in_m
+    tol_m, tol_deg = (c.inserted_tol_m, c.inserted_tol_deg) if tines_in else (c.insert_tol_m, c.insert_tol_deg)
+    if abs(axle_lat) < tol_m and abs(dyaw) < math.radians(tol_deg) and along > -c.standoff - 0.1:
+        remaining = _insertion_remaining(t, env_cfg.lidar_max_range)
+        if remaining <= c.seat_margin:
+            return motion.action(env_cfg, v=c.creep_speed, clamp=1.0)  # the env latches once seated
+        v = min(c.insert_speed, 0.05 + remaining)
+        omega = -1.2 * dyaw - 1.5 * lateral
+        return motion.action(env_cfg, v=v, omega=max(-0.15, min(0.15, omega)), clamp=-1.0)
+    # Axle to the standoff point's axle, in the truck's frame (pallet frame rotated by -dyaw).
+    ex, ey = -c.standoff + L.DRIVE_AXLE_X * (1.0 - math.cos(dyaw)) - along, -axle_lat
+    cy, sy = math.cos(dyaw), math.sin(dyaw)
+    lx, ly = cy * ex + sy * ey, -sy * ex + cy * ey
+    if math.hypot(lx, ly) < c.at_standoff_m:
+        return motion.action(env_cfg, omega=motion.turn_rate(-dyaw, 1.5, 0.5, minimum=0.03), clamp=-1.0)
+    reverse = lx < 0.0  # the standoff point lies behind: back onto it, it needs less turning
+    heading_err = math.atan2(ly, lx) if not reverse else math.atan2(-ly, -lx)
+    if abs(heading_err) > math.radians(c.heading_tol_deg):
+        return motion.action(env_cfg, omega=motion.turn_rate(heading_err, 1.5, 0.5), clamp=-1.0)
+    dist = math.hypot(lx, ly)
+    v = min(c.approach_speed, 0.1 + 0.8 * dist) * (-1.0 if reverse else 1.0)
+    return motion.action(env_cfg, v=v, omega=motion.turn_rate(heading_err, 1.0, 0.3, minimum=0.0), clamp=-1.0)
+
+
+class PalletTracker:
+    """The pipeline's perception of the pallet: camera bearing + LiDAR face fit, averaged on the map."""
+
+    def __init__(self, env_cfg: EnvConfig, c: PickConfig = PICK):
+        self.env_cfg, self.cfg = env_cfg, c
+        self.reset()
+
+    def reset(self) -> None:
         self.estimates: list[Pose2D] = []
-        self.pallet: Pose2D | None = None
-        self.target: Pose2D | None = None
-        self.recent: list[Pose2D] = []
 
-    def _to(self, phase: str) -> None:
-        self.phase, self.phase_t = phase, 0.0
+    @property
+    def pallet(self) -> Pose2D | None:
+        if not self.estimates:
+            return None
+        a = np.asarray(self.estimates)
+        yaw = math.atan2(np.sin(a[:, 2]).mean(), np.cos(a[:, 2]).mean())
+        return float(a[:, 0].mean()), float(a[:, 1].mean()), yaw
 
-    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
-        self.phase_t += self.dt
-        pose: Pose2D = tuple(float(v) for v in record[LOCALISATION_POSE])  # type: ignore[assignment]
-        handler = getattr(self, f"_{self.phase}")
-        action = handler(record, pose, record[OBS_STATE])
-        # The clamp as a level (+1 closed, -1 open), as the policies learn it: "keep" is whichever
-        # the clamp already is.
-        keep_closed = action[3] > 0.5 or (action[3] > -0.5 and record[OBS_STATE][_CLAMP] > 0.5)
-        action[3] = 1.0 if keep_closed else -1.0
-        return action, self.status
-
-    # -- phases ---------------------------------------------------------------------------------------
-    def _search(self, obs, pose, state):
-        image = obs.get(OBS_IMAGE_FRONT)
-        if image is None or not image.any():
-            return motion.action(self.env_cfg)  # camera frame not rendered yet
-        bearing = bale_bearing(image)
-        if bearing is None:
-            self.searched += self.cfg.search_rate * self.dt
-            if self.searched > 2 * math.pi:
-                self.status = SkillStatus(failed=True, reason="pallet_not_found")
-            return motion.action(self.env_cfg, omega=self.cfg.search_rate)
-        est = self._measure(obs, pose, bearing)
-        if est is None:
-            return motion.action(self.env_cfg, omega=motion.turn_rate(bearing, 1.0, 0.3))
-        self.estimates.append(est)
-        if len(self.estimates) >= 3:
-            self.pallet = self._average(self.estimates[-3:])
-            self._plan_align()
-            self._to("turn_to_target")
-        return motion.action(self.env_cfg)
-
-    def _measure(self, obs, pose, bearing: float) -> Pose2D | None:
-        pts = motion.lidar_points_body(obs[OBS_LIDAR], self.env_cfg.lidar_max_range)
+    def measure(self, ranges: np.ndarray, pose: Pose2D, bearing: float) -> Pose2D | None:
+        """Pallet pose on the map from the LiDAR returns around ``bearing`` (from the camera axis)."""
+        pts = motion.lidar_points_body(ranges, self.env_cfg.lidar_max_range)
         if len(pts) == 0:
             return None
         rel = pts - np.array([CAM_X, 0.0])
@@ -181,150 +208,46 @@ class RulePicker(PipelineSkill):
         near = near[d < d.min() + 1.6]
         return fit_face(motion.body_to_world(pose, near), pose[2])
 
-    @staticmethod
-    def _average(ests: list[Pose2D]) -> Pose2D:
-        a = np.asarray(ests)
-        yaw = math.atan2(np.sin(a[:, 2]).mean(), np.cos(a[:, 2]).mean())
-        return float(a[:, 0].mean()), float(a[:, 1].mean()), yaw
-
-    def _plan_align(self) -> None:
-        assert self.pallet is not None
-        px, py, psi = self.pallet
-        back = SEATED_BASE_OFFSET + self.cfg.standoff
-        self.target = (px - back * math.cos(psi), py - back * math.sin(psi), psi)
-
-    def _target_axle(self):
-        assert self.target is not None
-        return motion.axle_of(self.target)
-
-    def _turn_to_target(self, obs, pose, state):
-        ax, ay = motion.axle_of(pose)
-        tx, ty = self._target_axle()
-        if math.hypot(tx - ax, ty - ay) < 0.04:
-            self._to("turn_to_axis")
-            return motion.action(self.env_cfg)
-        heading = math.atan2(ty - ay, tx - ax)
-        # Drive backwards when the target lies behind: it needs less turning.
-        self.reverse = abs(wrap_angle(heading - pose[2])) > math.pi / 2
-        if self.reverse:
-            heading = wrap_angle(heading + math.pi)
-        err = wrap_angle(heading - pose[2])
-        if abs(err) < math.radians(1.0) and abs(state[_V]) < 0.05:
-            self._to("drive_to_target")
-        return motion.action(self.env_cfg, omega=motion.turn_rate(err, 1.5, 0.5))
-
-    def _drive_to_target(self, obs, pose, state):
-        ax, ay = motion.axle_of(pose)
-        tx, ty = self._target_axle()
-        lx, ly = to_frame((ax, ay, pose[2]), tx, ty)
-        if (lx <= 0.01 and not self.reverse) or (lx >= -0.01 and self.reverse) or math.hypot(lx, ly) < 0.02:
-            self._to("turn_to_axis")
-            return motion.action(self.env_cfg)
-        v = math.copysign(min(self.cfg.approach_speed, 0.1 + 0.8 * abs(lx)), lx)
-        heading_err = math.atan2(ly, abs(lx)) * (1 if lx > 0 else -1)
-        return motion.action(self.env_cfg, v=v, omega=motion.turn_rate(heading_err, 1.0, 0.3, minimum=0.0))
-
-    def _turn_to_axis(self, obs, pose, state):
-        assert self.target is not None
-        err = wrap_angle(self.target[2] - pose[2])
-        if abs(err) < math.radians(0.5) and abs(state[_V]) < 0.03:
-            self.estimates = []
-            self._to("verify")
-        return motion.action(self.env_cfg, omega=motion.turn_rate(err, 1.5, 0.5, minimum=0.03))
-
-    def _verify(self, obs, pose, state):
-        est = self._measure(obs, pose, 0.0)
-        if est is not None:
-            self.estimates.append(est)
-        if len(self.estimates) < 3:
-            if self.phase_t > 2.0:
-                self.status = SkillStatus(failed=True, reason="pallet_lost")
-            return motion.action(self.env_cfg)
-        self.pallet = self._average(self.estimates)
-        self._plan_align()
-        assert self.target is not None
-        ex, ey = to_frame(self.target, *pose[:2])
-        yaw_err = wrap_angle(self.target[2] - pose[2])
-        if abs(ey) < self.cfg.align_tol_m and abs(yaw_err) < math.radians(self.cfg.align_tol_deg):
-            self._to("insert")
-        else:
-            self.aligns += 1
-            if self.aligns > self.cfg.max_aligns:
-                self.status = SkillStatus(failed=True, reason="cannot_align")
-            self.estimates = []
-            self._to("turn_to_target")
-        return motion.action(self.env_cfg)
-
-    def _insert(self, obs, pose, state):
-        assert self.pallet is not None
-        px, py, psi = self.pallet
-        # Base position along the pallet axis relative to the seated pose, and lateral offset.
-        seated = (px - SEATED_BASE_OFFSET * math.cos(psi), py - SEATED_BASE_OFFSET * math.sin(psi), psi)
-        along, lateral = to_frame(seated, *pose[:2])
-        yaw_err = wrap_angle(pose[2] - psi)
-        face = self._face_distance(obs)
-        if face is not None and face > 0.6 and self._pallet_moved(obs, pose):
-            self.status = SkillStatus(failed=True, reason="pallet_moved")
-            return motion.action(self.env_cfg)
-        remaining = -along if face is None else min(-along, face - (SEATED_BASE_OFFSET - L.BALE_HALF[0] - L.LIDAR_POS[0]))
-        if remaining <= self.cfg.seat_margin:
-            self._to("clamp")
-            return motion.action(self.env_cfg)
-        v = min(self.cfg.insert_speed, 0.05 + remaining)
-        if abs(state[_V]) < 0.02 and self.phase_t > 1.0:
-            self.stalled += self.dt
-            if self.stalled > self.cfg.stall_s:
-                self.status = SkillStatus(failed=True, reason="insertion_jammed")
-        else:
-            self.stalled = 0.0
-        omega = -1.2 * yaw_err - 1.5 * lateral * (1.0 if v > 0 else 0.0)
-        return motion.action(self.env_cfg, v=v, omega=max(-0.15, min(0.15, omega)))
-
-    def _pallet_moved(self, obs, pose) -> bool:
-        """Whether the pallet moved since it was measured (averaged over the last three scans)."""
-        assert self.pallet is not None
-        est = self._measure(obs, pose, 0.0)
-        if est is None:
+    def _plausible(self, est: Pose2D, pose: Pose2D) -> bool:
+        """A face seen at a slant is often a side face: keep fits seen nearly head-on that agree with the track."""
+        c = self.cfg
+        if abs(wrap_angle(est[2] - pose[2])) > math.radians(c.view_tol_deg):
             return False
-        self.recent = (self.recent + [est])[-3:]
-        if len(self.recent) < 3:
-            return False
-        x, y, yaw = self._average(self.recent)
-        px, py, pyaw = self.pallet
-        return math.hypot(x - px, y - py) > self.cfg.moved_tol_m or abs(wrap_angle(yaw - pyaw)) > math.radians(self.cfg.moved_tol_deg)
+        pallet = self.pallet
+        if pallet is None or len(self.estimates) < 3:
+            return True
+        return math.dist(est[:2], pallet[:2]) < c.gate_m and abs(wrap_angle(est[2] - pallet[2])) < math.radians(c.gate_deg)
 
-    def _face_distance(self, obs) -> float | None:
-        """Distance from the LiDAR to the bale face straight ahead (median of the central beams)."""
-        r = obs[OBS_LIDAR]
-        central = np.concatenate([r[-3:], r[:4]])
+    def face_distance(self, ranges: np.ndarray) -> float:
+        """Range from the LiDAR to the face straight ahead (median of the central beams), or max range."""
+        central = np.concatenate([ranges[-3:], ranges[:4]])
         if (central >= self.env_cfg.lidar_max_range - 1e-3).any():
-            return None
+            return float(self.env_cfg.lidar_max_range)
         return float(np.median(central))
 
-    def _clamp(self, obs, pose, state):
-        if state[_CLAMP] > 0.5:
-            self._to("lift")
-            return motion.action(self.env_cfg, clamp=1.0)
-        if self.phase_t > 0.5:
-            # Not latched: the load is not seated yet. Creep in a little and try again.
-            self.clamp_tries += 1
-            if self.clamp_tries > 4:
-                self.status = SkillStatus(failed=True, reason="not_seated")
-                return motion.action(self.env_cfg)
-            self._to("creep")
-        return motion.action(self.env_cfg, clamp=1.0)
-
-    def _creep(self, obs, pose, state):
-        if self.phase_t > 0.3:
-            self._to("clamp")
-            return motion.action(self.env_cfg, clamp=1.0)
-        return motion.action(self.env_cfg, v=0.1, clamp=1.0)
-
-    def _lift(self, obs, pose, state):
-        if state[_H] >= self.cfg.lift_height - 0.01:
-            if state[_LOAD] > 50.0:
-                self.status = SkillStatus(done=True)
-            elif self.phase_t > 2.0:
-                self.status = SkillStatus(failed=True, reason="load_not_lifted")
-            return motion.action(self.env_cfg, clamp=1.0)
-        return motion.action(self.env_cfg, h_dot=self.env_cfg.h_dot_max, clamp=1.0)
+    def update(self, image: np.ndarray | None, ranges: np.ndarray, pose: Pose2D) -> np.ndarray:
+        """One step of perception; returns ``observation.target`` (float64, ``TARGET_NAMES``)."""
+        face = self.face_distance(ranges)
+        if face > self.cfg.track_until_face_m:
+            bearing = None
+            if image is not None and image.any():
+                bearing = bale_bearing(image)
+            if bearing is None and self.estimates:  # camera off: look where the pallet is
+                px, py, _ = self.pallet  # type: ignore[misc]
+                bx, by = to_frame(pose, px, py)
+                bearing = math.atan2(by, bx - CAM_X)
+            if bearing is not None:
+                est = self.measure(ranges, pose, bearing)
+                if est is not None and self._plausible(est, pose):
+                    self.estimates.append(est)
+        out = np.zeros(len(TARGET_NAMES))
+        pallet = self.pallet
+        if pallet is None:
+            return out
+        px, py, psi = pallet
+        seated = (px - SEATED_BASE_OFFSET * math.cos(psi), py - SEATED_BASE_OFFSET * math.sin(psi), psi)
+        out[_ALONG], out[_LAT] = to_frame(seated, *pose[:2])
+        out[_DYAW] = wrap_angle(pose[2] - psi)
+        out[_FACE] = face
+        out[_VALID] = 1.0
+        return out

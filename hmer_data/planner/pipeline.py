@@ -17,8 +17,8 @@ distance travelled since an observable event. They never keep a controller's own
   re-planned around a standing obstacle after the truck has stood ``replan_after_s`` in front of it.
 - place: the raw and the low-pass filtered pose error of the load, the ego state, and the distance
   backed out since the clamp opened.
-- pick: the fork camera image and the ego state (its perceived target is still computed inside the
-  rule-based picker: see ``planner/pick.py``).
+- pick: the fork camera image, the perceived pallet relative to the seated pose (camera bearing +
+  LiDAR face fit, averaged on the map) with the LiDAR's range to the face, and the ego state.
 
 Every record value is float32 (images uint8), as the datasets store it.
 """
@@ -51,11 +51,13 @@ from hmer_data.keys import (
     OBS_POSE_ERROR,
     OBS_POSE_ERROR_FILTERED,
     OBS_STATE,
+    OBS_TARGET,
     PATH_AHEAD_M,
     PATH_NAMES,
     PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
+    TARGET_NAMES,
     GOAL_NAMES,
     Expert,
     index,
@@ -81,7 +83,7 @@ RECORD_KEYS: dict[Expert, dict[str, tuple[int, ...]]] = {
         OBS_GOAL: (len(GOAL_NAMES),),
         OBS_STATE: (len(STATE_NAMES),),
     },
-    Expert.PICK: {OBS_IMAGE_FRONT: IMAGE_SHAPE, OBS_STATE: (len(STATE_NAMES),)},
+    Expert.PICK: {OBS_IMAGE_FRONT: IMAGE_SHAPE, OBS_TARGET: (len(TARGET_NAMES),), OBS_STATE: (len(STATE_NAMES),)},
     Expert.PLACE: {
         OBS_POSE_ERROR: (len(POSE_ERROR_NAMES),),
         OBS_POSE_ERROR_FILTERED: (len(POSE_ERROR_NAMES),),
@@ -271,26 +273,29 @@ class PlacePipeline:
 
 # -- picking -----------------------------------------------------------------------------------------
 class PickPipeline:
-    """Record of the picking expert: the camera image and the ego state.
-
-    The record also carries the raw sensors and the localised pose under their own keys for the
-    rule-based picker, which still measures the pallet itself; only ``RECORD_KEYS[PICK]`` is stored.
-    """
+    """Record of the picking expert: the camera image, the perceived pallet relative to the seated
+    pose (``planner.pick.PalletTracker``: camera bearing + LiDAR face fit, averaged on the map while
+    the face is farther than the tines' reach), and the ego state."""
 
     expert = Expert.PICK
 
     def __init__(self, env_cfg: EnvConfig):
-        self.env_cfg = env_cfg
+        from hmer_data.planner.pick import PalletTracker
+
+        self.tracker = PalletTracker(env_cfg)
 
     def reset(self, goal: Pose2D | None) -> None:
-        pass
+        self.tracker.reset()
 
     def update(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        out = dict(obs)
+        pose: Pose2D = tuple(float(v) for v in obs[LOCALISATION_POSE])  # type: ignore[assignment]
         image = obs.get(OBS_IMAGE_FRONT)
-        out[OBS_IMAGE_FRONT] = np.zeros(IMAGE_SHAPE, np.uint8) if image is None else np.asarray(image, dtype=np.uint8)
-        out[OBS_STATE] = _f32(obs[OBS_STATE])
-        return out
+        image = np.zeros(IMAGE_SHAPE, np.uint8) if image is None else np.asarray(image, dtype=np.uint8)
+        return {
+            OBS_IMAGE_FRONT: image,
+            OBS_TARGET: _f32(self.tracker.update(image, obs[OBS_LIDAR], pose)),
+            OBS_STATE: _f32(obs[OBS_STATE]),
+        }
 
 
 def make_pipeline(expert: Expert, env_cfg: EnvConfig) -> Pipeline:
@@ -298,5 +303,5 @@ def make_pipeline(expert: Expert, env_cfg: EnvConfig) -> Pipeline:
 
 
 def stored(expert: Expert, record: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The part of a record that the phase dataset stores (copies)."""
+    """A record as the phase dataset stores it (copies)."""
     return {k: np.array(record[k], copy=True) for k in RECORD_KEYS[Expert(expert)]}

@@ -6,7 +6,6 @@ from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.keys import Expert
 from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.demonstrator import DemonstratorSkill
-from hmer_data.planner.pick import RulePicker
 from hmer_data.planner.skill import Skill
 
 # Method names (DESIGN.md): the paper's Rule-Based row, and the default demonstrator.
@@ -14,7 +13,7 @@ RULE_BASED_METHODS = {"rule-based": "sequential", "rule-based-fsm": "fsm"}
 
 
 def rule_based_skills(env_cfg: EnvConfig) -> dict[Expert, Skill]:
-    return {Expert.NAV: DemonstratorSkill(Expert.NAV, env_cfg), Expert.PICK: RulePicker(env_cfg), Expert.PLACE: DemonstratorSkill(Expert.PLACE, env_cfg)}
+    return {e: DemonstratorSkill(e, env_cfg) for e in Expert}
 
 
 def rule_based_planner(env_cfg: EnvConfig, method: str = "rule-based-fsm") -> SemanticTaskPlanner:
