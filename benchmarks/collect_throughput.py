@@ -48,7 +48,7 @@ from pathlib import Path
 
 import tyro
 
-from hmer_data.eval.seeds import COLLECTION
+from hmer_data.seeds import COLLECTION
 
 PROJECT_TRAJECTORIES = 10_000
 TARGET_RATIO = 0.7

@@ -11,7 +11,6 @@ import pytest
 
 import hmer_data.envs  # noqa: F401
 from hmer_data.envs.forklift_env import DomainRandomization, EnvConfig
-from hmer_data.eval.seeds import TUNING
 from hmer_data.keys import Expert, Stage
 from hmer_data.planner.fsm import FsmState, PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.nav import RuleNavigator
@@ -20,6 +19,7 @@ from hmer_data.planner.place import RulePlacer
 from hmer_data.planner.rule_based import rule_based_planner
 from hmer_data.planner.runner import run_episode, skill_obs
 from hmer_data.planner.skill import SkillStatus
+from hmer_data.seeds import TUNING
 
 ENV_CFG = EnvConfig()
 

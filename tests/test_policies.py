@@ -19,11 +19,11 @@ import pytest
 import torch
 
 from hmer_data.collect.config import CollectConfig
-from hmer_data.eval.seeds import TUNING
 from hmer_data.keys import ACTION, ACTION_NAMES, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.runner import skill_obs
 from hmer_data.policies import HOLD_ACTION, INPUTS, OWNED_ACTIONS, POLICY_KINDS, ExpertPolicy, policy_config
 from hmer_data.policies.skill import LearnedSkill
+from hmer_data.seeds import TUNING
 from hmer_data.train.bc import BCConfig, train
 from hmer_data.train.data import BCDataError, load_bc_data
 

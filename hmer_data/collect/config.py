@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from hmer_data.eval.seeds import COLLECTION
+from hmer_data.seeds import COLLECTION
 
 
 class ConfigError(ValueError):

@@ -14,8 +14,8 @@ import tyro
 
 from hmer_data.eval import evaluate, report
 from hmer_data.eval.methods import AVAILABLE, LEARNED
-from hmer_data.eval.seeds import evaluation_seeds, tuning_seeds
 from hmer_data.provenance import provenance, refuse_nonempty
+from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
 logger = logging.getLogger("hmer-eval")
 

@@ -32,9 +32,9 @@ from typing import Any, Literal
 import tyro
 from tqdm import tqdm
 
-from hmer_data.eval.seeds import evaluation_seeds, tuning_seeds
 from hmer_data.eval.stats import wilson_interval
 from hmer_data.provenance import provenance, refuse_nonempty
+from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
 TASKS = ("nav", "transport", "pick", "place")
 GOAL_OF = {"nav": "pick_approach", "transport": "slot_approach", "pick": None, "place": None}

@@ -32,7 +32,7 @@ def evaluation_seeds(episodes: int, offset: int = 0) -> list[int]:
         raise ValueError(f"episodes must be positive, got {episodes}")
     if offset < 0:
         raise ValueError(f"seed offset must be >= 0, got {offset}")
-    shipped = json.loads(resources.files("hmer_data.eval").joinpath("scenarios_v0.json").read_text())["seeds"]
+    shipped = json.loads(resources.files("hmer_data").joinpath("scenarios_v0.json").read_text())["seeds"]
     seeds = [shipped[i] if i < len(shipped) else EVALUATION.start + i for i in range(offset, offset + episodes)]
     if seeds[-1] >= EVALUATION.stop:
         raise ValueError("the evaluation seed range is exhausted")
