@@ -18,7 +18,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hmer_data.collect.config import CollectConfig, CollectError, ConfigError, PushConfig, RenderConfig
+from hmer_data.collect.config import (
+    DEFAULT_SHARD_SIZE,
+    CollectConfig,
+    CollectError,
+    ConfigError,
+    PushConfig,
+    RenderConfig,
+    default_shard_size,
+)
 from hmer_data.collect.features import (
     DATASETS,
     EXPERT_INDEX,
@@ -157,6 +165,31 @@ def test_selection_is_first_n_successes_in_seed_order():
     # An unknown shard stops the plan: nothing after a gap is decided.
     gap = select({0: outcomes[0], 2: outcomes[2]}, trajectories=2, keep_failures=False)
     assert not gap.done and list(gap.plans) == [0]
+
+
+def test_a_small_request_gets_small_shards():
+    assert default_shard_size(4, 1) == 4
+    assert default_shard_size(4, 2) == 2
+    assert default_shard_size(5, 2) == 3
+    assert default_shard_size(1, 8) == 1
+    assert default_shard_size(10_000, 2) == DEFAULT_SHARD_SIZE
+    cfg = CollectConfig(out=Path("run"), trajectories=4, workers=2)
+    assert cfg.with_shard_size().resolved()["shard_size"] == 2
+    assert cfg.with_shard_size(previous=7).shard_size == 7  # a resumed run's
+    explicit = CollectConfig(out=Path("run"), trajectories=4, workers=2, shard_size=50)
+    assert explicit.with_shard_size(previous=7).shard_size == 50
+
+
+def test_resume_keeps_the_shard_size_of_the_run_it_continues(tmp_path):
+    from hmer_data.collect.run import RUN_FILE, prepare_out
+
+    out = tmp_path / "run"
+    cfg, _ = prepare_out(_cfg(out, trajectories=6, shard_size=None))
+    assert cfg.shard_size == 6
+    recorded = json.loads((out / RUN_FILE).read_text())
+    assert recorded["config"]["shard_size"] == recorded["fingerprint"]["shard_size"] == 6
+    resumed, _ = prepare_out(_cfg(out, trajectories=2, workers=2, shard_size=None, resume=True))
+    assert resumed.shard_size == 6
 
 
 def test_bad_config_values_are_refused(tmp_path):

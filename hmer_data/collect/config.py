@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
 from hmer_data.seeds import COLLECTION
+
+DEFAULT_SHARD_SIZE = 50
+
+
+def default_shard_size(trajectories: int, workers: int) -> int:
+    """Seeds per shard when --shard-size is not given: DEFAULT_SHARD_SIZE, or one worker's share of the request if smaller."""
+    # A worker simulates its whole block before any of it is kept, so blocks much larger than the
+    # request simulate seeds nobody needs: 4 trajectories in one block of 50 seeds took about 5 min
+    # against 30 s in blocks of 2.
+    return max(1, min(DEFAULT_SHARD_SIZE, -(-trajectories // workers)))
 
 
 class ConfigError(ValueError):
@@ -48,10 +58,11 @@ class CollectConfig:
     """Also keep the failed trajectories among the seeds used (tagged trajectory_success=False)."""
     full_images: bool = False
     """Store the fork-camera image of every step in full (rendered at every step)."""
-    shard_size: int = 50
+    shard_size: int | None = None
     """Seeds per shard: the unit of work of a worker and of crash safety (a crash loses at most the
     shards in progress). The final merge loads every shard's metadata (about a second each), so very
-    small shards make long runs slow to merge."""
+    small shards make long runs slow to merge. Default: min(50, ceil(TRAJECTORIES / WORKERS)); a
+    --resume without it keeps the shard size of the run it continues."""
     resume: bool = False
     """Continue an interrupted run in OUT with the same settings: only uncommitted shards are re-collected."""
     backend: Literal["local", "ray"] = "local"
@@ -76,7 +87,7 @@ class CollectConfig:
             raise ConfigError(f"--trajectories must be positive, got {self.trajectories}")
         if self.workers <= 0:
             raise ConfigError(f"--workers must be positive, got {self.workers}")
-        if self.shard_size <= 0:
+        if self.shard_size is not None and self.shard_size <= 0:
             raise ConfigError(f"--shard-size must be positive, got {self.shard_size}")
         if self.max_episode_steps <= 0:
             raise ConfigError(f"--max-episode-steps must be positive, got {self.max_episode_steps}")
@@ -88,6 +99,12 @@ class CollectConfig:
             raise ConfigError(f"--seed {self.seed} leaves fewer than {self.trajectories} collection seeds")
         if "/" in self.namespace or not self.namespace:
             raise ConfigError(f"--namespace must be a plain name, got {self.namespace!r}")
+
+    def with_shard_size(self, previous: int | None = None) -> CollectConfig:
+        """The config with a concrete shard size: --shard-size, else ``previous`` (the resumed run's), else the default."""
+        if self.shard_size is not None:
+            return self
+        return replace(self, shard_size=previous or default_shard_size(self.trajectories, self.workers))
 
     @property
     def seed_limit(self) -> int:

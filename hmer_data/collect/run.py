@@ -36,22 +36,27 @@ PROVENANCE_FILE = "hmer_provenance.json"
 
 
 # -- the run folder -------------------------------------------------------------------------------------
-def prepare_out(cfg: CollectConfig) -> dict[int, dict[str, Any]]:
-    """Check the output folder, write OUT/collect.json; return the committed shards to reuse."""
+def prepare_out(cfg: CollectConfig) -> tuple[CollectConfig, dict[int, dict[str, Any]]]:
+    """Check the output folder, write OUT/collect.json; return the config with its shard size and the committed shards to reuse."""
     out = cfg.out
-    fingerprint = cfg.fingerprint()
     nonempty = out.exists() and (not out.is_dir() or any(out.iterdir()))
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} exists and is not a folder")
     if nonempty and not cfg.resume:
         raise ConfigError(f"--out {out} exists and is not empty; pass --resume to continue that run or choose a new folder")
     committed: dict[int, dict[str, Any]] = {}
+    previous: dict[str, Any] = {}
     if nonempty:
         run_file = out / RUN_FILE
         try:
             previous = json.loads(run_file.read_text())
         except (OSError, ValueError):
             raise ConfigError(f"--resume: {out} holds no readable {RUN_FILE}; it is not a hmer-collect run folder") from None
+    # The shard size decides which seeds each shard holds: a resumed run takes the original's, so that
+    # its committed shards are reused even with another --trajectories or --workers.
+    cfg = cfg.with_shard_size(previous.get("fingerprint", {}).get("shard_size"))
+    fingerprint = cfg.fingerprint()
+    if nonempty:
         diff = {
             k: (previous.get("fingerprint", {}).get(k), v) for k, v in fingerprint.items() if previous.get("fingerprint", {}).get(k) != v
         }
@@ -62,7 +67,7 @@ def prepare_out(cfg: CollectConfig) -> dict[int, dict[str, Any]]:
         committed = {i: m for i, m in committed_shards(out).items() if m.get("fingerprint") == fingerprint}
     out.mkdir(parents=True, exist_ok=True)
     _write_json(out / RUN_FILE, {"status": "running", "config": cfg.resolved(), "fingerprint": fingerprint})
-    return committed
+    return cfg, committed
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -330,7 +335,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     from hmer_data.collect.cards import write_dataset_docs
     from hmer_data.collect.worker import pin_threads
 
-    committed = prepare_out(cfg)
+    cfg, committed = prepare_out(cfg)
     t0 = time.perf_counter()
     progress = Progress(cfg)
     if cfg.workers == 1 and cfg.backend == "local":
