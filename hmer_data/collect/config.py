@@ -76,7 +76,7 @@ class CollectConfig:
     namespace: str = "local"
     """repo_id namespace of the datasets: repo_id = NAMESPACE/<run folder name>_<dataset>."""
     progress: bool = True
-    """Show a tqdm progress bar."""
+    """Show a progress bar (on stderr; a line every 30 s when it is not a terminal)."""
     overlap_writes: bool = True
     """Write a finished shard in a background thread of its worker while the worker simulates the
     next one (MuJoCo, the renderer and the PNG/parquet encoders release the GIL). Faster when there
@@ -171,7 +171,7 @@ class RenderConfig:
     check: bool = True
     """Fail if a re-simulated low-dimensional observation differs from the recorded one."""
     progress: bool = True
-    """Show a tqdm progress bar."""
+    """Show a progress bar (on stderr; a line every 30 s when it is not a terminal)."""
 
     def validate(self) -> None:
         if self.height <= 0 or self.width <= 0:

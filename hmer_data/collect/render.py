@@ -91,9 +91,9 @@ def render(cfg: RenderConfig) -> Path:
     camera = FrontCamera(env.unwrapped.physics, camera=cfg.camera, shape=shape)
     bar = None
     if cfg.progress:
-        from tqdm import tqdm
+        from hmer_data.progress import progress
 
-        bar = tqdm(total=sum(ranges[e][1] - ranges[e][0] for e in episodes), unit="frame", desc="hmer-collect render")
+        bar = progress(total=sum(ranges[e][1] - ranges[e][0] for e in episodes), unit="frame", desc="hmer-collect render")
     ds = LeRobotDataset.create(
         repo_id=f"{prefix}_{cfg.name}", fps=FPS, features=out_feats, root=tmp / "ds", robot_type=ROBOT_TYPE, use_videos=cfg.video
     )

@@ -91,7 +91,7 @@ def worker_settings(cfg: CollectConfig) -> dict[str, Any]:
 
 # -- progress -------------------------------------------------------------------------------------------
 class Progress:
-    """tqdm bar over kept successes, with trajectories/s, frames/s and the success rate."""
+    """Progress bar over kept successes, with trajectories/s, frames/s and the success rate."""
 
     def __init__(self, cfg: CollectConfig):
         self.t0 = time.perf_counter()
@@ -99,9 +99,9 @@ class Progress:
         self.total = cfg.trajectories
         self.bar = None
         if cfg.progress:
-            from tqdm import tqdm
+            from hmer_data.progress import progress
 
-            self.bar = tqdm(total=cfg.trajectories, unit="traj", desc="hmer-collect", dynamic_ncols=True)
+            self.bar = progress(cfg.trajectories, unit="traj", desc="hmer-collect")
 
     def trajectory(self, outcome: dict[str, Any]) -> None:
         self.attempted += 1

@@ -10,10 +10,9 @@ from collections import Counter
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from tqdm import tqdm
-
 from hmer_data.eval.stats import mcnemar_exact, mean_interval, wilson_interval
 from hmer_data.planner.runner import EpisodeResult
+from hmer_data.progress import progress as progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -55,7 +54,7 @@ def run_method(
     """
     env_kwargs = env_kwargs or {}
     results: list[dict[str, Any]] = []
-    bar = tqdm(total=len(seeds), desc=method, unit="ep", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(len(seeds), desc=method, unit="ep", disable=not progress)
     done_ok = 0
 
     def consume(it: Iterable[dict[str, Any]]) -> None:

@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tyro
-from tqdm import tqdm
 
 from hmer_data.eval.stats import wilson_interval
+from hmer_data.progress import progress
 from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
@@ -141,7 +141,7 @@ def _handover_to_transport(env, seed: int):
 
 def run(method: str, seeds: list[int], checkpoints: str | None, workers: int, tasks: tuple[str, ...] = TASKS) -> list[dict]:
     jobs = [(t, s) for t in tasks for s in seeds]
-    bar = tqdm(total=len(jobs), desc=f"{method} sub-tasks", unit="ep", dynamic_ncols=True)
+    bar = progress(len(jobs), desc=f"{method} sub-tasks", unit="ep")
     out = []
     if workers <= 1:
         _init(method, checkpoints)

@@ -24,10 +24,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from hmer_data.keys import ACTION
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config
+from hmer_data.progress import progress
 from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
 
@@ -176,7 +176,7 @@ def train(cfg: BCConfig) -> dict[str, Any]:
     rows: list[dict[str, Any]] = []
     best = math.inf
     steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
-    bar = tqdm(total=cfg.epochs * steps_per_epoch, desc=f"bc {cfg.expert}", unit="batch", disable=not cfg.progress, dynamic_ncols=True)
+    bar = progress(cfg.epochs * steps_per_epoch, desc=f"bc {cfg.expert}", unit="batch", disable=not cfg.progress)
     t0 = time.perf_counter()
     with (out / "metrics.csv").open("w", newline="") as fh:
         writer = None
