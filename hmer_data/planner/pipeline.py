@@ -36,6 +36,7 @@ from hmer_data.envs.geometry import to_frame, wrap_angle
 from hmer_data.envs.layout import V0_LAYOUT, Pose2D, WarehouseLayout
 from hmer_data.keys import (
     CLEARANCE_NAMES,
+    GOAL_NAMES,
     IMAGE_SHAPE,
     LIDAR_BEAMS,
     LOCALISATION_POSE,
@@ -58,7 +59,6 @@ from hmer_data.keys import (
     POSE_ERROR_NAMES,
     STATE_NAMES,
     TARGET_NAMES,
-    GOAL_NAMES,
     Expert,
     index,
 )
@@ -273,9 +273,11 @@ class PlacePipeline:
 
 # -- picking -----------------------------------------------------------------------------------------
 class PickPipeline:
-    """Record of the picking expert: the camera image, the perceived pallet relative to the seated
-    pose (``planner.pick.PalletTracker``: camera bearing + LiDAR face fit, averaged on the map while
-    the face is farther than the tines' reach), and the ego state."""
+    """Record of the picking expert: the image, the perceived pallet relative to the seated pose, ego.
+
+    The pallet is perceived by ``planner.pick.PalletTracker`` (camera bearing + LiDAR face fit,
+    averaged on the map while the face is farther than the tines' reach).
+    """
 
     expert = Expert.PICK
 

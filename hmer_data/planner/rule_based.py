@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.keys import Expert
-from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.demonstrator import DemonstratorSkill
+from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.skill import Skill
 
 # Method names (DESIGN.md): the paper's Rule-Based row, and the default demonstrator.

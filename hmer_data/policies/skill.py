@@ -25,7 +25,6 @@ import numpy as np
 import torch
 
 from hmer_data.envs.forklift_env import EnvConfig
-from hmer_data.envs.layout import Pose2D
 from hmer_data.keys import (
     NAV_GOAL_NAMES,
     OBS_NAV_GOAL,

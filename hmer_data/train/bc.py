@@ -115,8 +115,11 @@ def bc_loss(policy: ExpertPolicy, batch: dict[str, torch.Tensor], weights: list[
 def evaluate(
     policy: ExpertPolicy, data: BCData, idx: np.ndarray, batch_size: int, device: torch.device, const: np.ndarray
 ) -> dict[str, float]:
-    """Validation NLL, the mode's error: MSE of the continuous actions (all, per dimension, and the
-    constant predictor's), accuracy and balanced accuracy (mean per-class recall) of each discrete one."""
+    """Validation NLL and the mode's error.
+
+    The continuous actions' MSE (all, per dimension, and the constant predictor's); each discrete
+    action's accuracy and balanced accuracy (mean per-class recall).
+    """
     if len(idx) == 0:
         return {}
     policy.eval()
