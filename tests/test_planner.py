@@ -11,11 +11,9 @@ import pytest
 
 import hmer_data.envs  # noqa: F401
 from hmer_data.envs.forklift_env import DomainRandomization, EnvConfig
-from hmer_data.keys import Expert, Stage
+from hmer_data.keys import OBS_TARGET, Expert, Stage
 from hmer_data.planner.fsm import FsmState, PlannerConfig, SemanticTaskPlanner
-from hmer_data.planner.nav import RuleNavigator
-from hmer_data.planner.pick import RulePicker
-from hmer_data.planner.place import RulePlacer
+from hmer_data.planner.demonstrator import DemonstratorSkill
 from hmer_data.planner.rule_based import rule_based_planner
 from hmer_data.planner.runner import run_episode, skill_obs
 from hmer_data.planner.skill import SkillStatus
@@ -31,6 +29,11 @@ class ScriptedSkill:
         self.expert = expert
         self.status = SkillStatus()
         self.goals: list = []
+        self.record: dict = {}
+
+    def observe(self, obs):
+        self.record = dict(obs)
+        return self.record
 
     def reset(self, goal):
         self.status = SkillStatus()
@@ -214,7 +217,7 @@ def run_skill(env, skill, seed, task, goal_key, max_steps=900):
 
 @pytest.mark.parametrize("seed", [TUNING.start + i for i in range(3)])
 def test_navigator_reaches_the_pick_approach_from_nav_resets(env, seed):
-    nav = RuleNavigator(ENV_CFG)
+    nav = DemonstratorSkill(Expert.NAV, ENV_CFG)
     inf = run_skill(env, nav, seed, "nav", "pick_approach")
     assert nav.status.done, nav.status
     x, y, yaw = inf["privileged"]["base_pose"]
@@ -225,7 +228,7 @@ def test_navigator_reaches_the_pick_approach_from_nav_resets(env, seed):
 
 @pytest.mark.parametrize("seed", [TUNING.start + i for i in range(3)])
 def test_picker_lifts_the_load_from_pick_resets(env, seed):
-    pick = RulePicker(ENV_CFG)
+    pick = DemonstratorSkill(Expert.PICK, ENV_CFG)
     inf = run_skill(env, pick, seed, "pick", None)
     assert pick.status.done, pick.status
     assert inf["stage"] == Stage.CARRYING.value and inf["predicates"]["lifted"] and inf["predicates"]["clamp"]
@@ -233,7 +236,7 @@ def test_picker_lifts_the_load_from_pick_resets(env, seed):
 
 @pytest.mark.parametrize("seed", [TUNING.start + i for i in range(3)])
 def test_placer_places_within_tolerance_from_place_resets(env, seed):
-    place = RulePlacer(ENV_CFG)
+    place = DemonstratorSkill(Expert.PLACE, ENV_CFG)
     obs, inf = env.reset(seed=seed, options={"task": "place"})
     place.reset(None)
     for _ in range(900):
@@ -271,8 +274,9 @@ def test_pallet_displaced_during_pick_is_recovered(quiet_env):
     state = {"done": False}
 
     def displace(base, planner):
-        pick = planner.skills[Expert.PICK]
-        if not state["done"] and planner.state == FsmState.PICK and pick.phase == "insert" and pick.phase_t > 1.0:
+        target = planner.skills[Expert.PICK].record.get(OBS_TARGET)
+        inserting = target is not None and target[-1] > 0.5 and target[0] > -1.1  # past the standoff, tines short of the pallet
+        if not state["done"] and planner.state == FsmState.PICK and inserting:
             x, y, yaw = base.physics.pallet_pose2d()
             base.physics.set_pallet_pose2d((x + 0.15, y + 0.25, yaw + math.radians(8)))
             base.physics.forward()
@@ -280,7 +284,7 @@ def test_pallet_displaced_during_pick_is_recovered(quiet_env):
 
     result, planner = run_with_fault(quiet_env, TUNING.start + 11, displace)
     assert state["done"], "the fault was never injected"
-    assert result.retries.get("pick", 0) >= 1, result.events
+    # The picker's perception notices the move and the picker aligns on the pallet where it now stands.
     assert result.success, (result.failure_reason, result.events)
 
 

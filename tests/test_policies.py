@@ -65,37 +65,75 @@ def test_save_load_gives_identical_outputs(kind, n, tmp_path):
     obs = _batch(kind, n)
     act = torch.randn(n, 4)
     with torch.no_grad():
-        mean, value = p(obs)
+        out, value = p(obs)
         logp, ent, v2 = p.evaluate_actions(obs, act)
-    assert mean.shape == (n, len(OWNED_ACTIONS[kind])) and value.shape == (n,) and logp.shape == (n,) and ent.shape == (n,)
+        mode = p.act(obs)
+    assert out.shape == (n, len(p.continuous) + sum(p.n_logits)) and value.shape == (n,) and logp.shape == (n,) and ent.shape == (n,)
     p.save(tmp_path / "policy", provenance={"test": True})
     assert {"config.json", "model.safetensors", "normalization.json", "provenance.json"} <= {
         f.name for f in (tmp_path / "policy").iterdir()
     }
     q = ExpertPolicy.load(tmp_path / "policy")
     with torch.no_grad():
-        mean_q, value_q = q(obs)
+        out_q, value_q = q(obs)
         logp_q, ent_q, v2_q = q.evaluate_actions(obs, act)
-    for a, b in ((mean, mean_q), (value, value_q), (logp, logp_q), (ent, ent_q), (v2, v2_q)):
+        mode_q = q.act(obs)
+    for a, b in ((out, out_q), (value, value_q), (logp, logp_q), (ent, ent_q), (v2, v2_q), (mode, mode_q)):
         assert torch.equal(a, b)
     for k in p.low_dim:  # the normalisation travelled in the file
         assert torch.equal(p.norm[k.replace(".", "__")].std, q.norm[k.replace(".", "__")].std)
 
 
 @pytest.mark.parametrize("kind", POLICY_KINDS)
-def test_log_prob_is_largest_at_the_mean_action(kind):
+def test_log_prob_is_largest_at_the_mode(kind):
     torch.set_num_threads(1)
     p = _policy(kind, seed=1)
     obs = _batch(kind, 8, seed=2)
+    cont = [ACTION_NAMES.index(n) for n in p.continuous]
     with torch.no_grad():
-        mean = p.act(obs, deterministic=True)
-        best = p.log_prob(obs, mean)
+        mode = p.act(obs, deterministic=True)
+        best = p.log_prob(obs, mode)
         g = torch.Generator().manual_seed(3)
         for _ in range(20):
-            other = mean + 0.05 * torch.randn(mean.shape, generator=g)
+            other = mode.clone()
+            other[:, cont] += 0.05 * torch.randn(len(mode), len(cont), generator=g)
             assert bool((p.log_prob(obs, other) < best).all())
+        for name, values in p.discrete:  # any other class of a discrete action is less likely
+            col = ACTION_NAMES.index(name)
+            for v in values:
+                other = mode.clone()
+                other[:, col] = v
+                changed = other[:, col] != mode[:, col]
+                assert bool((p.log_prob(obs, other)[changed] < best[changed]).all())
         samples = p.act(obs, deterministic=False)
-    assert samples.shape == mean.shape and not torch.equal(samples, mean)
+    assert samples.shape == mode.shape and not torch.equal(samples, mode)
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+def test_the_joint_log_prob_and_entropy_are_the_sums_of_their_parts(kind):
+    from torch.distributions import Categorical, Normal
+
+    torch.set_num_threads(1)
+    p = _policy(kind, seed=6)
+    obs = _batch(kind, 16, seed=7)
+    with torch.no_grad():
+        act = p.act(obs, deterministic=False)
+        logp, ent, _ = p.evaluate_actions(obs, act)
+        out, _ = p(obs)
+    nc = len(p.continuous)
+    normal = Normal(out[:, :nc], p.log_std.exp())
+    cont = act[:, [ACTION_NAMES.index(n) for n in p.continuous]]
+    want_logp = normal.log_prob(cont).sum(-1)
+    want_ent = normal.entropy().sum(-1)
+    i = nc
+    for name, values in p.discrete:
+        cat = Categorical(logits=out[:, i : i + len(values)])
+        i += len(values)
+        k = torch.tensor([values.index(float(v)) for v in act[:, ACTION_NAMES.index(name)]])
+        want_logp = want_logp + cat.log_prob(k)
+        want_ent = want_ent + cat.entropy()
+    torch.testing.assert_close(logp, want_logp, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(ent, want_ent, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("kind", POLICY_KINDS)
@@ -117,31 +155,44 @@ def test_env_actions_hold_what_the_expert_does_not_own(kind):
     owned = [ACTION_NAMES.index(n) for n in OWNED_ACTIONS[kind]]
     held = [i for i in range(len(ACTION_NAMES)) if i not in owned]
     with torch.no_grad():
-        mean = p.act(obs, deterministic=True)
-        env_a = p.env_action(mean)
-        assert env_a.shape == (6, len(ACTION_NAMES))
-        assert torch.equal(env_a[:, owned], mean) and bool((env_a[:, held] == HOLD_ACTION).all())
-        assert torch.equal(p.owned(env_a), mean)
+        for deterministic in (True, False):
+            env_a = p.act(obs, deterministic=deterministic)
+            assert env_a.shape == (6, len(ACTION_NAMES)) and bool((env_a[:, held] == HOLD_ACTION).all())
+            for name, values in p.discrete:  # discrete actions take exactly their classes' values
+                assert set(env_a[:, ACTION_NAMES.index(name)].tolist()) <= set(values)
+            assert torch.equal(p.env_action(p.owned(env_a)), env_a)
         # log-prob of an env action ignores the held columns: the policy has no density there
         noisy = env_a.clone()
         noisy[:, held] += 0.7
-        torch.testing.assert_close(p.log_prob(obs, noisy), p.log_prob(obs, mean), rtol=0, atol=0)
+        torch.testing.assert_close(p.log_prob(obs, noisy), p.log_prob(obs, env_a), rtol=0, atol=0)
 
 
 def test_the_navigation_expert_leaves_lift_and_clamp_alone():
     assert OWNED_ACTIONS["nav"] == ("v", "omega")
-    assert ExpertPolicy(policy_config("nav")).actor[-1].out_features == 2
+    p = ExpertPolicy(policy_config("nav"))
+    assert p.actor[-1].out_features == 2 and p.discrete == []
+
+
+def test_lift_and_clamp_are_discrete_for_the_experts_that_own_them():
+    for kind in ("pick", "place", "flat"):
+        p = ExpertPolicy(policy_config(kind))
+        assert p.continuous == ("v", "omega") and [n for n, _ in p.discrete] == ["h_dot", "clamp"]
+        # "hold" is a class of its own: a held lift is exactly 0, never a small drifting mean
+        assert 0.0 in dict(p.discrete)["h_dot"]
 
 
 def test_log_std_is_floored():
     p = ExpertPolicy(policy_config("place", log_std_min=-1.5))
     with torch.no_grad():
         p.log_std_param.fill_(-10.0)
-    assert torch.equal(p.log_std, torch.full((4,), -1.5))
+    assert torch.equal(p.log_std, torch.full((2,), -1.5))
     obs = _batch("place", 4)
-    _, ent, _ = p.evaluate_actions(obs, torch.zeros(4, 4))
-    expected = 4 * (0.5 + 0.5 * math.log(2 * math.pi) - 1.5)
-    torch.testing.assert_close(ent, torch.full((4,), expected))
+    with torch.no_grad():
+        _, ent, _ = p.evaluate_actions(obs, torch.zeros(4, 4))
+        dist, _ = p.distribution(obs)
+    categorical = sum(c.entropy() for c in dist.cats)
+    expected = 2 * (0.5 + 0.5 * math.log(2 * math.pi) - 1.5) + categorical
+    torch.testing.assert_close(ent, expected)
 
 
 def test_normalisation_statistics_of_the_wrong_shape_are_refused():

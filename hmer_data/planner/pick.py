@@ -181,6 +181,7 @@ class PalletTracker:
 
     def reset(self) -> None:
         self.estimates: list[Pose2D] = []
+        self.disagreeing: list[Pose2D] = []  # consecutive fits that disagree with the track
 
     @property
     def pallet(self) -> Pose2D | None:
@@ -208,15 +209,27 @@ class PalletTracker:
         near = near[d < d.min() + 1.6]
         return fit_face(motion.body_to_world(pose, near), pose[2])
 
-    def _plausible(self, est: Pose2D, pose: Pose2D) -> bool:
-        """A face seen at a slant is often a side face: keep fits seen nearly head-on that agree with the track."""
-        c = self.cfg
-        if abs(wrap_angle(est[2] - pose[2])) > math.radians(c.view_tol_deg):
-            return False
+    def _agree(self, a: Pose2D, b: Pose2D) -> bool:
+        return math.dist(a[:2], b[:2]) < self.cfg.gate_m and abs(wrap_angle(a[2] - b[2])) < math.radians(self.cfg.gate_deg)
+
+    def _add(self, est: Pose2D, pose: Pose2D) -> None:
+        """Average a fit into the track, or, after three that agree with each other but not with it, restart it.
+
+        A face seen at a slant is often a side face: only fits seen nearly head-on count. Fits that
+        consistently disagree with the track mean the pallet has moved (a push, a knock).
+        """
+        if abs(wrap_angle(est[2] - pose[2])) > math.radians(self.cfg.view_tol_deg):
+            return
         pallet = self.pallet
-        if pallet is None or len(self.estimates) < 3:
-            return True
-        return math.dist(est[:2], pallet[:2]) < c.gate_m and abs(wrap_angle(est[2] - pallet[2])) < math.radians(c.gate_deg)
+        if pallet is None or len(self.estimates) < 3 or self._agree(est, pallet):
+            self.estimates.append(est)
+            self.disagreeing = []
+            return
+        if self.disagreeing and not self._agree(est, self.disagreeing[-1]):
+            self.disagreeing = []
+        self.disagreeing.append(est)
+        if len(self.disagreeing) >= 3:
+            self.estimates, self.disagreeing = self.disagreeing, []
 
     def face_distance(self, ranges: np.ndarray) -> float:
         """Range from the LiDAR to the face straight ahead (median of the central beams), or max range."""
@@ -238,8 +251,8 @@ class PalletTracker:
                 bearing = math.atan2(by, bx - CAM_X)
             if bearing is not None:
                 est = self.measure(ranges, pose, bearing)
-                if est is not None and self._plausible(est, pose):
-                    self.estimates.append(est)
+                if est is not None:
+                    self._add(est, pose)
         out = np.zeros(len(TARGET_NAMES))
         pallet = self.pallet
         if pallet is None:
