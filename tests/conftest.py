@@ -6,7 +6,9 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before mujoco is imported
 
+import json
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -16,6 +18,8 @@ import hmer_data.envs  # noqa: F401  (registers the env id)
 from hmer_data.envs import ENV_ID
 from hmer_data.envs import layout as L
 from hmer_data.keys import ACTION_NAMES
+
+N_TRAJ = 4  # trajectories of the shared small run (bc_run)
 
 NOISE_OFF = {"lidar_noise_std": 0.0, "lidar_dropout": 0.0}
 """Env overrides that make the LiDAR exact."""
@@ -104,3 +108,54 @@ def insert_forks(env, seed: int) -> dict:
     p = info["predicates"]
     assert p["load_seated"] and p["load_on_floor"] and not p["lifted"] and not p["clamp"], p
     return info
+
+
+@pytest.fixture(scope="session")
+def bc_run(tmp_path_factory) -> Path:
+    """A 4-trajectory run with images in full, made once per session (shared by xdist workers)."""
+    from filelock import FileLock
+
+    from hmer_data.collect.config import CollectConfig
+    from hmer_data.collect.run import collect
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared / "bc_run"
+    with FileLock(str(shared / "bc_run.lock")):
+        if not (out / "collect.json").exists() or json.loads((out / "collect.json").read_text())["status"] != "complete":
+            import shutil
+
+            shutil.rmtree(out, ignore_errors=True)
+            collect(CollectConfig(out=out, trajectories=N_TRAJ, workers=1, seed=100, shard_size=2, full_images=True, progress=False))
+    return out
+
+
+@pytest.fixture(scope="session")
+def trained(bc_run, tmp_path_factory) -> Path:
+    """BC checkpoints of nav, pick, place and flat on the small run (a few epochs, one thread)."""
+    from filelock import FileLock
+
+    from hmer_data.policies import POLICY_KINDS
+    from hmer_data.train.bc import BCConfig, train
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out = shared / "bc_checkpoints"
+    epochs = {"nav": 4, "pick": 3, "place": 100, "flat": 1}
+    batch = {"nav": 256, "pick": 256, "place": 64, "flat": 256}
+    with FileLock(str(shared / "bc_checkpoints.lock")):
+        for kind in POLICY_KINDS:
+            if not (out / kind / "summary.json").exists():
+                train(
+                    BCConfig(
+                        dataset=bc_run,
+                        expert=kind,
+                        out=out / kind,
+                        epochs=epochs[kind],
+                        batch_size=batch[kind],
+                        threads=1,
+                        progress=False,
+                        force=True,
+                    )
+                )
+    return out

@@ -12,8 +12,8 @@ import pytest
 import hmer_data.envs  # noqa: F401
 from hmer_data.envs.forklift_env import DomainRandomization, EnvConfig
 from hmer_data.keys import OBS_TARGET, Expert, Stage
-from hmer_data.planner.fsm import FsmState, PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.demonstrator import DemonstratorSkill
+from hmer_data.planner.fsm import FsmState, PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.rule_based import rule_based_planner
 from hmer_data.planner.runner import run_episode, skill_obs
 from hmer_data.planner.skill import SkillStatus

@@ -18,17 +18,14 @@ import numpy as np
 import pytest
 import torch
 
-from hmer_data.collect.config import CollectConfig
 from hmer_data.keys import ACTION, ACTION_NAMES, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.runner import skill_obs
 from hmer_data.policies import HOLD_ACTION, INPUTS, OWNED_ACTIONS, POLICY_KINDS, ExpertPolicy, policy_config
 from hmer_data.policies.skill import LearnedSkill
 from hmer_data.seeds import TUNING
-from hmer_data.train.bc import BCConfig, train
 from hmer_data.train.data import BCDataError, load_bc_data
 
 ROOT = Path(__file__).resolve().parent.parent
-N_TRAJ = 4
 
 
 def _batch(kind: str, n: int, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -204,53 +201,6 @@ def test_normalisation_statistics_of_the_wrong_shape_are_refused():
 
 
 # -- behavioural cloning on a small run ------------------------------------------------------------------
-
-
-@pytest.fixture(scope="session")
-def bc_run(tmp_path_factory) -> Path:
-    """A 4-trajectory run with images in full, made once per session (shared by xdist workers)."""
-    from filelock import FileLock
-
-    from hmer_data.collect.run import collect
-
-    base = tmp_path_factory.getbasetemp()
-    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    out = shared / "bc_run"
-    with FileLock(str(shared / "bc_run.lock")):
-        if not (out / "collect.json").exists() or json.loads((out / "collect.json").read_text())["status"] != "complete":
-            import shutil
-
-            shutil.rmtree(out, ignore_errors=True)
-            collect(CollectConfig(out=out, trajectories=N_TRAJ, workers=1, seed=100, shard_size=2, full_images=True, progress=False))
-    return out
-
-
-@pytest.fixture(scope="session")
-def trained(bc_run, tmp_path_factory) -> Path:
-    """BC checkpoints of nav, pick, place and flat on the small run (a few epochs, one thread)."""
-    from filelock import FileLock
-
-    base = tmp_path_factory.getbasetemp()
-    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    out = shared / "bc_checkpoints"
-    epochs = {"nav": 4, "pick": 3, "place": 100, "flat": 1}
-    batch = {"nav": 256, "pick": 256, "place": 64, "flat": 256}
-    with FileLock(str(shared / "bc_checkpoints.lock")):
-        for kind in POLICY_KINDS:
-            if not (out / kind / "summary.json").exists():
-                train(
-                    BCConfig(
-                        dataset=bc_run,
-                        expert=kind,
-                        out=out / kind,
-                        epochs=epochs[kind],
-                        batch_size=batch[kind],
-                        threads=1,
-                        progress=False,
-                        force=True,
-                    )
-                )
-    return out
 
 
 def test_bc_data_is_split_by_trajectory_and_leaves_out_recoveries(bc_run):

@@ -110,7 +110,9 @@ def check_features(info: dict[str, Any], kind: str, where: Path) -> None:
 
 
 def _vectors(col: pa.ChunkedArray, dim: int) -> np.ndarray:
-    flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+    arr = col.combine_chunks()
+    # LeRobot stores a feature of shape (1,) as a plain column, longer ones as lists.
+    flat = (arr.flatten() if pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) else arr).to_numpy(zero_copy_only=False)
     return np.ascontiguousarray(flat.reshape(len(col), dim), dtype=np.float32)
 
 

@@ -1,0 +1,107 @@
+"""The imitation contract: the demonstrator is a function of the record its phase dataset stores.
+
+Every rule-based decision reads the expert's record (``planner.pipeline``), so a frame's recorded
+action can be recomputed from its recorded observation alone, and the live demonstrator does
+exactly that.
+"""
+
+from __future__ import annotations
+
+import glob
+
+import gymnasium as gym
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from hmer_data.collect.features import RECOVERY
+from hmer_data.keys import ACTION, ACTION_NAMES, OBS_IMAGE_FRONT, OBS_STATE, STATE_NAMES, Expert
+from hmer_data.planner import demonstrator_action
+from hmer_data.planner.pipeline import RECORD_KEYS
+from hmer_data.planner.rule_based import rule_based_planner
+from hmer_data.planner.runner import run_episode
+from hmer_data.seeds import TUNING
+from hmer_data.train.data import decode_png
+
+_CLAMP_ACTION = ACTION_NAMES.index("clamp")
+_CLAMP_STATE = STATE_NAMES.index("clamp")
+
+
+def _frames(run, expert: Expert) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """A phase dataset's records, actions and recovery tags, as stored."""
+    tab = pa.concat_tables([pq.read_table(f) for f in sorted(glob.glob(f"{run}/{expert.value}/data/*/*.parquet"))])
+    obs = {}
+    for k, shape in RECORD_KEYS[expert].items():
+        col = tab[k].to_pylist()
+        if k == OBS_IMAGE_FRONT:
+            obs[k] = np.stack([decode_png(c["bytes"]) for c in col])
+        else:  # a feature of shape (1,) is stored as a plain column
+            obs[k] = np.asarray(col, dtype=np.float32).reshape(len(col), *shape)
+    return obs, np.asarray(tab[ACTION].to_pylist(), dtype=np.float32), np.asarray(tab[RECOVERY].to_pylist(), dtype=bool)
+
+
+@pytest.mark.parametrize("expert", list(Expert))
+def test_the_demonstrator_reproduces_every_recorded_action_from_its_record(bc_run, expert):
+    obs, actions, recovery = _frames(bc_run, expert)
+    rows = np.flatnonzero(~recovery)
+    assert len(rows) > 50
+    replayed = np.stack([demonstrator_action(expert, {k: v[i] for k, v in obs.items()}) for i in rows])
+    mismatch = np.flatnonzero(~(replayed == actions[rows]).all(axis=1))
+    assert len(mismatch) == 0, f"{len(mismatch)} of {len(rows)} frames differ, first at row {rows[mismatch[0]]}"
+
+
+def test_the_live_demonstrator_acts_on_its_record_and_a_rerun_repeats_it():
+    env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
+    try:
+        runs = []
+        for _ in range(2):
+            planner = rule_based_planner(env.unwrapped.cfg)
+            steps: list[tuple[np.ndarray, np.ndarray]] = []
+
+            def hook(obs, action, expert, info, planner=planner, steps=steps):
+                if not info.get("predicates") or planner.state.value == "backoff":
+                    return
+                steps.append((np.asarray(action).copy(), demonstrator_action(expert, planner.record)))
+
+            result = run_episode(env, planner, TUNING.start + 3, on_step=hook)
+            runs.append((result, steps))
+    finally:
+        env.close()
+    (r1, s1), (r2, s2) = runs
+    assert r1.success and len(s1) > 100
+    assert all(np.array_equal(a, b) for a, b in s1), "an action was not the demonstrator's on the record it acted on"
+    assert (r1.success, r1.steps, r1.cycle_time_s) == (r2.success, r2.steps, r2.cycle_time_s)
+    assert all(np.array_equal(a1, a2) for (a1, _), (a2, _) in zip(s1, s2, strict=True))
+
+
+def test_the_demonstrator_has_no_memory():
+    # The same record gives the same action whatever came before it.
+    rec = {k: np.zeros(s, dtype=np.uint8 if k == OBS_IMAGE_FRONT else np.float32) for k, s in RECORD_KEYS[Expert.PLACE].items()}
+    first = demonstrator_action("place", rec)
+    for dx in np.linspace(-2.0, 0.0, 7):
+        other = {k: v.copy() for k, v in rec.items()}
+        other["observation.pose_error_filtered"][0] = dx
+        other["observation.pose_error_filtered"][-1] = 1.0
+        other[OBS_STATE][_CLAMP_STATE] = 1.0
+        demonstrator_action("place", other)
+    assert np.array_equal(demonstrator_action("place", rec), first)
+    with pytest.raises(ValueError, match="expert must be one of"):
+        demonstrator_action("forklift", rec)
+
+
+def test_bc_with_the_discrete_clamp_releases_where_the_demonstrator_does(trained, bc_run):
+    """The place expert's clamp head opens on the demonstrator's release frames and holds before them."""
+    from hmer_data.policies import ExpertPolicy
+
+    obs, actions, recovery = _frames(bc_run, Expert.PLACE)
+    closed = obs[OBS_STATE][:, _CLAMP_STATE] > 0.5
+    release = ~recovery & closed & (actions[:, _CLAMP_ACTION] < 0)  # the frames that open the clamp
+    hold = ~recovery & closed & (actions[:, _CLAMP_ACTION] > 0)
+    assert release.sum() >= 3 and hold.sum() > 10 * release.sum()  # rare, as in every place episode
+    policy = ExpertPolicy.load(trained / "place" / "best")
+    with torch.no_grad():
+        mode = policy.act({k: torch.from_numpy(v) for k, v in obs.items()})[:, _CLAMP_ACTION].numpy()
+    assert (mode[release] < 0).mean() >= 0.75, mode[release]
+    assert (mode[hold] > 0).mean() >= 0.95
