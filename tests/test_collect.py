@@ -312,12 +312,7 @@ def test_every_full_frame_is_in_exactly_one_phase_dataset(reference_run):
         # next.reward of a phase frame is that expert's reward of the step's result.
         assert np.array_equal(full[NEXT_EXPERT_REWARDS][rows, EXPERTS.index(name)], ph[NEXT_REWARD])
         for k in (OBS_STATE, *[k for k in LOW_DIM_OBS if k in ph and k != OBS_STATE]):
-            if k == OBS_STATE and name == "pick":
-                from hmer_data.planner.skill import PICK_STATE
-
-                assert np.array_equal(full[OBS_STATE][rows][:, list(PICK_STATE)], ph[OBS_STATE])
-            else:
-                assert np.array_equal(full[k][rows], ph[k]), (name, k)
+            assert np.array_equal(full[k][rows], ph[k]), (name, k)
     assert (hits == 1).all(), f"{(hits != 1).sum()} full frames not in exactly one phase dataset"
 
 

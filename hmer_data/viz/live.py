@@ -79,6 +79,7 @@ class LiveRecording:
         log_static_scene(self.rec, prefix)
         log.header(f"{method}, scenario seed {seed}")
         nav = getattr(planner, "skills", {}).get(Expert.NAV)
+        nav = getattr(nav, "pipeline", nav)  # the planner's path lives in the navigation pipeline
         plans: list[np.ndarray] | None = getattr(nav, "planned_paths", None)
         nav_events: list[str] | None = getattr(nav, "events", None)
         seen = {
