@@ -36,15 +36,28 @@ from hmer_data.collect.features import (
 from hmer_data.keys import (
     ACTION,
     ACTION_NAMES,
+    CLEARANCE_NAMES,
     EXPERTS,
     GOAL_NAMES,
+    NAV_GOAL_NAMES,
+    OBS_CLEARANCE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
+    OBS_LIDAR_DYNAMIC,
+    OBS_NAV_GOAL,
+    OBS_PATH,
+    OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
+    OBS_POSE_ERROR_FILTERED,
     OBS_STATE,
+    OBS_TARGET,
+    PATH_AHEAD_M,
+    PATH_NAMES,
+    PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
+    TARGET_NAMES,
 )
 
 PROVENANCE_FILE = "hmer_provenance.json"
@@ -76,11 +89,40 @@ NAME_UNITS: dict[str, dict[str, str]] = {
         "dyaw": "load yaw relative to the slot [rad]",
         "valid": "1.0 while a load is on the forks, else 0.0 (and the rest zeros)",
     },
+    OBS_PATH: {
+        "x_1": f"the planner's A* path point {PATH_AHEAD_M[0]} m from the drive axle (the goal if the path ends sooner), forward [m]",
+        "y_1": "as x_1, to the left [m]",
+        "x_2": f"the path point {PATH_AHEAD_M[1]} m away, forward [m]",
+        "y_2": "as x_2, to the left [m]",
+        "x_3": f"the path point {PATH_AHEAD_M[2]} m away, forward [m]",
+        "y_3": "as x_3, to the left [m]",
+        "valid": "1.0 while the planner has a path, else 0.0 (and the rest zeros)",
+    },
+    OBS_NAV_GOAL: {
+        "dx": "the planner's goal pose's drive axle, forward of the truck's drive axle [m]",
+        "dy": "as dx, to the left [m]",
+        "sin_dyaw": "sine of the heading error to the goal heading",
+        "cos_dyaw": "cosine of the heading error to the goal heading",
+    },
+    OBS_CLEARANCE: {
+        "here": "distance from the drive axle to the static map [m]",
+        "ahead": "the same 0.6 m ahead of the axle [m]",
+        "behind": "the same 0.6 m behind the axle [m]",
+    },
+    OBS_PLACE_MEMORY: {"retreat_m": "distance backed out since the clamp opened, 0 while it is closed [m]"},
+    OBS_TARGET: {
+        "along": "truck base minus its seated pose, along the perceived pallet axis (negative: short of it) [m]",
+        "lateral": "truck base offset from the pallet axis, to the axis' left [m]",
+        "dyaw": "truck heading minus the pallet axis [rad]",
+        "face_m": "LiDAR range to the load's face straight ahead (12 m if none) [m]",
+        "valid": "1.0 once the pallet has been measured, else 0.0 (and the rest zeros)",
+    },
     ACTION: {
         "v": "forward speed command, in [-1, 1] x v_max (2 m/s)",
         "omega": "yaw-rate command, in [-1, 1] x omega_max (0.8 rad/s)",
-        "h_dot": "fork lift speed command, in [-1, 1] x h_dot_max (0.3 m/s)",
-        "clamp": "> 0.5 latches (if seated), < -0.5 opens, between keeps the state",
+        "h_dot": "fork lift speed command, in [-1, 1] x h_dot_max (0.3 m/s); the experts use -1 (lower), 0 (hold), +1 (raise)",
+        "clamp": "> 0.5 latches (if seated), < -0.5 opens, between keeps the state; the pick and place experts command "
+        "it as a level, +1 closed and -1 open (the navigation expert leaves it at 0)",
     },
     PRIV_BASE_POSE: {"x": "world x [m]", "y": "world y [m]", "yaw": "world heading [rad]"},
     PRIV_CARGO_POSE: {
@@ -93,7 +135,11 @@ NAME_UNITS: dict[str, dict[str, str]] = {
         "qz": "",
     },
 }
+NAME_UNITS[OBS_POSE_ERROR_FILTERED] = NAME_UNITS[OBS_POSE_ERROR]
 assert tuple(NAME_UNITS[OBS_STATE]) == STATE_NAMES and tuple(NAME_UNITS[OBS_GOAL]) == GOAL_NAMES
+assert tuple(NAME_UNITS[OBS_PATH]) == PATH_NAMES and tuple(NAME_UNITS[OBS_NAV_GOAL]) == NAV_GOAL_NAMES
+assert tuple(NAME_UNITS[OBS_CLEARANCE]) == CLEARANCE_NAMES and tuple(NAME_UNITS[OBS_TARGET]) == TARGET_NAMES
+assert tuple(NAME_UNITS[OBS_PLACE_MEMORY]) == PLACE_MEMORY_NAMES
 assert tuple(NAME_UNITS[OBS_POSE_ERROR]) == POSE_ERROR_NAMES and tuple(NAME_UNITS[ACTION]) == ACTION_NAMES
 assert tuple(NAME_UNITS[PRIV_BASE_POSE]) == BASE_POSE_NAMES and tuple(NAME_UNITS[PRIV_CARGO_POSE]) == CARGO_POSE_NAMES
 
@@ -103,6 +149,14 @@ FEATURE_DOCS = {
     OBS_STATE: "ego state",
     OBS_GOAL: "the current stage's target in the body frame (pick-zone approach pose, then the slot approach pose)",
     OBS_POSE_ERROR: "perceived 6-DoF pose error of the carried load to the slot, plus a valid flag",
+    OBS_LIDAR_DYNAMIC: "the LiDAR scan with the static map's returns removed (12 m there): the moving obstacles, "
+    "from the localised pose and the map",
+    OBS_PATH: "the planner's A* path ahead on the static map, in the truck's frame at the drive axle (re-planned by the planner)",
+    OBS_NAV_GOAL: "the planner's navigation goal in the truck's frame at the drive axle",
+    OBS_CLEARANCE: "the static map's free space around the drive axle",
+    OBS_POSE_ERROR_FILTERED: "the pose error low-pass filtered while the load is on the forks (zeros otherwise)",
+    OBS_PLACE_MEMORY: "what the placer remembers: distance backed out since the release",
+    OBS_TARGET: "the perceived pallet (camera bearing + LiDAR face fit, averaged on the map) relative to the seated pose",
     ACTION: "normalised action the env executed",
     NEXT_REWARD: "reward of this step's result",
     NEXT_EXPERT_REWARDS: "all three experts' rewards of this step's result (info['rewards'])",
@@ -126,11 +180,12 @@ FEATURE_DOCS = {
 
 WHAT = {
     "nav": "Navigation-expert demonstrations. One episode per navigation segment (to the pick zone, or to the "
-    "slot while carrying); inputs: LiDAR scan, goal in the body frame, ego state.",
-    "pick": "Picking-expert demonstrations. One episode per picking segment; inputs: the 84x84 fork-camera image and "
-    "fork height, v, omega, clamp.",
-    "place": "Placing-expert demonstrations. One episode per placing segment; inputs: the perceived pose error of the "
-    "load to the slot and the ego state.",
+    "slot while carrying); the record: LiDAR scan, the moving-obstacle scan, the planner's path ahead and goal, the "
+    "map's clearance, the goal in the body frame, ego state.",
+    "pick": "Picking-expert demonstrations. One episode per picking segment; the record: the 84x84 fork-camera image, "
+    "the perceived pallet relative to the seated pose, ego state.",
+    "place": "Placing-expert demonstrations. One episode per placing segment; the record: the perceived pose error of "
+    "the load to the slot (raw and filtered), ego state, distance backed out since the release.",
     "full": "Whole task trajectories, one episode per trajectory: every step with all low-dimensional observations, "
     "the action, all three experts' rewards, the acting expert and ground-truth poses for replay.",
     "full_images": "Whole task trajectories with camera images added by re-simulation from seed and recorded actions.",
@@ -171,6 +226,12 @@ def card_body(name: str, repo_id: str, features: dict[str, dict[str, Any]], prov
         "",
         "Part of one `hmer-collect` run: the sibling datasets `nav`, `pick`, `place` and `full` come from the same "
         "trajectories. Every frame of `full` is in exactly one phase dataset (`full_index` links them).",
+        "",
+        "A phase dataset's `observation.*` features are its expert's *record*: the sensors plus what the observation "
+        "pipeline (`hmer_data.planner.pipeline`) perceives and remembers, computed the same way whichever controller "
+        "acts. The demonstrator is a function of the record alone: on every frame that is not a recovery motion, "
+        "`hmer_data.planner.demonstrator_action(expert, observation)` returns the recorded `action`, so a learner can "
+        "imitate it and the demonstrator can label any state a learner reaches.",
         "",
         "## How it was made",
         "",
