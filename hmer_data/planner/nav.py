@@ -48,6 +48,7 @@ class NavConfig:
     goal_tol_m: float = 0.12
     goal_tol_deg: float = 2.0
     stop_speed: float = 0.05  # [m/s] at the goal
+    stop_gain: float = 0.8  # [1/s] approach speed per metre left to the goal
     corridor_half_width: float = 1.0  # stop for obstacles in this corridor ahead [m]
     front_extent: float = 1.75  # axle to the front of forks or load [m]
     sweep_radius: float = 2.3  # room an in-place turn needs from moving obstacles [m]
@@ -85,15 +86,17 @@ def nav_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NA
     dyn = motion.lidar_points_body(rec[OBS_LIDAR_DYNAMIC], env_cfg.lidar_max_range)
     dist, err = _goal(rec)
     stop = motion.action(env_cfg)
-    if dist < c.goal_tol_m:
+    path = rec[OBS_PATH].astype(np.float64)
+    lx, ly = float(path[0]), float(path[1])
+    alpha = math.atan2(ly, lx)
+    # Within tolerance, creep on while the goal lies ahead (so the truck stops well inside the
+    # tolerance, not on its edge), then turn to the goal heading on the spot.
+    if dist < c.goal_tol_m and (dist < 0.5 * c.goal_tol_m or abs(alpha) > math.radians(c.turn_in_place_deg)):
         if at_goal(rec, c) or _sweep_blocked(dyn, c):
             return stop
         return motion.action(env_cfg, omega=motion.turn_rate(err, 1.5, c.turn_rate))
-    path = rec[OBS_PATH].astype(np.float64)
     if path[_PATH_OK] < 0.5:
         return stop
-    lx, ly = float(path[0]), float(path[1])
-    alpha = math.atan2(ly, lx)
     if dist < c.reverse_within and abs(alpha) > math.radians(120):
         return _reverse(env_cfg, lx, ly, dist, dyn, c)
     if abs(alpha) > math.radians(c.turn_in_place_deg):
@@ -107,7 +110,8 @@ def nav_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NA
         return motion.action(env_cfg, omega=motion.turn_rate(alpha, 1.5, c.turn_rate))
     loaded = float(state[_LOAD]) > 50.0
     v_max = c.loaded_speed if loaded else c.cruise_speed
-    v = v_max * min(1.0, 0.25 + dist / 3.0) * max(0.2, 1.0 - abs(alpha) / math.radians(70))
+    # Slow down in proportion to the distance left, so the stop at the goal is no step a learner must time.
+    v = min(v_max * max(0.2, 1.0 - abs(alpha) / math.radians(70)), c.stop_gain * dist + c.stop_speed)
     if _corridor_blocked(env_cfg, dyn, max(0.0, float(state[_V])), c):
         return stop
     omega = 2.0 * v * math.sin(alpha) / max(math.hypot(lx, ly), 0.3)

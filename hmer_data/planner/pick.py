@@ -7,9 +7,9 @@ read. The pipeline averages these measurements into a tracked pallet pose on the
 controller the truck's pose relative to the seated pose (``observation.target``).
 
 The controller (``pick_action``) is a function of one record: search while the pallet is not
-measured; otherwise drive the drive axle to the standoff point on the pallet's axis, turn onto the
-axis, insert while steering onto it, latch the clamp when the face is reached (creeping until the
-load is seated), then lift to the carry height.
+measured; otherwise drive the drive axle onto the pallet's axis (short of the standoff), turn onto
+the axis on the spot, insert while steering onto it, latch the clamp when the face is reached
+(creeping until the load is seated), then lift to the carry height.
 """
 
 from __future__ import annotations
@@ -104,8 +104,9 @@ class PickConfig:
     gate_m: float = 0.25  # ...and, once the track has three, within these of the track
     gate_deg: float = 5.0
     standoff: float = 1.3  # pre-insertion base pose: this far short of the seated pose [m]
-    at_standoff_m: float = 0.04  # the axle this close to the standoff point: turn onto the axis
-    heading_tol_deg: float = 3.0  # driving to the standoff point: larger errors are turned on the spot
+    aim_ahead_m: float = 0.5  # off the axis: aim at the axis this far ahead of the axle
+    reverse_beyond_m: float = 0.1  # back up when the axle is this far past the standoff
+    heading_tol_deg: float = 15.0  # driving to the standoff point: the speed fades to 0 at this heading error
     insert_tol_m: float = 0.03  # start inserting with the axle this close to the axis...
     insert_tol_deg: float = 1.5  # ...and the heading this close to it
     inserted_tol_m: float = 0.08  # keep inserting within these once the tines are in the pockets
@@ -150,26 +151,32 @@ def pick_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: PickConfig = 
     axle_lat = lateral + L.DRIVE_AXLE_X * math.sin(dyaw)  # turning on the spot keeps the axle in place
     tines_in = along > -c.standoff + c.tines_in_m
     tol_m, tol_deg = (c.inserted_tol_m, c.inserted_tol_deg) if tines_in else (c.insert_tol_m, c.insert_tol_deg)
-    if abs(axle_lat) < tol_m and abs(dyaw) < math.radians(tol_deg) and along > -c.standoff - 0.1:
+    on_axis = abs(axle_lat) < tol_m
+    if on_axis and abs(dyaw) < math.radians(tol_deg):  # insert, steering onto the axis
         remaining = _insertion_remaining(t, env_cfg.lidar_max_range)
         if remaining <= c.seat_margin:
             return motion.action(env_cfg, v=c.creep_speed, clamp=1.0)  # the env latches once seated
         v = min(c.insert_speed, 0.05 + remaining)
         omega = -1.2 * dyaw - 1.5 * lateral
         return motion.action(env_cfg, v=v, omega=max(-0.15, min(0.15, omega)), clamp=-1.0)
-    # Axle to the standoff point's axle, in the truck's frame (pallet frame rotated by -dyaw).
-    ex, ey = -c.standoff + L.DRIVE_AXLE_X * (1.0 - math.cos(dyaw)) - along, -axle_lat
-    cy, sy = math.cos(dyaw), math.sin(dyaw)
-    lx, ly = cy * ex + sy * ey, -sy * ex + cy * ey
-    if math.hypot(lx, ly) < c.at_standoff_m:
+    if on_axis and not tines_in:  # the axle is on the axis: turning on the spot keeps it there
         return motion.action(env_cfg, omega=motion.turn_rate(-dyaw, 1.5, 0.5, minimum=0.03), clamp=-1.0)
-    reverse = lx < 0.0  # the standoff point lies behind: back onto it, it needs less turning
+    # Off the axis (or misaligned with the tines in): pursue the axis, aiming at a point on it ahead
+    # of the axle; back up to the standoff when too close to the pallet to converge.
+    axle_along = along + L.DRIVE_AXLE_X * math.cos(dyaw)  # pallet frame, as the seated base's "along"
+    standoff_axle = -c.standoff + L.DRIVE_AXLE_X
+    reverse = axle_along > standoff_axle + c.reverse_beyond_m
+    aim = standoff_axle if reverse else axle_along + c.aim_ahead_m
+    ex, ey = aim - axle_along, -axle_lat
+    cy, sy = math.cos(dyaw), math.sin(dyaw)
+    lx, ly = cy * ex + sy * ey, -sy * ex + cy * ey  # the pallet frame rotated into the truck's
     heading_err = math.atan2(ly, lx) if not reverse else math.atan2(-ly, -lx)
-    if abs(heading_err) > math.radians(c.heading_tol_deg):
-        return motion.action(env_cfg, omega=motion.turn_rate(heading_err, 1.5, 0.5), clamp=-1.0)
+    # Speed fades out with the heading error (turning on the spot beyond heading_tol_deg), so that
+    # driving and turning blend instead of switching at a threshold a learner would have to time.
     dist = math.hypot(lx, ly)
-    v = min(c.approach_speed, 0.1 + 0.8 * dist) * (-1.0 if reverse else 1.0)
-    return motion.action(env_cfg, v=v, omega=motion.turn_rate(heading_err, 1.0, 0.3, minimum=0.0), clamp=-1.0)
+    fade = max(0.0, 1.0 - abs(heading_err) / math.radians(c.heading_tol_deg))
+    v = min(c.approach_speed, 0.1 + 0.8 * dist) * fade * (-1.0 if reverse else 1.0)
+    return motion.action(env_cfg, v=v, omega=motion.turn_rate(heading_err, 1.5, 0.5), clamp=-1.0)
 
 
 class PalletTracker:
@@ -238,10 +245,13 @@ class PalletTracker:
             return float(self.env_cfg.lidar_max_range)
         return float(np.median(central))
 
-    def update(self, image: np.ndarray | None, ranges: np.ndarray, pose: Pose2D) -> np.ndarray:
-        """One step of perception; returns ``observation.target`` (float64, ``TARGET_NAMES``)."""
+    def update(self, image: np.ndarray | None, ranges: np.ndarray, pose: Pose2D, loaded: bool = False) -> np.ndarray:
+        """One step of perception; returns ``observation.target`` (float64, ``TARGET_NAMES``).
+
+        Nothing is measured while the forks hold the load (``loaded``): the LiDAR then sees past it.
+        """
         face = self.face_distance(ranges)
-        if face > self.cfg.track_until_face_m:
+        if face > self.cfg.track_until_face_m and not loaded:
             bearing = None
             if image is not None and image.any():
                 bearing = bale_bearing(image)

@@ -295,7 +295,7 @@ class PickPipeline:
         image = np.zeros(IMAGE_SHAPE, np.uint8) if image is None else np.asarray(image, dtype=np.uint8)
         return {
             OBS_IMAGE_FRONT: image,
-            OBS_TARGET: _f32(self.tracker.update(image, obs[OBS_LIDAR], pose)),
+            OBS_TARGET: _f32(self.tracker.update(image, obs[OBS_LIDAR], pose, loaded=bool(obs[OBS_STATE][_CLAMP] > 0.5))),
             OBS_STATE: _f32(obs[OBS_STATE]),
         }
 
