@@ -8,6 +8,7 @@ resulting record, which is also what the datasets store (``skill.record`` after 
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -39,7 +40,7 @@ class Skill(Protocol):
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray: ...
 
 
-class PipelineSkill:
+class PipelineSkill(ABC):
     """A skill fed by its expert's pipeline: subclasses say what to do with a record (``decide``)."""
 
     expert: Expert
@@ -76,5 +77,6 @@ class PipelineSkill:
         self.status = status
         return action
 
+    @abstractmethod
     def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
-        raise NotImplementedError
+        """The action on one record, and whether the sub-task is done or has failed."""
