@@ -26,14 +26,13 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import torch
 
-from hmer_data.keys import ACTION
 from hmer_data.policies import ExpertPolicy, policy_config
+from hmer_data.train.bc import bc_loss, class_weights
 from hmer_data.train.data import batches, load_bc_data
 
 
-def step(policy: ExpertPolicy, opt: torch.optim.Optimizer, b: dict[str, torch.Tensor]) -> None:
-    dist, _ = policy.distribution(b)
-    loss = -dist.log_prob(b[ACTION]).sum(-1).mean()
+def step(policy: ExpertPolicy, opt: torch.optim.Optimizer, b: dict[str, torch.Tensor], weights: list[torch.Tensor]) -> None:
+    loss, _ = bc_loss(policy, b, weights)
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
@@ -49,9 +48,10 @@ def bench(run: Path, kind: str, n_batches: int, batch_size: int, image_cache_gb:
     policy = ExpertPolicy(policy_config(kind))
     policy.set_normalisation(data.stats)
     opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    w = class_weights(policy, data.actions)
     # Warm-up (allocator, kernels), then preload the optimizer-alone batches.
     for i, b in enumerate(batches(data, idx, batch_size, rng)):
-        step(policy, opt, b)
+        step(policy, opt, b, w)
         if i >= 2:
             break
     pre = [b for _, b in zip(range(n_batches), batches(data, idx, batch_size, rng), strict=False)]
@@ -59,11 +59,11 @@ def bench(run: Path, kind: str, n_batches: int, batch_size: int, image_cache_gb:
     for _ in range(repeats):  # interleaved, so both see the same machine
         t = time.perf_counter()
         for _, b in zip(range(n_batches), batches(data, idx, batch_size, rng), strict=False):
-            step(policy, opt, b)
+            step(policy, opt, b, w)
         e2e.append(n_batches * batch_size / (time.perf_counter() - t))
         t = time.perf_counter()
         for b in pre:
-            step(policy, opt, b)
+            step(policy, opt, b, w)
         alone.append(n_batches * batch_size / (time.perf_counter() - t))
     e2e_s, alone_s = float(np.median(e2e)), float(np.median(alone))
     epoch_s = len(idx) / e2e_s
