@@ -438,19 +438,19 @@ def test_push_stops_at_the_network_boundary(reference_run, monkeypatch):
 
 
 def test_keep_failures_marks_and_counts_them(tmp_path):
-    # A 700-step limit: seed 0 (about 800 steps) times out, seed 1 (about 660) succeeds.
+    # A 700-step limit: seed 3 (about 940 steps) times out, seed 4 (about 590) succeeds.
     out = tmp_path / "kf"
-    s = _collect(_cfg(out, trajectories=1, shard_size=2, keep_failures=True, max_episode_steps=700))
-    assert s["successes"] == 1 and s["failures"] == 1 and s["failures_kept"] == 1 and s["kept_seeds"] == [0, 1]
+    s = _collect(_cfg(out, trajectories=1, seed=3, shard_size=2, keep_failures=True, max_episode_steps=700))
+    assert s["successes"] == 1 and s["failures"] == 1 and s["failures_kept"] == 1 and s["kept_seeds"] == [3, 4]
     assert s["failed_seeds"][0]["failure_reason"] == "timeout"
     full = _columns(_load(out, "full"), [TRAJECTORY_INDEX, SEED, TRAJECTORY_SUCCESS, "episode_index"])
-    assert not full[TRAJECTORY_SUCCESS][full[SEED] == 0].any() and full[TRAJECTORY_SUCCESS][full[SEED] == 1].all()
+    assert not full[TRAJECTORY_SUCCESS][full[SEED] == 3].any() and full[TRAJECTORY_SUCCESS][full[SEED] == 4].all()
     hits = np.zeros(len(full[SEED]), dtype=int)
     failed_outcomes = []
     for name in PHASES:
         ph = _columns(_load(out, name), [FULL_INDEX, SEED, SEGMENT_OUTCOME])
         np.add.at(hits, ph[FULL_INDEX], 1)
-        failed_outcomes += list(ph[SEGMENT_OUTCOME][ph[SEED] == 0])
+        failed_outcomes += list(ph[SEGMENT_OUTCOME][ph[SEED] == 3])
     assert (hits == 1).all() and OUTCOME_FAILED in failed_outcomes
     from hmer_data.collect.cards import read_provenance
 
