@@ -60,14 +60,14 @@ class NavConfig:
 NAV = NavConfig()
 
 
-def _goal(rec: dict[str, np.ndarray]) -> tuple[float, float]:
-    """Distance to the goal's axle and heading error to the goal heading."""
+def goal_error(rec: dict[str, np.ndarray]) -> tuple[float, float]:
+    """Distance to the goal's axle [m] and heading error to the goal heading [rad], from the record."""
     g = rec[OBS_NAV_GOAL].astype(np.float64)
     return math.hypot(g[_GX], g[_GY]), math.atan2(g[_GSIN], g[_GCOS])
 
 
 def at_goal(rec: dict[str, np.ndarray], c: NavConfig = NAV) -> bool:
-    dist, err = _goal(rec)
+    dist, err = goal_error(rec)
     return dist < c.goal_tol_m and abs(err) < math.radians(c.goal_tol_deg) and abs(float(rec[OBS_STATE][_V])) < c.stop_speed
 
 
@@ -75,7 +75,7 @@ def nav_status(rec: dict[str, np.ndarray], c: NavConfig = NAV) -> SkillStatus:
     """Done at the goal pose, stopped; failed when the planner has no path."""
     if at_goal(rec, c):
         return SkillStatus(done=True)
-    if rec[OBS_PATH][_PATH_OK] < 0.5 and _goal(rec)[0] >= c.goal_tol_m:
+    if rec[OBS_PATH][_PATH_OK] < 0.5 and goal_error(rec)[0] >= c.goal_tol_m:
         return SkillStatus(failed=True, reason="no_path")
     return SkillStatus()
 
@@ -84,7 +84,7 @@ def nav_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NA
     """The rule-based navigator's action on one record."""
     state = rec[OBS_STATE]
     dyn = motion.lidar_points_body(rec[OBS_LIDAR_DYNAMIC], env_cfg.lidar_max_range)
-    dist, err = _goal(rec)
+    dist, err = goal_error(rec)
     stop = motion.action(env_cfg)
     path = rec[OBS_PATH].astype(np.float64)
     lx, ly = float(path[0]), float(path[1])

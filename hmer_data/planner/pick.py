@@ -28,7 +28,6 @@ from hmer_data.keys import OBS_STATE, OBS_TARGET, STATE_NAMES, TARGET_NAMES, ind
 from hmer_data.planner import motion
 from hmer_data.planner.skill import SkillStatus
 
-_V = index(STATE_NAMES, "v")
 _H = index(STATE_NAMES, "fork_height")
 _CLAMP = index(STATE_NAMES, "clamp")
 _LOAD = index(STATE_NAMES, "load_kg")

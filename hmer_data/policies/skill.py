@@ -26,8 +26,6 @@ import torch
 
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.keys import (
-    NAV_GOAL_NAMES,
-    OBS_NAV_GOAL,
     OBS_PLACE_MEMORY,
     OBS_STATE,
     PLACE_MEMORY_NAMES,
@@ -37,6 +35,7 @@ from hmer_data.keys import (
     index,
 )
 from hmer_data.planner.fsm import PlannerLog
+from hmer_data.planner.nav import goal_error
 from hmer_data.planner.skill import PipelineSkill, SkillStatus
 from hmer_data.policies.policy import FLAT, INPUTS, ExpertPolicy
 
@@ -44,7 +43,6 @@ _V = index(STATE_NAMES, "v")
 _H = index(STATE_NAMES, "fork_height")
 _CLAMP = index(STATE_NAMES, "clamp")
 _LOAD = index(STATE_NAMES, "load_kg")
-_GX, _GY, _GSIN, _GCOS = (index(NAV_GOAL_NAMES, n) for n in NAV_GOAL_NAMES)
 _RETREAT = index(PLACE_MEMORY_NAMES, "retreat_m")
 
 
@@ -93,10 +91,8 @@ class LearnedSkill(PipelineSkill):
     def _finished(self, rec: dict[str, np.ndarray]) -> bool:
         c, s = self.cfg, rec[OBS_STATE]
         if self.expert == Expert.NAV:
-            g = rec[OBS_NAV_GOAL]
-            dyaw = math.atan2(float(g[_GSIN]), float(g[_GCOS]))
-            near = math.hypot(float(g[_GX]), float(g[_GY])) < c.nav_goal_tol_m
-            return near and abs(dyaw) < math.radians(c.nav_goal_tol_deg) and abs(s[_V]) < c.nav_stop_speed
+            dist, dyaw = goal_error(rec)
+            return dist < c.nav_goal_tol_m and abs(dyaw) < math.radians(c.nav_goal_tol_deg) and abs(s[_V]) < c.nav_stop_speed
         if self.expert == Expert.PICK:
             return bool(s[_CLAMP] > 0.5 and s[_H] >= c.pick_lift_height and s[_LOAD] > c.pick_min_load_kg)
         return bool(s[_CLAMP] < 0.5 and rec[OBS_PLACE_MEMORY][_RETREAT] >= c.place_retreat_m)
