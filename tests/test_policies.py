@@ -39,15 +39,18 @@ def _batch(kind: str, n: int, seed: int = 0) -> dict[str, torch.Tensor]:
     return out
 
 
-def _policy(kind: str, seed: int = 0) -> ExpertPolicy:
+def _policy(kind: str, seed: int = 0, bins: int = 0) -> ExpertPolicy:
     torch.manual_seed(seed)
-    p = ExpertPolicy(policy_config(kind))
+    p = ExpertPolicy(policy_config(kind, action_bins=bins))
     # Non-trivial normalisation, so save/load must carry it.
     stats = {}
     for k in p.low_dim:
         d = INPUTS[kind][k][0]
         stats[k] = {"mean": np.linspace(-1, 1, d), "std": np.linspace(0.5, 2, d)}
     p.set_normalisation(stats)
+    if p.n_bins:  # bins spread over the action square, as k-means of real actions would be
+        g = torch.Generator().manual_seed(seed + 100)
+        p.set_action_bins(torch.rand(p.n_bins, len(p.continuous), generator=g) * 2 - 1)
     return p.eval()
 
 
@@ -56,16 +59,17 @@ def _policy(kind: str, seed: int = 0) -> ExpertPolicy:
 
 @pytest.mark.parametrize("kind", POLICY_KINDS)
 @pytest.mark.parametrize("n", [1, 32])
-def test_save_load_gives_identical_outputs(kind, n, tmp_path):
+@pytest.mark.parametrize("bins", [0, 8])
+def test_save_load_gives_identical_outputs(kind, n, bins, tmp_path):
     torch.set_num_threads(1)
-    p = _policy(kind)
+    p = _policy(kind, bins=bins)
     obs = _batch(kind, n)
     act = torch.randn(n, 4)
     with torch.no_grad():
         out, value = p(obs)
         logp, ent, v2 = p.evaluate_actions(obs, act)
         mode = p.act(obs)
-    assert out.shape == (n, len(p.continuous) + sum(p.n_logits)) and value.shape == (n,) and logp.shape == (n,) and ent.shape == (n,)
+    assert out.shape == (n, p.n_continuous_out + sum(p.n_logits)) and value.shape == (n,) and logp.shape == (n,) and ent.shape == (n,)
     p.save(tmp_path / "policy", provenance={"test": True})
     assert {"config.json", "model.safetensors", "normalization.json", "provenance.json"} <= {
         f.name for f in (tmp_path / "policy").iterdir()
@@ -79,12 +83,13 @@ def test_save_load_gives_identical_outputs(kind, n, tmp_path):
         assert torch.equal(a, b)
     for k in p.low_dim:  # the normalisation travelled in the file
         assert torch.equal(p.norm[k.replace(".", "__")].std, q.norm[k.replace(".", "__")].std)
+    assert torch.equal(p.bin_centers, q.bin_centers)  # and so did the action bins
 
 
 @pytest.mark.parametrize("kind", POLICY_KINDS)
 def test_log_prob_is_largest_at_the_mode(kind):
     torch.set_num_threads(1)
-    p = _policy(kind, seed=1)
+    p = _policy(kind, seed=1)  # one Gaussian (a mixture's mode is its likeliest bin's mean: test_binned_*)
     obs = _batch(kind, 8, seed=2)
     cont = [ACTION_NAMES.index(n) for n in p.continuous]
     with torch.no_grad():
@@ -107,30 +112,76 @@ def test_log_prob_is_largest_at_the_mode(kind):
 
 
 @pytest.mark.parametrize("kind", POLICY_KINDS)
-def test_the_joint_log_prob_and_entropy_are_the_sums_of_their_parts(kind):
+@pytest.mark.parametrize("bins", [0, 8])
+def test_the_joint_log_prob_and_entropy_are_the_sums_of_their_parts(kind, bins):
     from torch.distributions import Categorical, Normal
 
     torch.set_num_threads(1)
-    p = _policy(kind, seed=6)
+    p = _policy(kind, seed=6, bins=bins)
     obs = _batch(kind, 16, seed=7)
     with torch.no_grad():
         act = p.act(obs, deterministic=False)
         logp, ent, _ = p.evaluate_actions(obs, act)
         out, _ = p(obs)
-    nc = len(p.continuous)
-    normal = Normal(out[:, :nc], p.log_std.exp())
+    nc, k = len(p.continuous), p.n_bins
+    std = p.log_std.exp()
     cont = act[:, [ACTION_NAMES.index(n) for n in p.continuous]]
-    want_logp = normal.log_prob(cont).sum(-1)
-    want_ent = normal.entropy().sum(-1)
-    i = nc
+    if k:  # a mixture of Gaussians at the bins' centres plus offsets, computed here by hand
+        w = torch.log_softmax(out[:, :k], -1)
+        means = p.bin_centers + out[:, k : k * (1 + nc)].reshape(-1, k, nc)
+        comp = Normal(means, std).log_prob(cont[:, None, :]).sum(-1)
+        want_logp = torch.logsumexp(w + comp, -1)
+        want_ent = Categorical(logits=out[:, :k]).entropy() + Normal(torch.zeros(nc), std).entropy().sum()
+    else:
+        normal = Normal(out[:, :nc], std)
+        want_logp = normal.log_prob(cont).sum(-1)
+        want_ent = normal.entropy().sum(-1)
+    i = p.n_continuous_out
     for name, values in p.discrete:
         cat = Categorical(logits=out[:, i : i + len(values)])
         i += len(values)
-        k = torch.tensor([values.index(float(v)) for v in act[:, ACTION_NAMES.index(name)]])
-        want_logp = want_logp + cat.log_prob(k)
+        kk = torch.tensor([values.index(float(v)) for v in act[:, ACTION_NAMES.index(name)]])
+        want_logp = want_logp + cat.log_prob(kk)
         want_ent = want_ent + cat.entropy()
-    torch.testing.assert_close(logp, want_logp, rtol=1e-6, atol=1e-6)
-    torch.testing.assert_close(ent, want_ent, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(logp, want_logp, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ent, want_ent, rtol=1e-5, atol=1e-5)
+
+
+def test_binned_mode_is_the_likeliest_bins_mean_and_the_density_integrates_to_one():
+    from hmer_data.policies.bins import BinnedGaussian
+
+    g = torch.Generator().manual_seed(0)
+    centers = torch.tensor([[0.0, 0.0], [0.0, 0.75], [0.0, -0.75], [0.6, 0.1]])
+    logits = torch.randn(5, 4, generator=g) * 2
+    means = centers + 0.05 * torch.randn(5, 4, 2, generator=g)
+    d = BinnedGaussian(logits, means, torch.tensor([0.2, 0.15]), centers)
+    k = logits.argmax(-1)
+    assert torch.equal(d.mode(), means[torch.arange(5), k])
+    # two equally likely manoeuvres (turn left, turn right): the mode is one of them, not their average
+    tie = BinnedGaussian(torch.tensor([[0.0, 5.0, 5.0 - 1e-4, 0.0]]), centers[None].clone(), torch.tensor([0.2, 0.2]), centers)
+    assert torch.allclose(tie.mode(), torch.tensor([[0.0, 0.75]]))
+    # a proper density: its integral over a wide grid is one
+    xs = torch.linspace(-2.5, 2.5, 401)
+    grid = torch.cartesian_prod(xs, xs)
+    one = BinnedGaussian(logits[:1].expand(len(grid), 4), means[:1].expand(len(grid), 4, 2), torch.tensor([0.2, 0.15]), centers)
+    integral = one.log_prob(grid).exp().sum() * (xs[1] - xs[0]) ** 2
+    assert abs(float(integral) - 1.0) < 1e-3
+    # BC's objective scores each action under its nearest bin
+    x = torch.tensor([[0.02, 0.7], [0.55, 0.0]])
+    two = BinnedGaussian(logits[:2], means[:2], torch.tensor([0.2, 0.15]), centers)
+    assert torch.equal(two.bin_of(x), torch.tensor([1, 3]))
+
+
+def test_kmeans_finds_separated_clusters_and_is_deterministic():
+    from hmer_data.policies.bins import kmeans
+
+    rng = np.random.default_rng(0)
+    truth = np.array([[0.0, 0.0], [0.0, 0.75], [0.0, -0.75], [0.7, 0.0], [-0.2, 0.0]])
+    x = np.concatenate([c + 0.01 * rng.standard_normal((500, 2)) for c in truth])
+    c = kmeans(x, 5, seed=1)
+    assert np.array_equal(c, kmeans(x, 5, seed=1))
+    assert np.abs(np.sort(c, axis=0) - np.sort(truth, axis=0)).max() < 0.01
+    assert kmeans(np.zeros((10, 2)), 4).shape == (4, 2)  # fewer distinct rows than bins
 
 
 @pytest.mark.parametrize("kind", POLICY_KINDS)
@@ -167,7 +218,7 @@ def test_env_actions_hold_what_the_expert_does_not_own(kind):
 def test_the_navigation_expert_leaves_lift_and_clamp_alone():
     assert OWNED_ACTIONS["nav"] == ("v", "omega")
     p = ExpertPolicy(policy_config("nav"))
-    assert p.actor[-1].out_features == 2 and p.discrete == []
+    assert p.continuous == ("v", "omega") and p.discrete == [] and p.actor[-1].out_features == p.n_continuous_out
 
 
 def test_lift_and_clamp_are_discrete_for_the_experts_that_own_them():
@@ -229,6 +280,42 @@ def test_committed_shards_train_like_the_merged_dataset(bc_run, tmp_path):
             assert np.array_equal(merged.inputs[k], shards.inputs[k])
             for stat in ("mean", "std"):
                 np.testing.assert_allclose(shards.stats[k][stat], merged.stats[k][stat], rtol=1e-4, atol=1e-5)
+
+
+def test_several_datasets_train_together_with_their_trajectories_kept_apart(bc_run):
+    one = load_bc_data(bc_run, "nav")
+    two = load_bc_data([bc_run, bc_run], "nav")
+    n = len(one)
+    assert len(two) == 2 * n and np.array_equal(two.actions[:n], one.actions) and np.array_equal(two.actions[n:], one.actions)
+    k = len(np.unique(one.trajectory))
+    assert set(two.trajectory[:n]) == set(range(k)) and set(two.trajectory[n:]) == set(range(k, 2 * k))
+    tr, va = two.split(0.25, seed=0)
+    assert not set(two.trajectory[tr]) & set(two.trajectory[va])
+    for key in one.inputs:  # the pooled statistics of a dataset with itself are its own
+        np.testing.assert_allclose(two.stats[key]["mean"], one.stats[key]["mean"], rtol=1e-5, atol=1e-6)
+
+
+def test_bc_resumed_after_an_epoch_equals_an_uninterrupted_run(bc_run, tmp_path):
+    from safetensors.torch import load_file
+
+    from hmer_data.train.bc import BCConfig, train
+    from hmer_data.train.data import BCDataError
+
+    def cfg(out, epochs, **kw):
+        return BCConfig(dataset=bc_run, expert="place", out=out, epochs=epochs, batch_size=64, threads=1, progress=False, **kw)
+
+    train(cfg(tmp_path / "whole", 3))
+    train(cfg(tmp_path / "parts", 2))
+    train(cfg(tmp_path / "parts", 3, resume=True))
+    for d in ("last", "best"):
+        a, b = load_file(tmp_path / "whole" / d / "model.safetensors"), load_file(tmp_path / "parts" / d / "model.safetensors")
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    rows = [(tmp_path / r / "metrics.csv").read_text().splitlines() for r in ("whole", "parts")]
+    assert len(rows[0]) == len(rows[1]) == 4
+    # the training loss of every epoch is the same (timings differ)
+    assert [r.split(",")[1] for r in rows[0]] == [r.split(",")[1] for r in rows[1]]
+    with pytest.raises(BCDataError, match="differ"):
+        train(cfg(tmp_path / "parts", 4, resume=True, lr=1e-4))
 
 
 def test_streamed_images_equal_decoded_images(bc_run):

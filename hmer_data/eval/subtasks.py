@@ -37,6 +37,7 @@ from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
 TASKS = ("nav", "transport", "pick", "place")
+EXPERT_OF = {"nav": "nav", "transport": "nav", "pick": "pick", "place": "place"}  # the expert each sub-task tests
 GOAL_OF = {"nav": "pick_approach", "transport": "slot_approach", "pick": None, "place": None}
 MAX_STEPS = {"nav": 900, "transport": 900, "pick": 900, "place": 900}
 HANDOVER_STEPS = 2400  # the rule-based planner's budget to reach nav_to_slot in a transport episode
@@ -68,21 +69,15 @@ def _init(method: str, checkpoints: str | None) -> None:
 
 
 def _episode(args: tuple[str, int]) -> dict[str, Any]:
-    from hmer_data.keys import Expert, Stage
     from hmer_data.planner.runner import skill_obs
 
     task, seed = args
-    env, skill = _w["env"], _w["skills"][Expert.NAV if task == "transport" else Expert(task)]
-    if task == "transport":
-        obs, info = _handover_to_transport(env, seed)
-        if obs is None:
-            return {"task": task, "seed": seed, "success": False, "collision": False, "steps": 0,
-                    "skill_status": "no_handover", "failure_reason": info.get("failure_reason", "")}  # fmt: skip
-    else:
-        obs, info = env.reset(seed=seed, options={"task": task})
-    env.unwrapped.request_camera(task == "pick")
-    goal = GOAL_OF[task]
-    skill.reset(tuple(info["targets"][goal]) if goal else None)
+    env, skill = _w["env"], _w["skills"][EXPERT_OF[task]]
+    obs, info = start_subtask(env, task, seed, _w["handover"])
+    if obs is None:
+        return {"task": task, "seed": seed, "success": False, "collision": False, "steps": 0,
+                "skill_status": "no_handover", "failure_reason": info.get("failure_reason", "")}  # fmt: skip
+    skill.reset(subtask_goal(task, info))
     steps = 0
     for _ in range(MAX_STEPS[task]):
         a = skill.act(skill_obs(obs, info))
@@ -92,38 +87,61 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
         steps += 1
         if term or trunc:
             break
+    return {"task": task, "seed": seed, **subtask_outcome(task, skill.status, info), "steps": steps}
+
+
+def subtask_goal(task: str, info: dict[str, Any]):
+    """The goal pose a sub-task's expert is reset with (None for pick and place)."""
+    goal = GOAL_OF[task]
+    return tuple(info["targets"][goal]) if goal else None
+
+
+def start_subtask(env, task: str, seed: int, handover_planner):
+    """Reset ``env`` to a sub-task's start; ``(obs, info)``, or ``(None, info)`` when a transport start is never reached.
+
+    ``handover_planner`` is a rule-based planner (``eval.methods.make_planner("rule-based-fsm", cfg)``):
+    it brings the load to the start of a transport episode.
+    """
+    if task == "transport":
+        obs, info = _handover_to_transport(env, seed, handover_planner)
+    else:
+        obs, info = env.reset(seed=seed, options={"task": task})
+    env.unwrapped.request_camera(task == "pick")
+    return obs, info
+
+
+def subtask_outcome(task: str, status, info: dict[str, Any]) -> dict[str, Any]:
+    """Success, collision and how the skill ended, after an episode of ``task`` (see the module's doc)."""
+    from hmer_data.keys import Stage
+
     collision = bool(info.get("collision", False))
-    status = "done" if skill.status.done else (skill.status.reason or "running")
+    label = "done" if status.done else (status.reason or "running")
     if task in ("nav", "transport"):
         x, y, yaw = info["privileged"]["base_pose"]
-        gx, gy, gyaw = info["targets"][goal]
+        gx, gy, gyaw = info["targets"][GOAL_OF[task]]
         near = math.hypot(x - gx, y - gy) < 0.3 and abs(math.remainder(yaw - gyaw, 2 * math.pi)) < math.radians(6)
-        success = skill.status.done and near
+        success = status.done and near
         if task == "transport":
             loaded = info["stage"] == Stage.CARRYING.value and info["predicates"]["clamp"]
             success = success and loaded
-            status = status if loaded else "dropped"
+            label = label if loaded else "dropped"
     elif task == "pick":
         success = info["stage"] == Stage.CARRYING.value and info["predicates"]["clamp"]
     else:
         success = bool(info.get("is_success", False))
     return {
-        "task": task,
-        "seed": seed,
         "success": bool(success and not collision),
         "collision": collision,
-        "steps": steps,
-        "skill_status": status,
+        "skill_status": label,
         "failure_reason": info.get("failure_reason", ""),
     }
 
 
-def _handover_to_transport(env, seed: int):
+def _handover_to_transport(env, seed: int, planner):
     """Run the full task under the rule-based planner until it enters nav_to_slot; (None, info) if it never does."""
     from hmer_data.planner.fsm import FsmState
     from hmer_data.planner.runner import skill_obs
 
-    planner = _w["handover"]
     obs, info = env.reset(seed=seed)
     planner.reset(info)
     for _ in range(HANDOVER_STEPS):

@@ -1,12 +1,13 @@
 """The expert policies: one class for the three experts and the monolithic Flat policy.
 
 A policy is an encoder (per expert, paper Sec. V-B) with separate actor and critic MLP heads. The
-actor is hybrid: a diagonal Gaussian over the continuous actions (v, omega), whose mean comes from
-the actor head and whose log-std is a state-independent parameter floored at ``log_std_min`` (under
-behavioural cloning the NLL of near-deterministic actions would drive it to minus infinity and leave
-PPO nothing to explore with), and a categorical head per discrete action (``DISCRETE_ACTIONS``: the
+actor is hybrid. The continuous actions (v, omega) get a diagonal Gaussian, or optionally a mixture
+of Gaussians on action bins (``ACTION_BINS``, ``policies.bins``);
+their log-std is a state-independent parameter floored at ``log_std_min`` (under behavioural
+cloning the NLL of near-deterministic actions would drive it to minus infinity and leave PPO
+nothing to explore with). Each discrete action has a categorical head (``DISCRETE_ACTIONS``: the
 lift lower / hold / raise, the clamp open / closed). The same object serves
-BC (``log_prob`` of dataset actions), PPO (sampling, ``evaluate_actions``, ``value``) and the
+BC (``fit_log_prob_parts`` of dataset actions), PPO (sampling, ``evaluate_actions``, ``value``) and the
 planner (deterministic ``act`` inside a :class:`~hmer_data.policies.skill.LearnedSkill`).
 
 Inputs are the datasets' feature keys (``hmer_data.keys``); low-dimensional inputs are normalised
@@ -31,7 +32,7 @@ import numpy as np
 import torch
 from huggingface_hub import PyTorchModelHubMixin
 from torch import nn
-from torch.distributions import Categorical, Normal
+from torch.distributions import Categorical
 
 from hmer_data.keys import (
     ACTION_NAMES,
@@ -49,6 +50,7 @@ from hmer_data.keys import (
     Expert,
 )
 from hmer_data.planner.pipeline import RECORD_KEYS
+from hmer_data.policies.bins import BinnedGaussian, DiagGaussian
 from hmer_data.policies.networks import LidarCNN, NatureCNN, mlp
 
 FLAT = "flat"
@@ -94,7 +96,15 @@ DEFAULTS: dict[str, Any] = {
     "image_embed": 512,
     "log_std_init": -0.5,
     "log_std_min": -2.0,  # std >= 0.135 in action units ([-1, 1])
+    "action_bins": 0,  # 0: one Gaussian over (v, omega); K > 0: a mixture on K action bins (policies.bins)
 }
+# Bins of the continuous actions per kind (0: one Gaussian). The navigator and the picker switch
+# between manoeuvres (stop / go, turn left / right, forward / reverse), which one Gaussian averages;
+# a mixture on action bins represents them (``policies.bins``, ``hmer-train-bc --action-bins K``).
+# Measured on 100 demonstrations and 8 epochs it cloned worse than one Gaussian (nav: validation
+# MSE of the mode 0.0227 against 0.0132; 5 of 20 tuning episodes against 6, collisions 6 against 3;
+# docs/results.md), so it is not the default.
+ACTION_BINS = {"nav": 0, "pick": 0, "place": 0, FLAT: 0}
 FLAT_DEFAULTS = {"hidden": [512, 512]}  # "one large network"
 
 STD_FLOOR = 1e-3  # a feature constant in the data is centred, not blown up
@@ -104,7 +114,12 @@ def policy_config(kind: str, **overrides: Any) -> dict[str, Any]:
     """The full, JSON-serialisable config of a policy of ``kind`` with ``overrides`` applied."""
     if kind not in POLICY_KINDS:
         raise ValueError(f"policy kind must be one of {POLICY_KINDS}, got {kind!r}")
-    cfg = {"kind": kind, **copy.deepcopy(DEFAULTS), **(copy.deepcopy(FLAT_DEFAULTS) if kind == FLAT else {})}
+    cfg = {
+        "kind": kind,
+        **copy.deepcopy(DEFAULTS),
+        "action_bins": ACTION_BINS[kind],
+        **(copy.deepcopy(FLAT_DEFAULTS) if kind == FLAT else {}),
+    }
     unknown = set(overrides) - set(cfg)
     if unknown:
         raise ValueError(f"unknown policy options {sorted(unknown)}")
@@ -120,31 +135,42 @@ def policy_config(kind: str, **overrides: Any) -> dict[str, Any]:
 
 
 class HybridDistribution:
-    """A diagonal Gaussian over the continuous actions and one categorical per discrete action.
+    """The continuous actions' distribution (``policies.bins``) and one categorical per discrete action.
 
     Actions are env actions ``[B, 4]`` (the columns the policy does not own are ignored); a discrete
     column is read as the class whose value is nearest. The joint log-prob and entropy are the sums
     of the parts'.
     """
 
-    def __init__(self, normal: Normal, cats: list[Categorical], cont_index: torch.Tensor, disc: list[tuple[int, torch.Tensor]]):
-        self.normal, self.cats, self.cont_index, self.disc = normal, cats, cont_index, disc
+    def __init__(
+        self, cont: DiagGaussian | BinnedGaussian, cats: list[Categorical], cont_index: torch.Tensor, disc: list[tuple[int, torch.Tensor]]
+    ):
+        self.cont, self.cats, self.cont_index, self.disc = cont, cats, cont_index, disc
 
     def classes(self, actions: torch.Tensor) -> list[torch.Tensor]:
         """Class index ``[B]`` of each discrete action column."""
         return [(actions[..., col, None] - vals.to(actions)).abs().argmin(-1) for col, vals in self.disc]
 
+    def continuous(self, actions: torch.Tensor) -> torch.Tensor:
+        return actions.index_select(-1, self.cont_index.to(actions.device))
+
     def log_prob_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """The Gaussian's log-prob ``[B]`` (summed over its dimensions) and each categorical's ``[B]``."""
-        cont = actions.index_select(-1, self.cont_index.to(actions.device))
-        return self.normal.log_prob(cont).sum(-1), [c.log_prob(k) for c, k in zip(self.cats, self.classes(actions), strict=True)]
+        """The continuous part's log-density ``[B]`` and each categorical's log-prob ``[B]``."""
+        return self.cont.log_prob(self.continuous(actions)), self._discrete_log_probs(actions)
+
+    def fit_log_prob_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """As ``log_prob_parts``, with the continuous part's behavioural-cloning objective (``fit_log_prob``)."""
+        return self.cont.fit_log_prob(self.continuous(actions)), self._discrete_log_probs(actions)
+
+    def _discrete_log_probs(self, actions: torch.Tensor) -> list[torch.Tensor]:
+        return [c.log_prob(k) for c, k in zip(self.cats, self.classes(actions), strict=True)]
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
         g, parts = self.log_prob_parts(actions)
         return g + sum(parts, torch.zeros_like(g))
 
     def entropy(self) -> torch.Tensor:
-        h = self.normal.entropy().sum(-1)
+        h = self.cont.entropy()
         return h + sum((c.entropy() for c in self.cats), torch.zeros_like(h))
 
     def _env(self, cont: torch.Tensor, ks: list[torch.Tensor]) -> torch.Tensor:
@@ -155,12 +181,12 @@ class HybridDistribution:
         return out
 
     def mode(self) -> torch.Tensor:
-        """The most likely env action ``[B, 4]`` (the Gaussian's mean, each categorical's argmax)."""
-        return self._env(self.normal.mean, [c.logits.argmax(-1) for c in self.cats])
+        """The most likely env action ``[B, 4]`` (the continuous part's mode, each categorical's argmax)."""
+        return self._env(self.cont.mode(), [c.logits.argmax(-1) for c in self.cats])
 
     def sample(self) -> torch.Tensor:
         """A sampled env action ``[B, 4]`` (continuous columns unclipped)."""
-        return self._env(self.normal.sample(), [c.sample() for c in self.cats])
+        return self._env(self.cont.sample(), [c.sample() for c in self.cats])
 
 
 def _slot(key: str) -> str:
@@ -209,10 +235,17 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         self.continuous = tuple(config.get("continuous_actions", self.action_names))
         self.discrete = [(n, tuple(v)) for n, v in config.get("discrete_actions", [])]
         self.register_buffer("action_index", torch.tensor([ACTION_NAMES.index(n) for n in self.action_names]), persistent=False)
-        self.register_buffer("cont_index", torch.tensor([ACTION_NAMES.index(n) for n in self.continuous], dtype=torch.long), persistent=False)
+        self.register_buffer(
+            "cont_index", torch.tensor([ACTION_NAMES.index(n) for n in self.continuous], dtype=torch.long), persistent=False
+        )
         self._disc = [(ACTION_NAMES.index(n), torch.tensor(v)) for n, v in self.discrete]
         self.n_logits = [len(v) for _, v in self.discrete]
-        self.actor = mlp(feat, config["hidden"], len(self.continuous) + sum(self.n_logits))
+        nc = len(self.continuous)
+        self.n_bins = int(config.get("action_bins", 0)) if nc else 0
+        # The bins' centres are fitted to the training actions (``set_action_bins``) and saved with the weights.
+        self.register_buffer("bin_centers", torch.zeros(self.n_bins, nc), persistent=self.n_bins > 0)
+        self.n_continuous_out = self.n_bins * (1 + nc) if self.n_bins else nc
+        self.actor = mlp(feat, config["hidden"], self.n_continuous_out + sum(self.n_logits))
         self.critic = mlp(feat, config["hidden"], 1)
         self.log_std_param = nn.Parameter(torch.full((len(self.continuous),), float(config["log_std_init"])))
         self.feature_dim = feat
@@ -230,6 +263,13 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
                 raise ValueError(f"statistics of {k!r} have shape {tuple(mean.shape)}, the policy expects {tuple(n.mean.shape)}")
             n.mean.copy_(mean)
             n.std.copy_(std.clamp_min(STD_FLOOR))
+
+    def set_action_bins(self, centers: np.ndarray | torch.Tensor) -> None:
+        """The centres ``[K, len(continuous)]`` of the continuous actions' bins (``bins.kmeans`` of the training actions)."""
+        c = torch.as_tensor(np.asarray(centers, dtype=np.float32))
+        if tuple(c.shape) != tuple(self.bin_centers.shape):
+            raise ValueError(f"bin centres have shape {tuple(c.shape)}, the policy expects {tuple(self.bin_centers.shape)}")
+        self.bin_centers.copy_(c)
 
     def normalisation(self) -> dict[str, dict[str, list[float]]]:
         return {k: {"mean": self.norm[_slot(k)].mean.tolist(), "std": self.norm[_slot(k)].std.tolist()} for k in self.low_dim}
@@ -259,20 +299,24 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         return env_actions.index_select(-1, self.cont_index.to(env_actions.device))
 
     def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """The actor's raw output ``[B, continuous + logits]`` and the value ``[B]``."""
+        """The actor's raw output ``[B, continuous part + logits]`` and the value ``[B]``."""
         f = self.features(obs)
         return self.actor(f), self.critic(f).squeeze(-1)
 
     def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[HybridDistribution, torch.Tensor]:
         out, value = self(obs)
-        nc = len(self.continuous)
-        mean = out[..., :nc]
-        cats, i = [], nc
+        nc, k = len(self.continuous), self.n_bins
+        std = self.log_std.exp()
+        if k:
+            offsets = out[..., k : k * (1 + nc)].reshape(*out.shape[:-1], k, nc)
+            cont: DiagGaussian | BinnedGaussian = BinnedGaussian(out[..., :k], self.bin_centers + offsets, std, self.bin_centers)
+        else:
+            cont = DiagGaussian(out[..., :nc], std)
+        cats, i = [], self.n_continuous_out
         for n in self.n_logits:
             cats.append(Categorical(logits=out[..., i : i + n]))
             i += n
-        normal = Normal(mean, self.log_std.exp().expand_as(mean))
-        return HybridDistribution(normal, cats, self.cont_index, self._disc), value
+        return HybridDistribution(cont, cats, self.cont_index, self._disc), value
 
     def act(self, obs: dict[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
         """Env actions ``[B, 4]``: the mode (deterministic) or a sample; unowned columns at ``HOLD_ACTION``.

@@ -1,6 +1,8 @@
 """Behavioural cloning of one expert (Phase 1 of the hybrid strategy, paper Sec. IV-C).
 
-Minimises the NLL of the demonstrator's continuous actions under the policy's Gaussian plus the
+Minimises the NLL of the demonstrator's continuous actions under the policy's Gaussian (for binned
+policies: the cross-entropy of the action's bin plus that bin's Gaussian, with the bins fitted to
+the training actions by k-means first) plus the
 class-weighted cross-entropy of its discrete ones (the lift's lower / hold / raise, the clamp's
 level; Adam, lr 1e-3, 50 epochs by default). Validation frames come from held-out source
 trajectories, so no frame of a validation trajectory is ever trained on. The policy is judged by the
@@ -12,7 +14,8 @@ Navigation expert drives v and omega; the lift and clamp hold).
 
 Writes to ``OUT``: ``best/`` (lowest ``val_score``) and ``last/`` checkpoints,
 ``metrics.csv`` (one row per epoch), ``curves.png``, ``config.json`` (the resolved config, the data
-and provenance) and ``summary.json``.
+and provenance) and ``summary.json``; after every epoch ``resume.pt`` (weights, optimiser, random
+state, the rows so far), from which ``--resume`` continues exactly as an uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -29,6 +33,7 @@ import numpy as np
 import torch
 
 from hmer_data.keys import ACTION, ACTION_NAMES
+from hmer_data.policies.bins import kmeans
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config
 from hmer_data.progress import progress
 from hmer_data.provenance import provenance, refuse_nonempty
@@ -39,8 +44,9 @@ from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
 class BCConfig:
     """Train one expert by behavioural cloning on an hmer-collect run."""
 
-    dataset: Path
-    """Run folder of hmer-collect (holding nav/, pick/, place/, full/), or one dataset folder."""
+    dataset: tuple[Path, ...]
+    """Run folders of hmer-collect (holding nav/, pick/, place/, full/) or dataset folders; several
+    (``--dataset A B C``, e.g. a collection and hmer-dagger's rounds) are trained on together."""
     expert: str
     """nav, pick or place (their phase datasets), or flat (the monolithic policy, on full; needs images)."""
     out: Path
@@ -54,6 +60,11 @@ class BCConfig:
     log_std_min: float = -2.0
     """Floor of the Gaussian's log-std (keeps exploration for PPO later)."""
     log_std_init: float = -0.5
+    action_bins: int | None = None
+    """Bins of the continuous actions (0: one Gaussian); default: the kind's (``policies.policy.ACTION_BINS``)."""
+    init: Path | None = None
+    """Start from this saved policy (its weights, normalisation and action bins) instead of a fresh one:
+    hmer-dagger continues each round's experts from the previous round's."""
     include_recovery: bool | None = None
     """Also learn the planner's recovery motions (default: only for flat, which has no planner)."""
     max_trajectories: int | None = None
@@ -66,9 +77,16 @@ class BCConfig:
     device: str = "auto"
     """auto (cuda if available), cpu or cuda."""
     force: bool = False
+    resume: bool = False
+    """Continue the run in --out from its last finished epoch (the same settings; --epochs may grow)."""
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if isinstance(self.dataset, (str, Path)):
+            self.dataset = (Path(self.dataset),)
+        self.dataset = tuple(Path(d) for d in self.dataset)
+        if not self.dataset:
+            raise BCDataError("--dataset: give one or more run or dataset folders")
         if self.expert not in POLICY_KINDS:
             raise BCDataError(f"--expert must be one of {', '.join(POLICY_KINDS)}, got {self.expert!r}")
         if self.epochs <= 0 or self.batch_size <= 0 or self.lr <= 0:
@@ -103,11 +121,11 @@ def bc_loss(policy: ExpertPolicy, batch: dict[str, torch.Tensor], weights: list[
     """Gaussian NLL of the continuous actions plus weighted cross-entropy of the discrete ones; and the mode's MSE."""
     dist, _ = policy.distribution(batch)
     a = batch[ACTION]
-    g, parts = dist.log_prob_parts(a)
+    g, parts = dist.fit_log_prob_parts(a)
     loss = -g.mean()
     for lp, k, w in zip(parts, dist.classes(a), weights, strict=True):
         loss = loss - (w.to(lp.device)[k] * lp).mean()
-    mse = ((dist.normal.mean.detach() - policy.continuous_part(a)) ** 2).mean() if policy.continuous else torch.zeros(())
+    mse = ((dist.cont.mode().detach() - policy.continuous_part(a)) ** 2).mean() if policy.continuous else torch.zeros(())
     return loss, mse
 
 
@@ -134,7 +152,7 @@ def evaluate(
         dist, _ = policy.distribution(b)
         nll += float(-dist.log_prob(a).sum())
         cont = policy.continuous_part(a)
-        se += ((dist.normal.mean - cont) ** 2).sum(0).cpu().numpy()
+        se += ((dist.cont.mode() - cont) ** 2).sum(0).cpu().numpy()
         se_const += ((cont.cpu().numpy() - const) ** 2).sum(0)
         for m, cat, k in zip(confusion, dist.cats, dist.classes(a), strict=True):
             np.add.at(m, (k.cpu().numpy(), cat.logits.argmax(-1).cpu().numpy()), 1)
@@ -186,10 +204,42 @@ def plot_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def train(cfg: BCConfig) -> dict[str, Any]:
-    """Run BC; returns the summary (also written to ``OUT/summary.json``)."""
+# Settings a resumed run may change: they do not alter what it computes.
+RESUMABLE_CHANGES = ("epochs", "resume", "force", "progress", "threads", "device", "image_cache_gb")
+RESUME_FILE = "resume.pt"
+
+
+def _check_resumable(out: Path, cfg: BCConfig) -> dict[str, Any]:
+    """The saved training state of ``out``, after checking that ``cfg`` continues the same run."""
+    state_file, cfg_file = out / RESUME_FILE, out / "config.json"
+    if not state_file.is_file() or not cfg_file.is_file():
+        raise BCDataError(f"--resume: {out} holds no {RESUME_FILE} and config.json of an hmer-train-bc run")
+    before = json.loads(cfg_file.read_text())["config"]
+    now = json.loads(json.dumps(asdict(cfg), default=str))
+    diff = [k for k in now if k not in RESUMABLE_CHANGES and before.get(k) != now[k]]
+    if diff:
+        raise BCDataError(f"--resume with settings that differ from the run in {out}: {', '.join(diff)}")
+    state = torch.load(state_file, map_location="cpu", weights_only=False)
+    if state["epoch"] > cfg.epochs:
+        raise BCDataError(f"--resume: {out} has already trained {state['epoch']} epochs, more than --epochs {cfg.epochs}")
+    return state
+
+
+def _save_state(out: Path, state: dict[str, Any]) -> None:
+    tmp = out / (RESUME_FILE + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, out / RESUME_FILE)
+
+
+def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run BC; returns the summary (also written to ``OUT/summary.json``).
+
+    ``extra_provenance`` is added to the provenance saved with the config and every checkpoint.
+    """
     out = Path(cfg.out)
-    refuse_nonempty(out, cfg.force)
+    state = _check_resumable(out, cfg) if cfg.resume else None
+    if state is None:
+        refuse_nonempty(out, cfg.force)
     t_load = time.perf_counter()
     data = load_bc_data(cfg.dataset, cfg.expert, cfg.include_recovery, cfg.image_cache_gb, cfg.max_trajectories)
     t_load = time.perf_counter() - t_load
@@ -200,15 +250,25 @@ def train(cfg: BCConfig) -> dict[str, Any]:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     device = _device(cfg.device)
-    policy = ExpertPolicy(policy_config(cfg.expert, log_std_min=cfg.log_std_min, log_std_init=cfg.log_std_init))
-    policy.set_normalisation(data.stats)
+    if cfg.init is not None:
+        policy = ExpertPolicy.load(cfg.init)
+        if policy.kind != cfg.expert:
+            raise BCDataError(f"--init {cfg.init} holds a {policy.kind} policy, not {cfg.expert}")
+    else:
+        policy = ExpertPolicy(
+            policy_config(cfg.expert, log_std_min=cfg.log_std_min, log_std_init=cfg.log_std_init, action_bins=cfg.action_bins)
+        )
+        policy.set_normalisation(data.stats)
+        if policy.n_bins:
+            cont = policy.continuous_part(torch.from_numpy(data.actions[train_idx])).numpy()
+            policy.set_action_bins(kmeans(cont, policy.n_bins, cfg.seed))
     policy.to(device)
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     const = policy.continuous_part(torch.from_numpy(data.actions[train_idx])).mean(0).numpy()
     weights = class_weights(policy, data.actions[train_idx])
 
     data_info = {
-        "dataset": str(data.source),
+        "dataset": [str(d) for d in cfg.dataset],
         "frames": len(data),
         "train_frames": len(train_idx),
         "val_frames": len(val_idx),
@@ -218,18 +278,36 @@ def train(cfg: BCConfig) -> dict[str, Any]:
         "images_decoded_up_front": data.images_decoded,
         "load_s": round(t_load, 2),
     }
-    prov = provenance({"bc": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}, "data": data_info})
+    prov = provenance({"bc": json.loads(json.dumps(asdict(cfg), default=str)), "data": data_info, **(extra_provenance or {})})
     (out / "config.json").write_text(json.dumps({"config": asdict(cfg), "data": data_info, "provenance": prov}, indent=2, default=str))
 
     rng = np.random.default_rng(cfg.seed)
     rows: list[dict[str, Any]] = []
     best = math.inf
+    first = 1
+    if state is not None:
+        policy.load_state_dict(state["policy"])
+        opt.load_state_dict(state["optimizer"])
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        if state.get("frames") != (len(train_idx), len(val_idx)):
+            raise BCDataError(
+                f"--resume: the data changed since {out} was started "
+                f"({state.get('frames')} train/val frames then, {(len(train_idx), len(val_idx))} now)"
+            )
+        rows, best, first = list(state["rows"]), float(state["best"]), int(state["epoch"]) + 1
     steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
     bar = progress(cfg.epochs * steps_per_epoch, desc=f"bc {cfg.expert}", unit="batch", disable=not cfg.progress)
-    t0 = time.perf_counter()
+    bar.update((first - 1) * steps_per_epoch)
+    t0 = time.perf_counter() - sum(r["epoch_s"] for r in rows)
     with (out / "metrics.csv").open("w", newline="") as fh:
         writer = None
-        for epoch in range(1, cfg.epochs + 1):
+        if rows:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+            fh.flush()
+        for epoch in range(first, cfg.epochs + 1):
             policy.train()
             te = time.perf_counter()
             tot_nll = tot_se = 0.0
@@ -264,6 +342,19 @@ def train(cfg: BCConfig) -> dict[str, Any]:
             if score < best:
                 best = score
                 policy.save(out / "best", prov | {"epoch": epoch, "metrics": row})
+            _save_state(
+                out,
+                {
+                    "epoch": epoch,
+                    "policy": policy.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "rng": rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(),
+                    "rows": rows,
+                    "best": best,
+                    "frames": (len(train_idx), len(val_idx)),
+                },
+            )
             bar.set_postfix(nll=f"{row['train_nll']:.2f}", val_mse=f"{row.get('val_mse', float('nan')):.4f}")
     bar.close()
     policy.save(out / "last", prov | {"epoch": cfg.epochs, "metrics": rows[-1]})

@@ -20,7 +20,7 @@ import contextlib
 import json
 import queue
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -163,70 +163,101 @@ class BCData:
 
 
 def load_bc_data(
-    run_or_dataset: Path,
+    run_or_dataset: Path | Sequence[Path],
     kind: str,
     include_recovery: bool | None = None,
     image_cache_gb: float = 8.0,
     max_trajectories: int | None = None,
     threads: int = 2,
 ) -> BCData:
-    """Read the frames ``kind`` learns from. ``include_recovery`` defaults to True for flat only."""
-    roots = dataset_dirs(run_or_dataset, kind)
-    root = roots[0] if len(roots) == 1 else Path(run_or_dataset)
-    info = json.loads((roots[0] / "meta" / "info.json").read_text())
-    for r in roots:
-        check_features(json.loads((r / "meta" / "info.json").read_text()), kind, r)
-    stats = pooled_stats(
-        [json.loads((r / "meta" / "stats.json").read_text()) if (r / "meta" / "stats.json").is_file() else {} for r in roots]
-    )
-    include_recovery = (kind == FLAT) if include_recovery is None else include_recovery
+    """Read the frames ``kind`` learns from, out of one run (or dataset) or several.
 
-    files = [f for r in roots for f in sorted((r / "data").glob("*/*.parquet"))]
-    if not files:
-        raise BCDataError(f"{root} has no data files")
+    ``include_recovery`` defaults to True for flat only. With several sources (runs, round
+    datasets of ``hmer-dagger``) their frames are concatenated, their statistics pooled, and each
+    source's trajectories renumbered after the previous source's, so that the validation split by
+    trajectory never mixes them; ``max_trajectories`` applies per source.
+    """
+    sources = [Path(run_or_dataset)] if isinstance(run_or_dataset, (str, Path)) else [Path(p) for p in run_or_dataset]
+    if not sources:
+        raise BCDataError("no dataset given")
+    include_recovery = (kind == FLAT) if include_recovery is None else include_recovery
     keys = list(INPUTS[kind])
-    cols = [*keys, ACTION, TRAJECTORY_INDEX, RECOVERY] + ([IMAGE_RENDERED] if IMAGE_RENDERED in info["features"] else [])
-    table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
-    n_all = table.num_rows
-    keep = np.ones(n_all, bool)
+    all_roots: list[Path] = []
+    tables, trajectories, keeps = [], [], []
     dropped: dict[str, int] = {}
-    trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
-    if max_trajectories is not None:
-        chosen = np.unique(trajectory)[:max_trajectories]
-        m = np.isin(trajectory, chosen)
-        dropped["beyond_max_trajectories"] = int((keep & ~m).sum())
-        keep &= m
-    if not include_recovery:
-        m = ~table[RECOVERY].to_numpy(zero_copy_only=False).astype(bool)
-        dropped["recovery"] = int((keep & ~m).sum())
-        keep &= m
-    if OBS_IMAGE_FRONT in keys and IMAGE_RENDERED in cols and kind != FLAT:  # full's stored images are all rendered
-        m = table[IMAGE_RENDERED].to_numpy(zero_copy_only=False).astype(bool)
-        dropped["image_not_rendered"] = int((keep & ~m).sum())
-        keep &= m
-    idx = np.flatnonzero(keep)
+    info: dict[str, Any] = {}
+    offset = 0
+    for source in sources:
+        roots = dataset_dirs(source, kind)
+        all_roots += roots
+        where = roots[0] if len(roots) == 1 else source
+        info = info or json.loads((roots[0] / "meta" / "info.json").read_text())
+        for r in roots:
+            check_features(json.loads((r / "meta" / "info.json").read_text()), kind, r)
+        files = [f for r in roots for f in sorted((r / "data").glob("*/*.parquet"))]
+        if not files:
+            raise BCDataError(f"{where} has no data files")
+        has_rendered = all(IMAGE_RENDERED in json.loads((r / "meta" / "info.json").read_text())["features"] for r in roots)
+        cols = [*keys, ACTION, TRAJECTORY_INDEX, RECOVERY] + ([IMAGE_RENDERED] if has_rendered else [])
+        table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
+        keep = np.ones(table.num_rows, bool)
+        trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
+        if max_trajectories is not None:
+            m = np.isin(trajectory, np.unique(trajectory)[:max_trajectories])
+            _count(dropped, "beyond_max_trajectories", keep & ~m)
+            keep &= m
+        if not include_recovery:
+            m = ~table[RECOVERY].to_numpy(zero_copy_only=False).astype(bool)
+            _count(dropped, "recovery", keep & ~m)
+            keep &= m
+        if OBS_IMAGE_FRONT in keys and has_rendered and kind != FLAT:  # full's stored images are all rendered
+            m = table[IMAGE_RENDERED].to_numpy(zero_copy_only=False).astype(bool)
+            _count(dropped, "image_not_rendered", keep & ~m)
+            keep &= m
+        # Renumber this source's trajectories after the previous sources' (0, 1, ... in order).
+        _, dense = np.unique(trajectory, return_inverse=True)
+        trajectories.append(dense.astype(np.int64) + offset)
+        offset += int(dense.max()) + 1 if len(dense) else 0
+        # Columns become arrays per source: sources may store the same feature as list or fixed-size list.
+        tables.append({k: _blobs(table[k]) if k == OBS_IMAGE_FRONT else _vectors(table[k], INPUTS[kind][k][0]) for k in keys})
+        tables[-1][ACTION] = _vectors(table[ACTION], len(ACTION_NAMES))
+        keeps.append(keep)
+    root = all_roots[0] if len(all_roots) == 1 else (sources[0] if len(sources) == 1 else Path(", ".join(str(s) for s in sources)))
+    stats = pooled_stats(
+        [json.loads((r / "meta" / "stats.json").read_text()) if (r / "meta" / "stats.json").is_file() else {} for r in all_roots]
+    )
+    trajectory = np.concatenate(trajectories)
+    idx = np.flatnonzero(np.concatenate(keeps))
     if len(idx) == 0:
         raise BCDataError(f"{root}: no frames left to learn from (dropped: {dropped})")
 
     inputs: dict[str, np.ndarray] = {}
     for k in keys:
-        col = table[k]
+        col = np.concatenate([t[k] for t in tables])[idx]
         if k == OBS_IMAGE_FRONT:
-            blobs = col.combine_chunks().field("bytes").to_numpy(zero_copy_only=False)[idx]
             decoded_bytes = len(idx) * int(np.prod(INPUTS[kind][k]))
-            inputs[k] = decode_many(blobs, threads) if decoded_bytes <= image_cache_gb * 2**30 else blobs
+            inputs[k] = decode_many(col, threads) if decoded_bytes <= image_cache_gb * 2**30 else col
         else:
-            inputs[k] = _vectors(col, INPUTS[kind][k][0])[idx]
+            inputs[k] = col
     return BCData(
         kind=kind,
         source=root,
         inputs=inputs,
-        actions=_vectors(table[ACTION], len(ACTION_NAMES))[idx],
+        actions=np.concatenate([t[ACTION] for t in tables])[idx],
         trajectory=trajectory[idx],
         stats=stats,
         info=info,
         dropped=dropped,
     )
+
+
+def _blobs(col: pa.ChunkedArray) -> np.ndarray:
+    """The PNG bytes of an image column, as an object array."""
+    return col.combine_chunks().field("bytes").to_numpy(zero_copy_only=False)
+
+
+def _count(dropped: dict[str, int], reason: str, mask: np.ndarray) -> None:
+    dropped[reason] = dropped.get(reason, 0) + int(mask.sum())
 
 
 def batches(

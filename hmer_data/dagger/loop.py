@@ -1,0 +1,386 @@
+"""The DAgger loop: roll out, label, aggregate, retrain, evaluate; round after round, resumable.
+
+    hmer-dagger --dataset RUN --checkpoints BC_DIR --experts nav pick place --rounds 5 --episodes-per-round 20 --out DIR
+
+Round 0 is the BC experts given by ``--checkpoints``. Round k (1..K):
+
+1. each chosen expert's learned skill runs on its sub-task resets (nav: ``nav`` and ``transport``
+   episodes in turn; pick; place) from training seeds of the collection range that no
+   demonstration uses, executing the demonstrator's action with probability
+   ``beta * beta_decay ** (k - 1)`` and recording the demonstrator's label at every step
+   (``rollout``);
+2. the round's frames are written as LeRobot datasets, ``DIR/round-k/data/<expert>`` (``writer``),
+   committed by an atomic rename: a round killed before it is simulated again on ``--resume``;
+3. each expert is trained by BC on the demonstrations plus every round's frames so far
+   (``hmer-train-bc --dataset RUN DIR/round-1/data ... --init DIR/round-(k-1)/<expert>/best``),
+   into ``DIR/round-k/<expert>`` (resumable itself);
+4. every expert is evaluated alone on its sub-tasks on fixed tuning seeds (``eval.subtasks``).
+
+``DIR/curve.csv`` and ``DIR/curve.png`` hold the success per sub-task against the round and
+against the labelled frames so far, beside the baseline's (``--baseline-checkpoints``, e.g. BC on
+the whole collection, evaluated once on the same seeds). ``hmer-eval --method hbc --checkpoints
+DIR/round-k`` runs any round's experts under the planner.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from hmer_data.progress import progress
+from hmer_data.provenance import provenance, refuse_nonempty
+
+EXPERT_TASKS = {"nav": ("nav", "transport"), "pick": ("pick",), "place": ("place",)}
+SEED_BASE = 500_000  # rollout seeds: collection range, far above any demonstration's seed
+STATE_FILE = "dagger.json"
+
+
+class DaggerError(Exception):
+    """Bad input or a run that cannot be continued: a one-line error."""
+
+
+@dataclass
+class DaggerConfig:
+    """Interactive imitation: the demonstrator labels the states the learned experts reach."""
+
+    dataset: tuple[Path, ...]
+    """The demonstrations: hmer-collect run folders (or phase datasets) the round-0 experts were trained on."""
+    checkpoints: Path
+    """The round-0 experts: a folder of hmer-train-bc outputs, CHECKPOINTS/{nav,pick,place}."""
+    out: Path
+    """Output folder; refused if it exists and is not empty, unless --resume or --force."""
+    experts: tuple[Literal["nav", "pick", "place"], ...] = ("nav", "pick", "place")
+    """Experts to improve; the others are carried into every round unchanged."""
+    rounds: int = 5
+    episodes_per_round: int = 20
+    """Episodes per sub-task per round (nav runs as many nav as transport episodes)."""
+    beta: float = 0.5
+    """Probability that the demonstrator's action is executed in round 1."""
+    beta_decay: float = 0.5
+    """beta of round k = beta * beta_decay ** (k - 1)."""
+    tasks: Literal["subtasks"] = "subtasks"
+    """Where the learners act: their sub-task resets (the full task under the planner is not built yet)."""
+    epochs: int = 5
+    """BC epochs per round, continuing from the previous round's expert."""
+    max_trajectories: int | None = None
+    """Use only the first N trajectories of each --dataset (e.g. 100 demonstrations)."""
+    eval_episodes: int = 20
+    """Tuning seeds per sub-task for each round's evaluation (the curve)."""
+    baseline_checkpoints: Path | None = None
+    """Experts to draw beside the curve (e.g. BC on the whole collection), evaluated on the same seeds."""
+    seed: int = 0
+    workers: int = max(1, min(2, os.cpu_count() or 1))
+    threads: int = 1
+    """Torch threads of BC (one: see hmer-train-bc)."""
+    device: str = "auto"
+    resume: bool = False
+    force: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.dataset, (str, Path)):
+            self.dataset = (Path(self.dataset),)
+        self.dataset = tuple(Path(d) for d in self.dataset)
+        if not self.dataset:
+            raise DaggerError("--dataset: give the demonstrations' run folders")
+        if not self.experts or len(set(self.experts)) != len(self.experts):
+            raise DaggerError("--experts: one or more of nav, pick, place, each once")
+        if self.rounds < 1 or self.episodes_per_round < 1 or self.epochs < 1 or self.eval_episodes < 1 or self.workers < 1:
+            raise DaggerError("--rounds, --episodes-per-round, --epochs, --eval-episodes and --workers must be positive")
+        if not 0.0 <= self.beta <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
+            raise DaggerError("--beta and --beta-decay must lie in [0, 1]")
+        from hmer_data.policies.skill import policy_dir
+
+        for c in [self.checkpoints] + ([self.baseline_checkpoints] if self.baseline_checkpoints else []):
+            for kind in ("nav", "pick", "place"):
+                try:
+                    policy_dir(c, kind)
+                except FileNotFoundError as e:
+                    raise DaggerError(str(e)) from None
+
+    def beta_of(self, k: int) -> float:
+        return self.beta * self.beta_decay ** (k - 1)
+
+    def rollout_seeds(self, k: int) -> list[int]:
+        return [SEED_BASE + self.seed * 100_000 + k * 1000 + i for i in range(self.episodes_per_round)]
+
+
+# -- files ---------------------------------------------------------------------------------------------
+def round_dir(out: Path, k: int) -> Path:
+    return out / f"round-{k}"
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    os.replace(tmp, path)
+
+
+def _file_hash(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def checkpoint_hashes(ckpt: Path) -> dict[str, str]:
+    from hmer_data.policies.skill import policy_dir
+
+    return {k: _file_hash(policy_dir(ckpt, k) / "model.safetensors") for k in ("nav", "pick", "place")}
+
+
+def dataset_fingerprints(datasets: tuple[Path, ...]) -> list[dict[str, Any]]:
+    """What identifies each demonstration run: its collect.json fingerprint and counts, if it has one."""
+    out = []
+    for d in datasets:
+        f = Path(d) / "collect.json"
+        doc = json.loads(f.read_text()) if f.is_file() else {}
+        out.append({"path": str(d), "fingerprint": doc.get("fingerprint"), "datasets": doc.get("summary", {}).get("datasets")})
+    return out
+
+
+def _copy_policy(src_ckpt: Path, kind: str, dst: Path) -> None:
+    from hmer_data.policies.skill import policy_dir
+
+    if not (dst / "best" / "model.safetensors").is_file():
+        shutil.rmtree(dst, ignore_errors=True)
+        shutil.copytree(policy_dir(src_ckpt, kind), dst / "best")
+
+
+# -- workers -------------------------------------------------------------------------------------------
+_w: dict[str, Any] = {}
+
+
+def _init(checkpoints: str) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import gymnasium as gym
+    import torch
+
+    import hmer_data.envs  # noqa: F401
+    from hmer_data.eval.methods import make_planner
+    from hmer_data.policies.skill import learned_skills
+
+    torch.set_num_threads(1)
+    env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
+    _w.update(env=env, skills=learned_skills(checkpoints, env.unwrapped.cfg), handover=make_planner("rule-based-fsm", env.unwrapped.cfg))
+
+
+def _episode(job: tuple[str, int, float, int, int]):
+    from hmer_data.dagger.rollout import run_dagger_episode
+    from hmer_data.eval.subtasks import EXPERT_OF
+
+    task, seed, beta, k, run_seed = job
+    rng = np.random.default_rng([run_seed, k, seed, list(EXPERT_TASKS[EXPERT_OF[task]]).index(task)])
+    return run_dagger_episode(_w["env"], _w["skills"][EXPERT_OF[task]], task, seed, beta, _w["handover"], rng)
+
+
+def rollouts(cfg: DaggerConfig, ckpt: Path, k: int) -> list:
+    """Every episode of round ``k`` with the experts in ``ckpt``, in job order (deterministic)."""
+    seeds = cfg.rollout_seeds(k)
+    jobs = []
+    for e in cfg.experts:
+        tasks = EXPERT_TASKS[e]
+        jobs += [(tasks[i % len(tasks)], s, cfg.beta_of(k), k, cfg.seed) for i, s in enumerate(seeds)]
+    bar = progress(len(jobs), desc=f"dagger round {k}", unit="ep", disable=not cfg.progress)
+    out: list = []
+    if cfg.workers <= 1:
+        _init(str(ckpt))
+        try:
+            for j in jobs:
+                out.append(_episode(j))
+                bar.update(1)
+        finally:
+            _w.pop("env").close()
+    else:
+        with mp.get_context("spawn").Pool(cfg.workers, initializer=_init, initargs=(str(ckpt),)) as pool:
+            for ep in pool.imap(_episode, jobs):
+                out.append(ep)
+                bar.update(1)
+    bar.close()
+    return [ep for ep in out if ep is not None]
+
+
+# -- the loop ------------------------------------------------------------------------------------------
+def _eval_tasks(cfg: DaggerConfig) -> tuple[str, ...]:
+    return tuple(t for e in cfg.experts for t in EXPERT_TASKS[e])
+
+
+def evaluate_round(cfg: DaggerConfig, ckpt: Path) -> dict[str, Any]:
+    from hmer_data.eval.subtasks import run, summarise
+    from hmer_data.seeds import tuning_seeds
+
+    results = run("bc", tuning_seeds(cfg.eval_episodes), str(ckpt), cfg.workers, _eval_tasks(cfg))
+    return {"summary": summarise(results), "episodes": results}
+
+
+def _collect_round(cfg: DaggerConfig, k: int, prev: Path, prov: dict[str, Any]) -> dict[str, Any]:
+    from hmer_data.dagger.writer import write_round
+
+    rd = round_dir(cfg.out, k)
+    data = rd / "data"
+    manifest = data / "round.json"
+    if manifest.is_file():
+        return json.loads(manifest.read_text())
+    tmp = rd / ".data-tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.rmtree(data, ignore_errors=True)
+    episodes = rollouts(cfg, prev, k)
+    meta = {**prov, "round": k, "beta": cfg.beta_of(k), "acting_checkpoints": str(prev), "checkpoint_hashes": checkpoint_hashes(prev)}
+    tmp.mkdir(parents=True)
+    counts = write_round(tmp, "local/dagger", episodes, k, meta)
+    doc = {**meta, "datasets": counts, "episodes": [e.summary() for e in episodes]}
+    _write_json(tmp / "round.json", doc)
+    os.replace(tmp, data)  # the round's data appear whole or not at all
+    return doc
+
+
+def _train_round(cfg: DaggerConfig, k: int, prev: Path, prov: dict[str, Any]) -> None:
+    from hmer_data.train.bc import RESUME_FILE, BCConfig, train
+
+    rd = round_dir(cfg.out, k)
+    for e in ("nav", "pick", "place"):
+        dst = rd / e
+        if e not in cfg.experts:
+            _copy_policy(prev, e, dst)
+            continue
+        if (dst / "summary.json").is_file():
+            continue
+        rounds = [round_dir(cfg.out, j) / "data" for j in range(1, k + 1) if (round_dir(cfg.out, j) / "data" / e).is_dir()]
+        from hmer_data.policies.skill import policy_dir
+
+        bc = BCConfig(
+            dataset=(*cfg.dataset, *rounds),
+            expert=e,
+            out=dst,
+            epochs=cfg.epochs,
+            init=policy_dir(prev, e),
+            max_trajectories=cfg.max_trajectories,
+            seed=cfg.seed,
+            threads=cfg.threads,
+            device=cfg.device,
+            progress=cfg.progress,
+            resume=(dst / RESUME_FILE).is_file(),
+            force=True,
+        )
+        train(
+            bc, {"dagger": {**prov, "round": k, "beta": cfg.beta_of(k), "init_hash": _file_hash(policy_dir(prev, e) / "model.safetensors")}}
+        )
+
+
+def _curve_rows(cfg: DaggerConfig, states: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    rows = []
+    labelled = dict.fromkeys(cfg.experts, 0)
+    for st in states:
+        k = st["round"]
+        for e in cfg.experts:
+            labelled[e] += st.get("datasets", {}).get(e, {}).get("frames", 0)
+        for task, s in st["eval"]["summary"].items():
+            from hmer_data.eval.subtasks import EXPERT_OF
+
+            rows.append(
+                {
+                    "round": k,
+                    "beta": cfg.beta_of(k) if k else 1.0,
+                    "task": task,
+                    "labelled_frames": labelled[EXPERT_OF[task]],
+                    "episodes": s["episodes"],
+                    "success_rate": s["success_rate"],
+                    "collision_rate": s["collision_rate"],
+                }
+            )
+    return rows
+
+
+def plot_curve(rows: list[dict[str, Any]], baseline: dict[str, Any] | None, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    tasks = sorted({r["task"] for r in rows}, key=["nav", "transport", "pick", "place"].index)
+    for i, task in enumerate(tasks):
+        rs = [r for r in rows if r["task"] == task]
+        color = f"C{i}"
+        axes[0].plot([r["round"] for r in rs], [100 * r["success_rate"] for r in rs], "o-", color=color, label=task)
+        axes[1].plot([r["labelled_frames"] for r in rs], [100 * r["success_rate"] for r in rs], "o-", color=color, label=task)
+        if baseline and task in baseline:
+            for ax in axes:
+                ax.axhline(100 * baseline[task]["success_rate"], color=color, ls="--", lw=1)
+    axes[0].set_xlabel("DAgger round (0 = BC on the demonstrations)")
+    axes[1].set_xlabel("labelled frames from the learners' own states")
+    axes[0].set_ylabel("sub-task success on tuning seeds [%]")
+    axes[0].legend(title="dashed: baseline" if baseline else None)
+    for ax in axes:
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
+    """Run (or continue) the loop; returns the curve's rows."""
+    out = cfg.out
+    state_file = out / STATE_FILE
+    if cfg.resume:
+        if not state_file.is_file():
+            raise DaggerError(f"--resume: {out} holds no {STATE_FILE} of an hmer-dagger run")
+        before = json.loads(state_file.read_text())["config"]
+        now = json.loads(json.dumps(asdict(cfg), default=str))
+        diff = [
+            k for k in now if k not in ("rounds", "resume", "force", "progress", "workers", "threads", "device") and before.get(k) != now[k]
+        ]
+        if diff:
+            raise DaggerError(f"--resume with settings that differ from the run in {out}: {', '.join(diff)}")
+    else:
+        refuse_nonempty(out, cfg.force)
+    out.mkdir(parents=True, exist_ok=True)
+    prov = {"dagger_config": json.loads(json.dumps(asdict(cfg), default=str)), "demonstrations": dataset_fingerprints(cfg.dataset)}
+    _write_json(state_file, {"config": asdict(cfg), "provenance": provenance(prov)})
+
+    r0 = round_dir(out, 0)
+    for e in ("nav", "pick", "place"):
+        _copy_policy(cfg.checkpoints, e, r0 / e)
+    baseline = None
+    if cfg.baseline_checkpoints is not None:
+        bfile = out / "baseline.json"
+        if not bfile.is_file():
+            _write_json(bfile, {"checkpoints": str(cfg.baseline_checkpoints), **evaluate_round(cfg, cfg.baseline_checkpoints)})
+        baseline = json.loads(bfile.read_text())["summary"]
+    states = []
+    for k in range(cfg.rounds + 1):
+        rd = round_dir(out, k)
+        done = rd / "round.json"
+        if done.is_file():
+            states.append(json.loads(done.read_text()))
+            continue
+        st: dict[str, Any] = {"round": k}
+        if k > 0:
+            prev = round_dir(out, k - 1)
+            st.update(_collect_round(cfg, k, prev, prov))
+            _train_round(cfg, k, prev, prov)
+        st["round"] = k
+        st["checkpoint_hashes"] = checkpoint_hashes(rd)
+        st["eval"] = evaluate_round(cfg, rd)
+        _write_json(done, st)
+        states.append(st)
+        rows = _curve_rows(cfg, states)
+        _write_curve(out, rows, baseline)
+    rows = _curve_rows(cfg, states)
+    _write_curve(out, rows, baseline)
+    return rows
+
+
+def _write_curve(out: Path, rows: list[dict[str, Any]], baseline: dict[str, Any] | None) -> None:
+    with (out / "curve.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    plot_curve(rows, baseline, out / "curve.png")

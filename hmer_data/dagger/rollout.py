@@ -1,0 +1,87 @@
+"""One DAgger episode: a learned expert acts on its sub-task, the demonstrator labels every state it reaches.
+
+At each step the learned skill runs its pipeline and proposes an action; the demonstrator's action
+on the same record (``planner.demonstrator_action``) is the label. With probability ``beta`` the
+label is executed instead of the learner's action (Ross et al. 2011's mixture policy), and which of
+the two acted is recorded. The episode ends as a sub-task evaluation does (``eval.subtasks``): the
+learned skill says it is done or gives up, the env ends the episode, or the step budget runs out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from hmer_data.eval.subtasks import EXPERT_OF, MAX_STEPS, start_subtask, subtask_goal, subtask_outcome
+from hmer_data.keys import Expert
+from hmer_data.planner.demonstrator import demonstrator_action
+from hmer_data.planner.pipeline import stored
+from hmer_data.planner.runner import skill_obs
+
+EXECUTED_BY = ("learner", "demonstrator")  # codes of the `executed_by` column
+
+
+@dataclass
+class DaggerEpisode:
+    """The labelled frames of one episode (per step: the record, the label, what was executed)."""
+
+    task: str
+    seed: int
+    records: list[dict[str, np.ndarray]] = field(default_factory=list)
+    labels: list[np.ndarray] = field(default_factory=list)
+    executed: list[np.ndarray] = field(default_factory=list)
+    by_demonstrator: list[bool] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    image_rendered: list[bool] = field(default_factory=list)
+    outcome: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def expert(self) -> str:
+        return EXPERT_OF[self.task]
+
+    @property
+    def steps(self) -> int:
+        return len(self.labels)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "task": self.task,
+            "seed": self.seed,
+            "steps": self.steps,
+            "demonstrator_steps": int(sum(self.by_demonstrator)),
+            **self.outcome,
+        }
+
+
+def run_dagger_episode(env, skill, task: str, seed: int, beta: float, handover_planner, rng: np.random.Generator) -> DaggerEpisode | None:
+    """Roll out ``skill`` (a :class:`~hmer_data.policies.skill.LearnedSkill`) on ``task`` from ``seed``.
+
+    ``None`` when a transport episode never reaches its start (the rule-based hand-over failed).
+    """
+    expert = Expert(EXPERT_OF[task])
+    env_cfg = env.unwrapped.cfg
+    obs, info = start_subtask(env, task, seed, handover_planner)
+    if obs is None:
+        return None
+    skill.reset(subtask_goal(task, info))
+    ep = DaggerEpisode(task, seed)
+    for _ in range(MAX_STEPS[task]):
+        proposed = skill.act(skill_obs(obs, info))
+        if skill.status.done or skill.status.failed:
+            break
+        label = demonstrator_action(expert, skill.record, env_cfg)
+        use_label = bool(rng.random() < beta)
+        action = label if use_label else proposed
+        ep.records.append(stored(expert, skill.record))
+        ep.image_rendered.append(bool(info["image_rendered"]))
+        obs, _, term, trunc, info = env.step(action)
+        ep.labels.append(np.asarray(label, np.float32).copy())
+        ep.executed.append(np.asarray(action, np.float32).copy())
+        ep.by_demonstrator.append(use_label)
+        ep.rewards.append(float(info["rewards"][expert.value]))
+        if term or trunc:
+            break
+    ep.outcome = subtask_outcome(task, skill.status, info)
+    return ep

@@ -1,0 +1,152 @@
+"""hmer-dagger: the learners' own states labelled by the demonstrator, as LeRobot datasets, resumable.
+
+Runs on the session's small collection (``bc_run``) and its BC experts (``trained``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hmer_data.keys import ACTION, Expert
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _cfg(bc_run, trained, out, **kw):
+    from hmer_data.dagger.loop import DaggerConfig
+
+    base = dict(
+        dataset=(bc_run,),
+        checkpoints=trained,
+        out=out,
+        experts=("place",),
+        rounds=1,
+        episodes_per_round=2,
+        epochs=1,
+        eval_episodes=1,
+        workers=1,
+        progress=False,
+    )
+    return DaggerConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def dagger_run(bc_run, trained, tmp_path_factory) -> Path:
+    from hmer_data.dagger.loop import run_dagger
+
+    out = tmp_path_factory.mktemp("dagger") / "run"
+    run_dagger(_cfg(bc_run, trained, out, beta=0.5))
+    return out
+
+
+def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from hmer_data.dagger.writer import EXECUTED_ACTION, EXECUTED_BY
+    from hmer_data.planner.demonstrator import demonstrator_action
+    from hmer_data.planner.pipeline import RECORD_KEYS
+
+    root = dagger_run / "round-1" / "data" / "place"
+    ds = LeRobotDataset("local/dagger_round1_place", root=root)
+    assert ds.num_episodes == 2 and len(ds) > 0
+    executed_by = []
+    for i in range(len(ds)):
+        f = ds[i]
+        rec = {k: f[k].numpy().astype(np.float32) for k in RECORD_KEYS[Expert.PLACE]}
+        label = f[ACTION].numpy()
+        assert np.array_equal(label, demonstrator_action("place", rec)), i
+        by = int(f[EXECUTED_BY])
+        executed_by.append(by)
+        if by == 1:  # the demonstrator acted: what was executed is the label
+            assert np.array_equal(f[EXECUTED_ACTION].numpy(), label)
+    assert set(executed_by) == {0, 1}  # beta 0.5 mixes both controllers
+    # the curve and every round's experts are there, loadable by hmer-eval's layout
+    curve = (dagger_run / "curve.csv").read_text().splitlines()
+    assert curve[0].startswith("round,") and len(curve) == 3  # rounds 0 and 1, the place sub-task
+    assert (dagger_run / "curve.png").stat().st_size > 0
+    from hmer_data.policies.skill import load_policy
+
+    for k in (0, 1):
+        for e in ("nav", "pick", "place"):
+            assert load_policy(dagger_run / f"round-{k}", e).kind == e
+    prov = json.loads((dagger_run / "round-1" / "place" / "best" / "provenance.json").read_text())
+    assert prov["dagger"]["round"] == 1 and prov["dagger"]["beta"] == 0.5 and len(prov["dagger"]["init_hash"]) == 16
+
+
+def test_with_beta_one_a_rounds_frames_are_the_demonstration(bc_run, trained):
+    import gymnasium as gym
+
+    import hmer_data.envs  # noqa: F401
+    from hmer_data.dagger.rollout import run_dagger_episode
+    from hmer_data.eval.methods import make_planner
+    from hmer_data.planner.demonstrator import DemonstratorSkill
+    from hmer_data.planner.runner import skill_obs
+    from hmer_data.policies.skill import learned_skills
+
+    torch.set_num_threads(1)
+    env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
+    cfg = env.unwrapped.cfg
+    try:
+        seed = 500_123
+        ep = run_dagger_episode(
+            env,
+            learned_skills(trained, cfg)[Expert.PLACE],
+            "place",
+            seed,
+            1.0,
+            make_planner("rule-based-fsm", cfg),
+            np.random.default_rng(0),
+        )
+        assert ep is not None and ep.steps > 20 and all(ep.by_demonstrator)
+        demo = DemonstratorSkill("place", cfg)
+        obs, info = env.reset(seed=seed, options={"task": "place"})
+        demo.reset(None)
+        for t in range(ep.steps):
+            a = demo.act(skill_obs(obs, info))
+            for k, v in ep.records[t].items():
+                assert np.array_equal(v, demo.record[k]), (t, k)
+            assert np.array_equal(a, ep.labels[t]) and np.array_equal(a, ep.executed[t]), t
+            obs, *_, info = env.step(a)
+    finally:
+        env.close()
+
+
+@pytest.mark.slow
+def test_a_round_killed_then_resumed_equals_an_uninterrupted_run(bc_run, trained, tmp_path):
+    from safetensors.torch import load_file
+
+    from hmer_data.dagger.loop import run_dagger
+
+    whole = tmp_path / "whole"
+    run_dagger(_cfg(bc_run, trained, whole, epochs=2))
+    parts = tmp_path / "parts"
+    args = [sys.executable, "-m", "hmer_data.dagger.cli", "--dataset", str(bc_run), "--checkpoints", str(trained), "--out", str(parts)]
+    args += ["--experts", "place", "--rounds", "1", "--episodes-per-round", "2", "--epochs", "2", "--eval-episodes", "1"]
+    args += ["--workers", "1", "--no-progress"]
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    proc = subprocess.Popen(args, env=env, cwd=ROOT, start_new_session=True)
+    deadline = time.time() + 600
+    while not (parts / "round-1" / "place" / "resume.pt").exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # killed in the round's BC, its data committed
+    proc.wait()
+    assert not (parts / "round-1" / "round.json").exists()
+    done = subprocess.run([*args, "--resume"], env=env, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr
+    for rel in ("round-1/place/best/model.safetensors", "round-1/place/last/model.safetensors"):
+        a, b = load_file(whole / rel), load_file(parts / rel)
+        assert all(torch.equal(a[k], b[k]) for k in a), rel
+    a = json.loads((whole / "round-1" / "data" / "round.json").read_text())["episodes"]
+    b = json.loads((parts / "round-1" / "data" / "round.json").read_text())["episodes"]
+    assert a == b
+    assert (whole / "curve.csv").read_text() == (parts / "curve.csv").read_text()
