@@ -26,6 +26,7 @@ OBS_CLEARANCE = "observation.clearance"  # the static map's free space around th
 OBS_POSE_ERROR_FILTERED = "observation.pose_error_filtered"  # low-pass filtered pose error of the load
 OBS_PLACE_MEMORY = "observation.place_memory"
 OBS_TARGET = "observation.target"  # the perceived pallet relative to the seated pose (picking)
+OBS_NAV_MODE = "observation.nav_mode"  # the navigator's manoeuvre, chosen by the planner with hysteresis (one-hot)
 
 # Named indices of the vectors above. Units in brackets.
 ACTION_NAMES = ("v", "omega", "h_dot", "clamp")  # all in [-1, 1], scaled by the env
@@ -76,6 +77,15 @@ CLEARANCE_NAMES = (
     "here",  # distance from the drive axle to the static map [m]
     "ahead",  # the same 0.6 m ahead of the axle
     "behind",  # and 0.6 m behind it
+)
+NAV_MODE_NAMES = (
+    "drive",  # pure pursuit along the path
+    "turn_left",  # on the spot towards the path point, counter-clockwise
+    "turn_right",  # clockwise
+    "reverse",  # back onto a close goal behind
+    "creep_forward",  # too little room to turn: straight ahead until there is
+    "creep_back",  # the same, straight back
+    "align",  # at the goal position: turn on the spot to the goal heading
 )
 PLACE_MEMORY_NAMES = ("retreat_m",)  # distance backed out since the clamp opened (0 while it is closed) [m]
 TARGET_NAMES = (

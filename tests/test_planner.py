@@ -316,7 +316,7 @@ def test_transport_subtask_starts_loaded_and_the_rule_based_navigator_delivers()
 
     subtasks._init("rule-based", None)
     try:
-        obs, info = subtasks._handover_to_transport(subtasks._w["env"], TUNING.start)
+        obs, info = subtasks.start_subtask(subtasks._w["env"], "transport", TUNING.start, subtasks._w["handover"])
         assert obs is not None
         assert info["stage"] == Stage.CARRYING.value and info["predicates"]["clamp"]
         result = subtasks._episode(("transport", TUNING.start))

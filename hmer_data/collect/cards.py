@@ -40,12 +40,14 @@ from hmer_data.keys import (
     EXPERTS,
     GOAL_NAMES,
     NAV_GOAL_NAMES,
+    NAV_MODE_NAMES,
     OBS_CLEARANCE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
     OBS_LIDAR_DYNAMIC,
     OBS_NAV_GOAL,
+    OBS_NAV_MODE,
     OBS_PATH,
     OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
@@ -109,6 +111,15 @@ NAME_UNITS: dict[str, dict[str, str]] = {
         "ahead": "the same 0.6 m ahead of the axle [m]",
         "behind": "the same 0.6 m behind the axle [m]",
     },
+    OBS_NAV_MODE: {
+        "drive": "1.0 while the navigator follows the path (pure pursuit), else 0.0",
+        "turn_left": "1.0 while it turns on the spot towards the path point, counter-clockwise",
+        "turn_right": "as turn_left, clockwise",
+        "reverse": "1.0 while it backs onto a close goal behind",
+        "creep_forward": "1.0 while, with too little room to turn, it drives straight ahead until there is",
+        "creep_back": "as creep_forward, straight back",
+        "align": "1.0 at the goal position while it turns to the goal heading",
+    },
     OBS_PLACE_MEMORY: {"retreat_m": "distance backed out since the clamp opened, 0 while it is closed [m]"},
     OBS_TARGET: {
         "along": "truck base minus its seated pose, along the perceived pallet axis (negative: short of it) [m]",
@@ -139,7 +150,7 @@ NAME_UNITS[OBS_POSE_ERROR_FILTERED] = NAME_UNITS[OBS_POSE_ERROR]
 assert tuple(NAME_UNITS[OBS_STATE]) == STATE_NAMES and tuple(NAME_UNITS[OBS_GOAL]) == GOAL_NAMES
 assert tuple(NAME_UNITS[OBS_PATH]) == PATH_NAMES and tuple(NAME_UNITS[OBS_NAV_GOAL]) == NAV_GOAL_NAMES
 assert tuple(NAME_UNITS[OBS_CLEARANCE]) == CLEARANCE_NAMES and tuple(NAME_UNITS[OBS_TARGET]) == TARGET_NAMES
-assert tuple(NAME_UNITS[OBS_PLACE_MEMORY]) == PLACE_MEMORY_NAMES
+assert tuple(NAME_UNITS[OBS_PLACE_MEMORY]) == PLACE_MEMORY_NAMES and tuple(NAME_UNITS[OBS_NAV_MODE]) == NAV_MODE_NAMES
 assert tuple(NAME_UNITS[OBS_POSE_ERROR]) == POSE_ERROR_NAMES and tuple(NAME_UNITS[ACTION]) == ACTION_NAMES
 assert tuple(NAME_UNITS[PRIV_BASE_POSE]) == BASE_POSE_NAMES and tuple(NAME_UNITS[PRIV_CARGO_POSE]) == CARGO_POSE_NAMES
 
@@ -154,6 +165,8 @@ FEATURE_DOCS = {
     OBS_PATH: "the planner's A* path ahead on the static map, in the truck's frame at the drive axle (re-planned by the planner)",
     OBS_NAV_GOAL: "the planner's navigation goal in the truck's frame at the drive axle",
     OBS_CLEARANCE: "the static map's free space around the drive axle",
+    OBS_NAV_MODE: "the navigator's manoeuvre (one-hot), chosen by the planner from the record with hysteresis so that "
+    "the choice does not flip at a threshold",
     OBS_POSE_ERROR_FILTERED: "the pose error low-pass filtered while the load is on the forks (zeros otherwise)",
     OBS_PLACE_MEMORY: "what the placer remembers: distance backed out since the release",
     OBS_TARGET: "the perceived pallet (camera bearing + LiDAR face fit, averaged on the map) relative to the seated pose",

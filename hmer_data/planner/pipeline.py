@@ -41,12 +41,14 @@ from hmer_data.keys import (
     LIDAR_BEAMS,
     LOCALISATION_POSE,
     NAV_GOAL_NAMES,
+    NAV_MODE_NAMES,
     OBS_CLEARANCE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
     OBS_LIDAR_DYNAMIC,
     OBS_NAV_GOAL,
+    OBS_NAV_MODE,
     OBS_PATH,
     OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
@@ -62,7 +64,7 @@ from hmer_data.keys import (
     Expert,
     index,
 )
-from hmer_data.planner import motion
+from hmer_data.planner import motion, nav
 from hmer_data.planner.grid import OccupancyGrid, simplify
 
 _V = index(STATE_NAMES, "v")
@@ -80,6 +82,7 @@ RECORD_KEYS: dict[Expert, dict[str, tuple[int, ...]]] = {
         OBS_PATH: (len(PATH_NAMES),),
         OBS_NAV_GOAL: (len(NAV_GOAL_NAMES),),
         OBS_CLEARANCE: (len(CLEARANCE_NAMES),),
+        OBS_NAV_MODE: (len(NAV_MODE_NAMES),),
         OBS_GOAL: (len(GOAL_NAMES),),
         OBS_STATE: (len(STATE_NAMES),),
     },
@@ -139,6 +142,7 @@ class NavPipeline:
         self.path: np.ndarray | None = None
         self.no_path = False
         self.standing = 0.0
+        self.mode = nav.DRIVE
         self.grid.clear_blocked()
 
     def dynamic_mask(self, pose: Pose2D, ranges: np.ndarray, loaded: bool) -> np.ndarray:
@@ -226,7 +230,7 @@ class NavPipeline:
             self.grid.clearance_at(axle[0] + r * cy, axle[1] + r * sy),
             self.grid.clearance_at(axle[0] - r * cy, axle[1] - r * sy),
         )
-        return {
+        record = {
             OBS_LIDAR: _f32(ranges),
             OBS_LIDAR_DYNAMIC: dynamic,
             OBS_PATH: _f32(self._ahead(axle, goal_axle, pose[2])),
@@ -235,6 +239,10 @@ class NavPipeline:
             OBS_GOAL: _f32(obs[OBS_GOAL]),
             OBS_STATE: _f32(state),
         }
+        # The manoeuvre is chosen on the float32 record, as it is stored, and kept as planner memory.
+        self.mode = nav.next_mode(self.mode, record)
+        record[OBS_NAV_MODE] = np.eye(len(NAV_MODE_NAMES), dtype=np.float32)[self.mode]
+        return record
 
 
 # -- placing -----------------------------------------------------------------------------------------
