@@ -62,3 +62,15 @@ def progress(total: float | None = None, *, file: IO[str] | None = None, **kwarg
     kwargs.setdefault("mininterval", LOG_INTERVAL_S)
     kwargs.setdefault("ascii", True)  # a log may be read with another encoding than it was written in
     return _LogLines(total=total, file=stream, **kwargs)
+
+
+def quiet_library_bars() -> None:
+    """Turn off the ``datasets`` library's bars unless stderr is a terminal.
+
+    It draws one on every map pass (each LeRobot finalize and merge): in a log, hundreds of lines
+    that say nothing.
+    """
+    if not _is_terminal(sys.stderr):
+        import datasets
+
+        datasets.disable_progress_bars()

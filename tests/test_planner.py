@@ -349,3 +349,84 @@ def test_subtasks_cli_writes_its_outputs_and_refuses_bad_input(tmp_path):
     no_ckpt = subprocess.run([*cli, "--methods", "bc", "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
     assert no_ckpt.returncode == 2 and "needs --checkpoints" in no_ckpt.stderr
     assert not (tmp_path / "x").exists()
+
+
+def _nav_record(point_deg: float, mode: int, dist: float = 5.0, room: float = 3.0) -> dict[str, np.ndarray]:
+    """A navigation record with the path point 1.4 m away at ``point_deg`` and the goal ``dist`` ahead."""
+    from hmer_data.keys import (
+        CLEARANCE_NAMES,
+        GOAL_NAMES,
+        LIDAR_BEAMS,
+        NAV_MODE_NAMES,
+        OBS_CLEARANCE,
+        OBS_GOAL,
+        OBS_LIDAR,
+        OBS_LIDAR_DYNAMIC,
+        OBS_NAV_GOAL,
+        OBS_NAV_MODE,
+        OBS_PATH,
+        OBS_STATE,
+        STATE_NAMES,
+    )
+
+    a = math.radians(point_deg)
+    far = np.full(LIDAR_BEAMS, EnvConfig().lidar_max_range, dtype=np.float32)
+    return {
+        OBS_LIDAR: far,
+        OBS_LIDAR_DYNAMIC: far.copy(),
+        OBS_PATH: np.array([1.4 * math.cos(a), 1.4 * math.sin(a), 0, 0, 0, 0, 1.0], dtype=np.float32),
+        OBS_NAV_GOAL: np.array([dist, 0.0, 0.0, 1.0], dtype=np.float32),
+        OBS_CLEARANCE: np.full(len(CLEARANCE_NAMES), room, dtype=np.float32),
+        OBS_GOAL: np.zeros(len(GOAL_NAMES), dtype=np.float32),
+        OBS_STATE: np.zeros(len(STATE_NAMES), dtype=np.float32),
+        OBS_NAV_MODE: np.eye(len(NAV_MODE_NAMES), dtype=np.float32)[mode],
+    }
+
+
+def test_the_navigators_turn_keeps_its_direction_while_the_point_is_behind():
+    """Across 180 degrees the manoeuvre, and the yaw rate it commands, keep their sign: neighbouring
+    records carry neighbouring labels (the old law flipped the turn with centimetres of motion)."""
+    from hmer_data.planner import nav
+
+    cfg = EnvConfig()
+    for mode, sign in ((nav.TURN_LEFT, 1.0), (nav.TURN_RIGHT, -1.0)):
+        for deg in (150.0, 179.0, -179.0, -150.0, -100.0 * sign):
+            rec = _nav_record(deg, mode)
+            assert nav.next_mode(mode, rec) == mode, (mode, deg)
+            omega = float(nav.nav_action(rec, cfg)[1])
+            assert omega * sign > 0.5, (mode, deg, omega)
+        # Ahead of abeam on the other side the turn does change direction, and near the point it drives.
+        assert nav.next_mode(mode, _nav_record(-60.0 * sign, mode)) == (nav.TURN_RIGHT if sign > 0 else nav.TURN_LEFT)
+        assert nav.next_mode(mode, _nav_record(10.0 * sign, mode)) == nav.DRIVE
+    # Between the two thresholds the manoeuvre depends on the previous one (hysteresis), not on the angle alone.
+    assert nav.next_mode(nav.DRIVE, _nav_record(25.0, nav.DRIVE)) == nav.DRIVE
+    assert nav.next_mode(nav.TURN_LEFT, _nav_record(25.0, nav.TURN_LEFT)) == nav.TURN_LEFT
+    # With too little room to turn it creeps, and keeps creeping until there is room to spare.
+    tight = nav.next_mode(nav.DRIVE, _nav_record(90.0, nav.DRIVE, room=1.5))
+    assert tight in (nav.CREEP_FORWARD, nav.CREEP_BACK)
+    assert nav.next_mode(tight, _nav_record(90.0, tight, room=nav.NAV.turn_clearance + 0.05)) == tight
+    assert nav.next_mode(tight, _nav_record(90.0, tight, room=3.0)) == nav.TURN_LEFT
+
+
+def test_the_recorded_manoeuvre_follows_the_planners_rule(bc_run):
+    """Each nav frame's manoeuvre is ``next_mode`` of its record and the previous frame's manoeuvre."""
+    import glob
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from hmer_data.keys import OBS_NAV_MODE
+    from hmer_data.planner import nav
+    from hmer_data.planner.pipeline import RECORD_KEYS
+
+    tab = pa.concat_tables([pq.read_table(f) for f in sorted(glob.glob(f"{bc_run}/nav/data/*/*.parquet"))])
+    cols = {k: np.asarray(tab[k].to_pylist(), dtype=np.float32) for k in RECORD_KEYS[Expert.NAV]}
+    episodes = np.asarray(tab["episode_index"].to_pylist())
+    modes = cols[OBS_NAV_MODE].argmax(axis=1)
+    assert (cols[OBS_NAV_MODE].sum(axis=1) == 1.0).all()
+    seen = set()
+    for i in range(len(modes)):
+        prev = nav.DRIVE if i == 0 or episodes[i] != episodes[i - 1] else int(modes[i - 1])
+        assert nav.next_mode(prev, {k: v[i] for k, v in cols.items()}) == modes[i], i
+        seen.add(int(modes[i]))
+    assert {nav.DRIVE, nav.ALIGN} <= seen and seen & set(nav.TURNS), seen

@@ -62,3 +62,20 @@ def test_disabled_writes_nothing():
     bar.set_postfix(refresh=True)
     bar.close()
     assert log.getvalue() == ""
+
+
+def test_the_datasets_librarys_bars_are_off_in_a_log():
+    """A LeRobot finalize or merge maps over its tables; with stderr a pipe, no bar is drawn."""
+    import subprocess
+    import sys
+
+    code = (
+        "import datasets\n"
+        "from hmer_data.progress import quiet_library_bars\n"
+        "quiet_library_bars()\n"
+        "datasets.Dataset.from_dict({'x': list(range(2000))}).map(lambda r: r)\n"
+        "print(datasets.is_progress_bar_enabled())\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert run.stdout.strip() == "False"
+    assert "examples/s" not in run.stderr, run.stderr[-500:]

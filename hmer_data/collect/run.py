@@ -244,6 +244,9 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
     from lerobot.datasets.aggregate import aggregate_datasets
 
     from hmer_data.collect.upstream import datasets_cache_in, fast_embed, linear_features
+    from hmer_data.progress import quiet_library_bars
+
+    quiet_library_bars()
 
     out = cfg.out
     tmp = out / ".merge-tmp"

@@ -39,6 +39,7 @@ from hmer_data.collect.features import (
 from hmer_data.collect.recorder import Trajectory
 from hmer_data.collect.upstream import fast_embed
 from hmer_data.keys import ACTION, EXPERTS, OBS_IMAGE_FRONT, Expert
+from hmer_data.progress import quiet_library_bars
 
 logger = logging.getLogger(__name__)
 
@@ -144,6 +145,7 @@ class DatasetSet:
     """The four datasets of one shard (or of a re-render), created lazily and always finalized."""
 
     def __init__(self, root: Path, repo_prefix: str, full_images: bool, video: bool):
+        quiet_library_bars()
         self.root, self.repo_prefix = root, repo_prefix
         self.full_images, self.video = full_images, video
         self.open: dict[str, Any] = {}

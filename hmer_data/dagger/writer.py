@@ -104,6 +104,9 @@ def write_round(root: Path, repo_prefix: str, episodes: list[DaggerEpisode], rou
     """Write ``episodes`` into ``root/<expert>`` (one dataset per expert present); returns the counts."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from hmer_data.progress import quiet_library_bars
+
+    quiet_library_bars()
     counts: dict[str, dict[str, int]] = {}
     for expert in EXPERTS:
         eps = [e for e in episodes if e.expert == expert and e.steps > 0]
