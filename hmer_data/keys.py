@@ -26,6 +26,7 @@ OBS_CLEARANCE = "observation.clearance"  # the static map's free space around th
 OBS_POSE_ERROR_FILTERED = "observation.pose_error_filtered"  # low-pass filtered pose error of the load
 OBS_PLACE_MEMORY = "observation.place_memory"
 OBS_TARGET = "observation.target"  # the perceived pallet relative to the seated pose (picking)
+OBS_OBSTACLES = "observation.obstacles"  # gaps to the moving obstacles where the navigator would meet them
 OBS_NAV_MODE = "observation.nav_mode"  # the navigator's manoeuvre, chosen by the planner with hysteresis (one-hot)
 
 # Named indices of the vectors above. Units in brackets.
@@ -78,6 +79,11 @@ CLEARANCE_NAMES = (
     "ahead",  # the same 0.6 m ahead of the axle
     "behind",  # and 0.6 m behind it
 )
+OBSTACLE_NAMES = (  # from the moving-obstacle scan (lidar_dynamic); lidar_max_range when there is none
+    "ahead_m",  # the nearest one in the corridor ahead, from the front of the forks or load [m]
+    "sweep_m",  # the nearest one from the drive axle, in any direction (room to turn on the spot) [m]
+    "behind_m",  # the nearest one in the corridor behind, from the drive axle [m]
+)
 NAV_MODE_NAMES = (
     "drive",  # pure pursuit along the path
     "turn_left",  # on the spot towards the path point, counter-clockwise
@@ -85,7 +91,8 @@ NAV_MODE_NAMES = (
     "reverse",  # back onto a close goal behind
     "creep_forward",  # too little room to turn: straight ahead until there is
     "creep_back",  # the same, straight back
-    "align",  # at the goal position: turn on the spot to the goal heading
+    "align_left",  # at the goal position: turn on the spot to the goal heading, counter-clockwise
+    "align_right",  # clockwise
 )
 PLACE_MEMORY_NAMES = ("retreat_m",)  # distance backed out since the clamp opened (0 while it is closed) [m]
 TARGET_NAMES = (

@@ -351,6 +351,10 @@ def test_subtasks_cli_writes_its_outputs_and_refuses_bad_input(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+from hmer_data.keys import OBS_NAV_GOAL as OBS_NAV_GOAL_KEY  # noqa: E402
+from hmer_data.keys import OBS_OBSTACLES as OBS_OBSTACLES_KEY  # noqa: E402
+
+
 def _nav_record(point_deg: float, mode: int, dist: float = 5.0, room: float = 3.0) -> dict[str, np.ndarray]:
     """A navigation record with the path point 1.4 m away at ``point_deg`` and the goal ``dist`` ahead."""
     from hmer_data.keys import (
@@ -364,8 +368,10 @@ def _nav_record(point_deg: float, mode: int, dist: float = 5.0, room: float = 3.
         OBS_LIDAR_DYNAMIC,
         OBS_NAV_GOAL,
         OBS_NAV_MODE,
+        OBS_OBSTACLES,
         OBS_PATH,
         OBS_STATE,
+        OBSTACLE_NAMES,
         STATE_NAMES,
     )
 
@@ -380,6 +386,7 @@ def _nav_record(point_deg: float, mode: int, dist: float = 5.0, room: float = 3.
         OBS_GOAL: np.zeros(len(GOAL_NAMES), dtype=np.float32),
         OBS_STATE: np.zeros(len(STATE_NAMES), dtype=np.float32),
         OBS_NAV_MODE: np.eye(len(NAV_MODE_NAMES), dtype=np.float32)[mode],
+        OBS_OBSTACLES: np.full(len(OBSTACLE_NAMES), EnvConfig().lidar_max_range, dtype=np.float32),
     }
 
 
@@ -406,6 +413,44 @@ def test_the_navigators_turn_keeps_its_direction_while_the_point_is_behind():
     assert tight in (nav.CREEP_FORWARD, nav.CREEP_BACK)
     assert nav.next_mode(tight, _nav_record(90.0, tight, room=nav.NAV.turn_clearance + 0.05)) == tight
     assert nav.next_mode(tight, _nav_record(90.0, tight, room=3.0)) == nav.TURN_LEFT
+    # At the goal the turn to the goal heading keeps its direction across 180 degrees too.
+    for mode, sign in ((nav.ALIGN_LEFT, 1.0), (nav.ALIGN_RIGHT, -1.0)):
+        for dyaw in (179.0, -179.0):
+            rec = _nav_record(0.0, mode, dist=0.05)
+            rec[OBS_NAV_GOAL_KEY][2:] = (math.sin(math.radians(dyaw)), math.cos(math.radians(dyaw)))
+            assert nav.next_mode(mode, rec) == mode
+            assert float(nav.nav_action(rec, cfg)[1]) * sign > 0.5
+    # A moving obstacle within the sweep radius stops the turn; one in the corridor ahead stops the drive.
+    rec = _nav_record(150.0, nav.TURN_LEFT)
+    rec[OBS_OBSTACLES_KEY][1] = nav.NAV.sweep_radius - 0.1
+    assert not nav.nav_action(rec, cfg).any()
+    rec = _nav_record(0.0, nav.DRIVE)
+    assert nav.nav_action(rec, cfg)[0] > 0.3
+    rec[OBS_OBSTACLES_KEY][0] = nav.NAV.stop_margin - 0.1
+    assert not nav.nav_action(rec, cfg).any()
+
+
+def test_the_obstacle_gaps_are_measured_from_the_forks_the_axle_and_behind():
+    """A moving obstacle straight ahead, abeam and behind: each gap where the navigator reads it."""
+    from hmer_data.envs.layout import DRIVE_AXLE_X, LIDAR_POS
+    from hmer_data.keys import LIDAR_BEAMS
+    from hmer_data.planner import nav
+
+    cfg = EnvConfig()
+    far = np.full(LIDAR_BEAMS, cfg.lidar_max_range, dtype=np.float32)
+    assert (nav.obstacle_gaps(far, cfg) == cfg.lidar_max_range).all()
+    ahead = far.copy()
+    ahead[0] = 4.0  # beam 0 points forward from the LiDAR
+    gaps = nav.obstacle_gaps(ahead, cfg)
+    x = LIDAR_POS[0] + 4.0 - DRIVE_AXLE_X
+    assert gaps[0] == pytest.approx(x - nav.NAV.front_extent, abs=1e-3)
+    assert gaps[1] == pytest.approx(math.hypot(x, LIDAR_POS[1]), abs=1e-3)
+    assert gaps[2] == cfg.lidar_max_range
+    behind = far.copy()
+    behind[180] = 2.0
+    gaps = nav.obstacle_gaps(behind, cfg)
+    assert gaps[0] == cfg.lidar_max_range
+    assert gaps[2] == pytest.approx(DRIVE_AXLE_X - (LIDAR_POS[0] - 2.0), abs=1e-3)
 
 
 def test_the_recorded_manoeuvre_follows_the_planners_rule(bc_run):
@@ -429,4 +474,4 @@ def test_the_recorded_manoeuvre_follows_the_planners_rule(bc_run):
         prev = nav.DRIVE if i == 0 or episodes[i] != episodes[i - 1] else int(modes[i - 1])
         assert nav.next_mode(prev, {k: v[i] for k, v in cols.items()}) == modes[i], i
         seen.add(int(modes[i]))
-    assert {nav.DRIVE, nav.ALIGN} <= seen and seen & set(nav.TURNS), seen
+    assert nav.DRIVE in seen and seen & set(nav.ALIGNS) and seen & set(nav.TURNS), seen

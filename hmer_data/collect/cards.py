@@ -48,12 +48,14 @@ from hmer_data.keys import (
     OBS_LIDAR_DYNAMIC,
     OBS_NAV_GOAL,
     OBS_NAV_MODE,
+    OBS_OBSTACLES,
     OBS_PATH,
     OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
     OBS_POSE_ERROR_FILTERED,
     OBS_STATE,
     OBS_TARGET,
+    OBSTACLE_NAMES,
     PATH_AHEAD_M,
     PATH_NAMES,
     PLACE_MEMORY_NAMES,
@@ -118,7 +120,13 @@ NAME_UNITS: dict[str, dict[str, str]] = {
         "reverse": "1.0 while it backs onto a close goal behind",
         "creep_forward": "1.0 while, with too little room to turn, it drives straight ahead until there is",
         "creep_back": "as creep_forward, straight back",
-        "align": "1.0 at the goal position while it turns to the goal heading",
+        "align_left": "1.0 at the goal position while it turns to the goal heading, counter-clockwise",
+        "align_right": "as align_left, clockwise",
+    },
+    OBS_OBSTACLES: {
+        "ahead_m": "the nearest moving obstacle in the 2 m corridor ahead, from the front of the forks or load (12 m if none) [m]",
+        "sweep_m": "the nearest moving obstacle from the drive axle, in any direction (12 m if none) [m]",
+        "behind_m": "the nearest moving obstacle in the 2 m corridor behind, from the drive axle (12 m if none) [m]",
     },
     OBS_PLACE_MEMORY: {"retreat_m": "distance backed out since the clamp opened, 0 while it is closed [m]"},
     OBS_TARGET: {
@@ -151,6 +159,7 @@ assert tuple(NAME_UNITS[OBS_STATE]) == STATE_NAMES and tuple(NAME_UNITS[OBS_GOAL
 assert tuple(NAME_UNITS[OBS_PATH]) == PATH_NAMES and tuple(NAME_UNITS[OBS_NAV_GOAL]) == NAV_GOAL_NAMES
 assert tuple(NAME_UNITS[OBS_CLEARANCE]) == CLEARANCE_NAMES and tuple(NAME_UNITS[OBS_TARGET]) == TARGET_NAMES
 assert tuple(NAME_UNITS[OBS_PLACE_MEMORY]) == PLACE_MEMORY_NAMES and tuple(NAME_UNITS[OBS_NAV_MODE]) == NAV_MODE_NAMES
+assert tuple(NAME_UNITS[OBS_OBSTACLES]) == OBSTACLE_NAMES
 assert tuple(NAME_UNITS[OBS_POSE_ERROR]) == POSE_ERROR_NAMES and tuple(NAME_UNITS[ACTION]) == ACTION_NAMES
 assert tuple(NAME_UNITS[PRIV_BASE_POSE]) == BASE_POSE_NAMES and tuple(NAME_UNITS[PRIV_CARGO_POSE]) == CARGO_POSE_NAMES
 
@@ -165,6 +174,8 @@ FEATURE_DOCS = {
     OBS_PATH: "the planner's A* path ahead on the static map, in the truck's frame at the drive axle (re-planned by the planner)",
     OBS_NAV_GOAL: "the planner's navigation goal in the truck's frame at the drive axle",
     OBS_CLEARANCE: "the static map's free space around the drive axle",
+    OBS_OBSTACLES: "gaps to the moving obstacles (from lidar_dynamic) where the navigator would meet them: ahead, "
+    "around it, behind",
     OBS_NAV_MODE: "the navigator's manoeuvre (one-hot), chosen by the planner from the record with hysteresis so that "
     "the choice does not flip at a threshold",
     OBS_POSE_ERROR_FILTERED: "the pose error low-pass filtered while the load is on the forks (zeros otherwise)",

@@ -45,7 +45,7 @@ HANDOVER_STEPS = 2400  # the rule-based planner's budget to reach nav_to_slot in
 _w: dict[str, Any] = {}
 
 
-def _init(method: str, checkpoints: str | None) -> None:
+def _init(method: str, checkpoints: str | None, experts: tuple[str, ...] = ("nav", "pick", "place")) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import gymnasium as gym
 
@@ -61,10 +61,12 @@ def _init(method: str, checkpoints: str | None) -> None:
     else:
         import torch
 
-        from hmer_data.policies.skill import learned_skills
+        from hmer_data.keys import Expert
+        from hmer_data.policies.skill import LearnedSkill, load_policy
 
         torch.set_num_threads(1)
-        skills = learned_skills(checkpoints, cfg)  # type: ignore[arg-type]
+        # Only the experts the sub-tasks test: a navigator can be evaluated before a picker is trained.
+        skills = {Expert(e): LearnedSkill(Expert(e), load_policy(checkpoints, e), cfg) for e in experts}  # type: ignore[arg-type]
     _w.update(env=env, skills=skills)
 
 
@@ -159,10 +161,11 @@ def _handover_to_transport(env, seed: int, planner):
 
 def run(method: str, seeds: list[int], checkpoints: str | None, workers: int, tasks: tuple[str, ...] = TASKS) -> list[dict]:
     jobs = [(t, s) for t in tasks for s in seeds]
+    experts = tuple(sorted({EXPERT_OF[t] for t in tasks}))
     bar = progress(len(jobs), desc=f"{method} sub-tasks", unit="ep")
     out = []
     if workers <= 1:
-        _init(method, checkpoints)
+        _init(method, checkpoints, experts)
         try:
             for r in map(_episode, jobs):
                 out.append(r)
@@ -170,7 +173,7 @@ def run(method: str, seeds: list[int], checkpoints: str | None, workers: int, ta
         finally:
             _w.pop("env").close()
     else:
-        with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(method, checkpoints)) as pool:
+        with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(method, checkpoints, experts)) as pool:
             for r in pool.imap_unordered(_episode, jobs):
                 out.append(r)
                 bar.update(1)
@@ -232,7 +235,7 @@ class SubtaskConfig:
             from hmer_data.policies.skill import policy_dir
 
             # Checked here: a policy missing inside a worker process would only surface there.
-            for kind in ("nav", "pick", "place"):
+            for kind in sorted({EXPERT_OF[t] for t in self.tasks}):
                 try:
                     policy_dir(self.checkpoints, kind)
                 except FileNotFoundError as e:

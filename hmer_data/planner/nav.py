@@ -1,8 +1,9 @@
 """Rule-based navigation: pure pursuit along the planner's A* path, stop-and-wait, turn to the goal.
 
 A function of the navigation record (``planner.pipeline.NavPipeline``) and nothing else: the path
-ahead and the goal in the truck's frame, the scan of moving obstacles (``lidar_dynamic``), the
-map's clearance around the truck, the ego state and the manoeuvre (``nav_mode``). Planning,
+ahead and the goal in the truck's frame, the gaps to the moving obstacles (``obstacles``, from the
+scan without the static map's returns), the map's clearance around the truck, the ego state and
+the manoeuvre (``nav_mode``). Planning,
 re-planning, the moving-obstacle view and the choice of manoeuvre (``next_mode``, with hysteresis)
 belong to the pipeline; the action is a continuous law within each manoeuvre, so that neighbouring
 records carry neighbouring labels and a learner that sees the manoeuvre can follow it.
@@ -22,11 +23,12 @@ from hmer_data.keys import (
     NAV_GOAL_NAMES,
     NAV_MODE_NAMES,
     OBS_CLEARANCE,
-    OBS_LIDAR_DYNAMIC,
     OBS_NAV_GOAL,
     OBS_NAV_MODE,
+    OBS_OBSTACLES,
     OBS_PATH,
     OBS_STATE,
+    OBSTACLE_NAMES,
     PATH_NAMES,
     STATE_NAMES,
     index,
@@ -87,8 +89,41 @@ def nav_status(rec: dict[str, np.ndarray], c: NavConfig = NAV) -> SkillStatus:
     return SkillStatus()
 
 
-DRIVE, TURN_LEFT, TURN_RIGHT, REVERSE, CREEP_FORWARD, CREEP_BACK, ALIGN = range(len(NAV_MODE_NAMES))
+DRIVE, TURN_LEFT, TURN_RIGHT, REVERSE, CREEP_FORWARD, CREEP_BACK, ALIGN_LEFT, ALIGN_RIGHT = range(len(NAV_MODE_NAMES))
 TURNS = (TURN_LEFT, TURN_RIGHT)
+ALIGNS = (ALIGN_LEFT, ALIGN_RIGHT)
+_AHEAD_GAP, _SWEEP_GAP, _BEHIND_GAP = (index(OBSTACLE_NAMES, n) for n in OBSTACLE_NAMES)
+REVERSE_LOOK_M = 3.0
+_MIN_ALIGN_RATE = 0.05  # [rad/s]  # backing up waits for moving obstacles this close behind the axle
+
+
+def obstacle_gaps(dynamic: np.ndarray, env_cfg: EnvConfig, c: NavConfig = NAV) -> np.ndarray:
+    """``observation.obstacles`` from the moving-obstacle scan: the gaps the navigator's stops read."""
+    out = np.full(len(OBSTACLE_NAMES), env_cfg.lidar_max_range, dtype=np.float64)
+    pts = motion.lidar_points_body(dynamic, env_cfg.lidar_max_range)
+    if len(pts) == 0:
+        return out
+    x, y = pts[:, 0] - DRIVE_AXLE_X, pts[:, 1]
+    lane = np.abs(y) < c.corridor_half_width
+    if np.any(ahead := lane & (x > 0.0)):
+        out[_AHEAD_GAP] = float(np.min(x[ahead])) - c.front_extent
+    out[_SWEEP_GAP] = float(np.min(np.hypot(x, y)))
+    if np.any(behind := lane & (x < 0.0)):
+        out[_BEHIND_GAP] = float(np.min(-x[behind]))
+    return np.minimum(out, env_cfg.lidar_max_range)
+
+
+def _turn_towards(to_go_ccw: float, left: bool, limit: float) -> float:
+    """Yaw rate turning ``left`` (or right) through the angle still to go that way, proportional and saturated."""
+    to_go = to_go_ccw % (2 * math.pi) if left else -((-to_go_ccw) % (2 * math.pi))
+    return max(-limit, min(limit, 1.5 * to_go))
+
+
+def _side(angle: float, prev: int, left: int, right: int) -> int:
+    """Turn direction towards ``angle``: kept from ``prev`` while the angle is beyond 90 degrees."""
+    if prev in (left, right) and abs(angle) >= math.pi / 2:
+        return prev
+    return left if angle > 0 else right
 
 
 def mode_of(rec: dict[str, np.ndarray]) -> int:
@@ -102,14 +137,12 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV) -> int:
     its direction while the path point lies behind, and the truck leaves a manoeuvre on a threshold
     away from the one that started it. Within a manoeuvre the navigator's law is continuous.
     """
-    dist, _ = goal_error(rec)
+    dist, err = goal_error(rec)
     path = rec[OBS_PATH].astype(np.float64)
     alpha = math.atan2(float(path[1]), float(path[0]))
     turn_at, turn_done = math.radians(c.turn_in_place_deg), math.radians(c.turn_done_deg)
-    if dist < c.goal_tol_m and (dist < 0.5 * c.goal_tol_m or abs(alpha) > turn_at):
-        return ALIGN
-    if prev == ALIGN and dist < c.align_exit_m:
-        return ALIGN
+    if (dist < c.goal_tol_m and (dist < 0.5 * c.goal_tol_m or abs(alpha) > turn_at)) or (prev in ALIGNS and dist < c.align_exit_m):
+        return _side(err, prev, ALIGN_LEFT, ALIGN_RIGHT)
     if path[_PATH_OK] < 0.5:
         return DRIVE
     if dist < c.reverse_within and abs(alpha) > math.radians(120):
@@ -117,12 +150,8 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV) -> int:
     if prev == REVERSE and dist < c.reverse_within + 0.5 and abs(alpha) > math.radians(90):
         return REVERSE
     if prev in TURNS:
-        if abs(alpha) < turn_done:
-            return DRIVE
         # Keep the direction unless the point is now clearly on the other side and ahead of abeam.
-        if abs(alpha) < math.pi / 2:
-            return TURN_LEFT if alpha > 0 else TURN_RIGHT
-        return prev
+        return DRIVE if abs(alpha) < turn_done else _side(alpha, prev, TURN_LEFT, TURN_RIGHT)
     room = rec[OBS_CLEARANCE].astype(np.float64)
     if prev in (CREEP_FORWARD, CREEP_BACK) and abs(alpha) > turn_done and room[_HERE] < c.turn_clearance + c.room_hysteresis:
         return prev
@@ -136,58 +165,51 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV) -> int:
 def nav_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NAV) -> np.ndarray:
     """The rule-based navigator's action on one record: the law of the record's manoeuvre."""
     state = rec[OBS_STATE]
-    dyn = motion.lidar_points_body(rec[OBS_LIDAR_DYNAMIC], env_cfg.lidar_max_range)
+    gaps = rec[OBS_OBSTACLES].astype(np.float64)
     dist, err = goal_error(rec)
     stop = motion.action(env_cfg)
     path = rec[OBS_PATH].astype(np.float64)
     lx, ly = float(path[0]), float(path[1])
     alpha = math.atan2(ly, lx)
     mode = mode_of(rec)
-    if mode == ALIGN:
-        if at_goal(rec, c) or _sweep_blocked(dyn, c):
+    if mode in ALIGNS:
+        if at_goal(rec, c) or gaps[_SWEEP_GAP] < c.sweep_radius:
             return stop
-        return motion.action(env_cfg, omega=motion.turn_rate(err, 1.5, c.turn_rate))
+        omega = _turn_towards(err, mode == ALIGN_LEFT, c.turn_rate)
+        if abs(omega) < _MIN_ALIGN_RATE:  # a small floor, so that the last degree is turned out
+            omega = math.copysign(_MIN_ALIGN_RATE, omega)
+        return motion.action(env_cfg, omega=omega)
     if path[_PATH_OK] < 0.5:
         return stop
     if mode == REVERSE:
-        return _reverse(env_cfg, lx, ly, dist, dyn, c)
+        return _reverse(env_cfg, lx, ly, dist, gaps)
     if mode == CREEP_BACK:
-        return _reverse(env_cfg, -1.0, 0.0, 1.0, dyn, c)
+        return _reverse(env_cfg, -1.0, 0.0, 1.0, gaps)
     if mode == CREEP_FORWARD:
-        return stop if _corridor_blocked(env_cfg, dyn, 0.0, c) else motion.action(env_cfg, v=0.3)
+        return stop if _corridor_blocked(env_cfg, gaps, 0.0, c) else motion.action(env_cfg, v=0.3)
     if mode in TURNS:
-        if _sweep_blocked(dyn, c):
+        if gaps[_SWEEP_GAP] < c.sweep_radius:
             return stop
-        # The angle still to turn in this direction (beyond 180 degrees when the point has passed behind).
-        to_go = alpha % (2 * math.pi) if mode == TURN_LEFT else -((-alpha) % (2 * math.pi))
-        return motion.action(env_cfg, omega=max(-c.turn_rate, min(c.turn_rate, 1.5 * to_go)))
+        # Through the angle still to turn this way (beyond 180 degrees once the point has passed behind).
+        return motion.action(env_cfg, omega=_turn_towards(alpha, mode == TURN_LEFT, c.turn_rate))
     loaded = float(state[_LOAD]) > 50.0
     v_max = c.loaded_speed if loaded else c.cruise_speed
     # Slow down in proportion to the distance left, so the stop at the goal is no step a learner must time.
     v = min(v_max * max(0.2, 1.0 - abs(alpha) / math.radians(70)), c.stop_gain * dist + c.stop_speed)
-    if _corridor_blocked(env_cfg, dyn, max(0.0, float(state[_V])), c):
+    if _corridor_blocked(env_cfg, gaps, max(0.0, float(state[_V])), c):
         return stop
     omega = 2.0 * v * math.sin(alpha) / max(math.hypot(lx, ly), 0.3)
     return motion.action(env_cfg, v=v, omega=omega)
 
 
-def _reverse(env_cfg: EnvConfig, lx: float, ly: float, dist: float, dyn: np.ndarray, c: NavConfig) -> np.ndarray:
+def _reverse(env_cfg: EnvConfig, lx: float, ly: float, dist: float, gaps: np.ndarray) -> np.ndarray:
     """Back onto a close goal behind: pure pursuit works unchanged with a negative speed."""
-    if len(dyn) and np.any((dyn[:, 0] < DRIVE_AXLE_X) & (dyn[:, 0] > DRIVE_AXLE_X - 3.0) & (np.abs(dyn[:, 1]) < c.corridor_half_width)):
+    if gaps[_BEHIND_GAP] < REVERSE_LOOK_M:
         return motion.action(env_cfg)
     v = -min(0.4, 0.1 + 0.4 * dist)
     return motion.action(env_cfg, v=v, omega=2.0 * v * ly / max(lx * lx + ly * ly, 0.09))
 
 
-def _corridor_blocked(env_cfg: EnvConfig, dyn: np.ndarray, v_now: float, c: NavConfig) -> bool:
-    if len(dyn) == 0:
-        return False
-    x = dyn[:, 0] - DRIVE_AXLE_X
-    reach = c.front_extent + v_now**2 / (2 * env_cfg.accel_max) + c.stop_margin
-    return bool(np.any((x > 0.0) & (x < reach) & (np.abs(dyn[:, 1]) < c.corridor_half_width)))
-
-
-def _sweep_blocked(dyn: np.ndarray, c: NavConfig) -> bool:
-    if len(dyn) == 0:
-        return False
-    return bool(np.any(np.hypot(dyn[:, 0] - DRIVE_AXLE_X, dyn[:, 1]) < c.sweep_radius))
+def _corridor_blocked(env_cfg: EnvConfig, gaps: np.ndarray, v_now: float, c: NavConfig) -> bool:
+    """A moving obstacle in the corridor within the braking distance plus a margin of the forks' front."""
+    return bool(gaps[_AHEAD_GAP] < v_now**2 / (2 * env_cfg.accel_max) + c.stop_margin)

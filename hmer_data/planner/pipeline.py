@@ -11,7 +11,7 @@ distance travelled since an observable event. They never keep a controller's own
 (its phase, attempt counters).
 
 - nav: the raw scan, the scan without returns from the static map (``lidar_dynamic``: moving
-  obstacles), the planner's A* path ahead and its goal in the truck's frame, the map's clearance
+  obstacles) and the gaps to them where the navigator would meet them (``obstacles``), the planner's A* path ahead and its goal in the truck's frame, the map's clearance
   around the truck, the env's goal vector and the ego state. The path is planned on the static map
   from the localised pose, kept while the truck follows it, re-planned when it strays, and
   re-planned around a standing obstacle after the truck has stood ``replan_after_s`` in front of it.
@@ -52,12 +52,14 @@ from hmer_data.keys import (
     OBS_LIDAR_DYNAMIC,
     OBS_NAV_GOAL,
     OBS_NAV_MODE,
+    OBS_OBSTACLES,
     OBS_PATH,
     OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
     OBS_POSE_ERROR_FILTERED,
     OBS_STATE,
     OBS_TARGET,
+    OBSTACLE_NAMES,
     PATH_AHEAD_M,
     PATH_NAMES,
     PLACE_MEMORY_NAMES,
@@ -85,6 +87,7 @@ RECORD_KEYS: dict[Expert, dict[str, tuple[int, ...]]] = {
         OBS_PATH: (len(PATH_NAMES),),
         OBS_NAV_GOAL: (len(NAV_GOAL_NAMES),),
         OBS_CLEARANCE: (len(CLEARANCE_NAMES),),
+        OBS_OBSTACLES: (len(OBSTACLE_NAMES),),
         OBS_NAV_MODE: (len(NAV_MODE_NAMES),),
         OBS_GOAL: (len(GOAL_NAMES),),
         OBS_STATE: (len(STATE_NAMES),),
@@ -239,6 +242,7 @@ class NavPipeline:
             OBS_PATH: _f32(self._ahead(axle, goal_axle, pose[2])),
             OBS_NAV_GOAL: _f32((gx, gy, math.sin(dyaw), math.cos(dyaw))),
             OBS_CLEARANCE: _f32(clearance),
+            OBS_OBSTACLES: _f32(nav.obstacle_gaps(dynamic, self.env_cfg)),
             OBS_GOAL: _f32(obs[OBS_GOAL]),
             OBS_STATE: _f32(state),
         }
