@@ -88,10 +88,9 @@ NAV_MODE_NAMES = (
     "drive",  # pure pursuit along the path
     "turn_left",  # on the spot towards the path point, counter-clockwise
     "turn_right",  # clockwise
-    "reverse",  # back onto a close goal behind
     "creep_forward",  # too little room to turn: straight ahead until there is
     "creep_back",  # the same, straight back
-    "align_left",  # at the goal position: turn on the spot to the goal heading, counter-clockwise
+    "align_left",  # at the goal position: turn to the goal heading, counter-clockwise, creeping onto the goal
     "align_right",  # clockwise
 )
 PLACE_MEMORY_NAMES = ("retreat_m",)  # distance backed out since the clamp opened (0 while it is closed) [m]

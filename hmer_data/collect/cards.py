@@ -117,10 +117,10 @@ NAME_UNITS: dict[str, dict[str, str]] = {
         "drive": "1.0 while the navigator follows the path (pure pursuit), else 0.0",
         "turn_left": "1.0 while it turns on the spot towards the path point, counter-clockwise",
         "turn_right": "as turn_left, clockwise",
-        "reverse": "1.0 while it backs onto a close goal behind",
         "creep_forward": "1.0 while, with too little room to turn, it drives straight ahead until there is",
         "creep_back": "as creep_forward, straight back",
-        "align_left": "1.0 at the goal position while it turns to the goal heading, counter-clockwise",
+        "align_left": "1.0 at the goal position while it turns to the goal heading, counter-clockwise, creeping onto "
+        "the goal along its heading",
         "align_right": "as align_left, clockwise",
     },
     OBS_OBSTACLES: {

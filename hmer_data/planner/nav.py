@@ -62,7 +62,8 @@ class NavConfig:
     turn_clearance: float = 2.0  # and from the static map: the rear corner sweeps 1.84 m [m]
     room_hysteresis: float = 0.1  # a creep out of a tight spot goes on until this much more room [m]
     align_exit_m: float = 0.25  # aligning to the goal heading goes on until pushed this far from the goal [m]
-    reverse_within: float = 2.5  # a goal this close and behind is reached in reverse [m]
+    align_gain: float = 0.8  # [1/s] while aligning, speed along the heading per metre the goal lies ahead or behind
+    align_speed: float = 0.1  # [m/s] and at most this
     stop_margin: float = 0.8  # beyond the braking distance [m]
 
 
@@ -89,12 +90,12 @@ def nav_status(rec: dict[str, np.ndarray], c: NavConfig = NAV) -> SkillStatus:
     return SkillStatus()
 
 
-DRIVE, TURN_LEFT, TURN_RIGHT, REVERSE, CREEP_FORWARD, CREEP_BACK, ALIGN_LEFT, ALIGN_RIGHT = range(len(NAV_MODE_NAMES))
+DRIVE, TURN_LEFT, TURN_RIGHT, CREEP_FORWARD, CREEP_BACK, ALIGN_LEFT, ALIGN_RIGHT = range(len(NAV_MODE_NAMES))
 TURNS = (TURN_LEFT, TURN_RIGHT)
 ALIGNS = (ALIGN_LEFT, ALIGN_RIGHT)
 _AHEAD_GAP, _SWEEP_GAP, _BEHIND_GAP = (index(OBSTACLE_NAMES, n) for n in OBSTACLE_NAMES)
-REVERSE_LOOK_M = 3.0
-_MIN_ALIGN_RATE = 0.05  # [rad/s]  # backing up waits for moving obstacles this close behind the axle
+REVERSE_LOOK_M = 3.0  # backing up waits for moving obstacles this close behind the axle
+_MIN_ALIGN_RATE = 0.05  # [rad/s]
 
 
 def obstacle_gaps(dynamic: np.ndarray, env_cfg: EnvConfig, c: NavConfig = NAV) -> np.ndarray:
@@ -145,10 +146,6 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV) -> int:
         return _side(err, prev, ALIGN_LEFT, ALIGN_RIGHT)
     if path[_PATH_OK] < 0.5:
         return DRIVE
-    if dist < c.reverse_within and abs(alpha) > math.radians(120):
-        return REVERSE
-    if prev == REVERSE and dist < c.reverse_within + 0.5 and abs(alpha) > math.radians(90):
-        return REVERSE
     if prev in TURNS:
         # Keep the direction unless the point is now clearly on the other side and ahead of abeam.
         return DRIVE if abs(alpha) < turn_done else _side(alpha, prev, TURN_LEFT, TURN_RIGHT)
@@ -178,13 +175,15 @@ def nav_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NA
         omega = _turn_towards(err, mode == ALIGN_LEFT, c.turn_rate)
         if abs(omega) < _MIN_ALIGN_RATE:  # a small floor, so that the last degree is turned out
             omega = math.copysign(_MIN_ALIGN_RATE, omega)
-        return motion.action(env_cfg, omega=omega)
+        # Creep onto the goal along the heading, forward or back: a truck that has drifted or overshot
+        # inside the tolerance comes back without a manoeuvre of its own.
+        gx = float(rec[OBS_NAV_GOAL][_GX])
+        v = max(-c.align_speed, min(c.align_speed, c.align_gain * gx))
+        return motion.action(env_cfg, v=v, omega=omega)
     if path[_PATH_OK] < 0.5:
         return stop
-    if mode == REVERSE:
-        return _reverse(env_cfg, lx, ly, dist, gaps)
     if mode == CREEP_BACK:
-        return _reverse(env_cfg, -1.0, 0.0, 1.0, gaps)
+        return _back_out(env_cfg, gaps)
     if mode == CREEP_FORWARD:
         return stop if _corridor_blocked(env_cfg, gaps, 0.0, c) else motion.action(env_cfg, v=0.3)
     if mode in TURNS:
@@ -202,12 +201,11 @@ def nav_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NA
     return motion.action(env_cfg, v=v, omega=omega)
 
 
-def _reverse(env_cfg: EnvConfig, lx: float, ly: float, dist: float, gaps: np.ndarray) -> np.ndarray:
-    """Back onto a close goal behind: pure pursuit works unchanged with a negative speed."""
+def _back_out(env_cfg: EnvConfig, gaps: np.ndarray) -> np.ndarray:
+    """Straight back at 0.4 m/s, unless a moving obstacle is close behind."""
     if gaps[_BEHIND_GAP] < REVERSE_LOOK_M:
         return motion.action(env_cfg)
-    v = -min(0.4, 0.1 + 0.4 * dist)
-    return motion.action(env_cfg, v=v, omega=2.0 * v * ly / max(lx * lx + ly * ly, 0.09))
+    return motion.action(env_cfg, v=-0.4)
 
 
 def _corridor_blocked(env_cfg: EnvConfig, gaps: np.ndarray, v_now: float, c: NavConfig) -> bool:

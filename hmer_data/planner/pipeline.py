@@ -15,7 +15,7 @@ distance travelled since an observable event. They never keep a controller's own
   around the truck, the env's goal vector and the ego state. The path is planned on the static map
   from the localised pose, kept while the truck follows it, re-planned when it strays, and
   re-planned around a standing obstacle after the truck has stood ``replan_after_s`` in front of it.
-  The manoeuvre (``nav_mode``: drive, turn left or right, reverse, creep forward or back, align) is
+  The manoeuvre (``nav_mode``: drive, turn left or right, creep forward or back, align left or right) is
   the planner's choice too, made from the record and the previous manoeuvre with hysteresis
   (``planner.nav.next_mode``), so the navigator's decisions never flip on a threshold it sits at.
 - place: the raw and the low-pass filtered pose error of the load, the ego state, and the distance

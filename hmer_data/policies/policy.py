@@ -97,6 +97,7 @@ DEFAULTS: dict[str, Any] = {
     "log_std_init": -0.5,
     "log_std_min": -2.0,  # std >= 0.135 in action units ([-1, 1])
     "action_bins": 0,  # 0: one Gaussian over (v, omega); K > 0: a mixture on K action bins (policies.bins)
+    "vector_embed": 0,  # 0: low-dimensional inputs concatenated raw; N > 0: through an MLP to N features first
 }
 # Bins of the continuous actions per kind (0: one Gaussian). The navigator and the picker switch
 # between manoeuvres (stop / go, turn left / right, forward / reverse), which one Gaussian averages;
@@ -105,6 +106,11 @@ DEFAULTS: dict[str, Any] = {
 # MSE of the mode 0.0227 against 0.0132; 5 of 20 tuning episodes against 6, collisions 6 against 3;
 # docs/results.md), so it is not the default.
 ACTION_BINS = {"nav": 0, "pick": 0, "place": 0, FLAT: 0}
+# Low-dimensional inputs through their own MLP before they meet the image or scan features. Beside
+# the picker's 512 image features its 11 state and target values were nearly ignored: a picker cloned
+# on 100 demonstrations turned at a constant rate while its target's lateral offset went from -0.5 to
+# +0.3 m (docs/results.md).
+VECTOR_EMBED = {"nav": 0, "pick": 0, "place": 0, FLAT: 0}
 FLAT_DEFAULTS = {"hidden": [512, 512]}  # "one large network"
 
 STD_FLOOR = 1e-3  # a feature constant in the data is centred, not blown up
@@ -118,6 +124,7 @@ def policy_config(kind: str, **overrides: Any) -> dict[str, Any]:
         "kind": kind,
         **copy.deepcopy(DEFAULTS),
         "action_bins": ACTION_BINS[kind],
+        "vector_embed": VECTOR_EMBED[kind],
         **(copy.deepcopy(FLAT_DEFAULTS) if kind == FLAT else {}),
     }
     unknown = set(overrides) - set(cfg)
@@ -226,7 +233,11 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
             self.camera = NatureCNN(tuple(self.inputs[OBS_IMAGE_FRONT]), embed=config["image_embed"])  # type: ignore[arg-type]
             feat += self.camera.out_dim
         self.vector_keys = [k for k in self.low_dim if k not in self.scan_keys]
-        feat += sum(self.inputs[k][0] for k in self.vector_keys)
+        n_vector = sum(self.inputs[k][0] for k in self.vector_keys)
+        # Checkpoints from before this option concatenate the vectors raw.
+        embed = int(config.get("vector_embed", 0))
+        self.vector_encoder = mlp(n_vector, [embed, embed], act=nn.ReLU) if embed and n_vector else None
+        feat += embed if self.vector_encoder is not None else n_vector
         self.action_names = tuple(config["action_names"])
         unknown = set(self.action_names) - set(ACTION_NAMES)
         if unknown:
@@ -282,8 +293,10 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
             parts.append(self.lidar(torch.stack(scans, dim=1)))  # [B, channels, beams]
         if self.camera is not None:
             parts.append(self.camera(obs[OBS_IMAGE_FRONT]))
-        parts += [self.norm[_slot(k)](obs[k].float()) for k in self.vector_keys]
-        return torch.cat(parts, dim=-1)
+        vectors = [self.norm[_slot(k)](obs[k].float()) for k in self.vector_keys]
+        if self.vector_encoder is not None:
+            vectors = [self.vector_encoder(torch.cat(vectors, dim=-1))]
+        return torch.cat(parts + vectors, dim=-1)
 
     @property
     def log_std(self) -> torch.Tensor:

@@ -62,6 +62,9 @@ class BCConfig:
     log_std_init: float = -0.5
     action_bins: int | None = None
     """Bins of the continuous actions (0: one Gaussian); default: the kind's (``policies.policy.ACTION_BINS``)."""
+    vector_embed: int | None = None
+    """Width of the MLP that embeds the low-dimensional inputs before they meet the scan or image
+    features (0: concatenated raw); default: the kind's (``policies.policy.VECTOR_EMBED``)."""
     init: Path | None = None
     """Start from this saved policy (its weights, normalisation and action bins) instead of a fresh one:
     hmer-dagger continues each round's experts from the previous round's."""
@@ -256,7 +259,13 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
             raise BCDataError(f"--init {cfg.init} holds a {policy.kind} policy, not {cfg.expert}")
     else:
         policy = ExpertPolicy(
-            policy_config(cfg.expert, log_std_min=cfg.log_std_min, log_std_init=cfg.log_std_init, action_bins=cfg.action_bins)
+            policy_config(
+                cfg.expert,
+                log_std_min=cfg.log_std_min,
+                log_std_init=cfg.log_std_init,
+                action_bins=cfg.action_bins,
+                vector_embed=cfg.vector_embed,
+            )
         )
         policy.set_normalisation(data.stats)
         if policy.n_bins:
