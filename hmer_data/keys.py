@@ -27,6 +27,7 @@ OBS_POSE_ERROR_FILTERED = "observation.pose_error_filtered"  # low-pass filtered
 OBS_PLACE_MEMORY = "observation.place_memory"
 OBS_TARGET = "observation.target"  # the perceived pallet relative to the seated pose (picking)
 OBS_OBSTACLES = "observation.obstacles"  # gaps to the moving obstacles where the navigator would meet them
+OBS_PICK_MODE = "observation.pick_mode"  # the picker's manoeuvre, chosen by the pipeline with hysteresis (one-hot)
 OBS_NAV_MODE = "observation.nav_mode"  # the navigator's manoeuvre, chosen by the planner with hysteresis (one-hot)
 
 # Named indices of the vectors above. Units in brackets.
@@ -92,6 +93,15 @@ NAV_MODE_NAMES = (
     "creep_back",  # the same, straight back
     "align_left",  # at the goal position: turn to the goal heading, counter-clockwise, creeping onto the goal
     "align_right",  # clockwise
+)
+PICK_MODE_NAMES = (
+    "search",  # the pallet not measured yet: turn on the spot
+    "approach",  # drive the drive axle onto the pallet's axis, short of the standoff
+    "back_up",  # too close to the pallet to converge: back to the standoff
+    "turn",  # the axle on the axis: turn onto it on the spot
+    "insert",  # on the axis: drive the tines in, steering onto it
+    "seat",  # at the face: creep until the load is seated, clamp closed
+    "lift",  # latched: lift to the carry height, then hold
 )
 PLACE_MEMORY_NAMES = ("retreat_m",)  # distance backed out since the clamp opened (0 while it is closed) [m]
 TARGET_NAMES = (

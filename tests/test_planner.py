@@ -475,3 +475,31 @@ def test_the_recorded_manoeuvre_follows_the_planners_rule(bc_run):
         assert nav.next_mode(prev, {k: v[i] for k, v in cols.items()}) == modes[i], i
         seen.add(int(modes[i]))
     assert nav.DRIVE in seen and seen & set(nav.ALIGNS) and seen & set(nav.TURNS), seen
+
+
+def test_the_recorded_pick_manoeuvre_follows_the_pipelines_rule(bc_run):
+    """Each pick frame's manoeuvre is ``pick.next_mode`` of its record and the previous frame's."""
+    import glob
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from hmer_data.keys import OBS_PICK_MODE, OBS_STATE, OBS_TARGET
+    from hmer_data.planner import pick
+
+    cols = [OBS_PICK_MODE, OBS_STATE, OBS_TARGET]
+    tab = pa.concat_tables(
+        [pq.read_table(f, columns=[*cols, "episode_index"]) for f in sorted(glob.glob(f"{bc_run}/pick/data/*/*.parquet"))]
+    )
+    data = {k: np.asarray(tab[k].to_pylist(), dtype=np.float32) for k in cols}
+    episodes = np.asarray(tab["episode_index"].to_pylist())
+    modes = data[OBS_PICK_MODE].argmax(axis=1)
+    env_cfg = EnvConfig()
+    for i in range(len(modes)):
+        prev = pick.SEARCH if i == 0 or episodes[i] != episodes[i - 1] else int(modes[i - 1])
+        assert pick.next_mode(prev, {k: v[i] for k, v in data.items()}, env_cfg) == modes[i], i
+    # Every picking demonstration goes through the whole sequence, in order.
+    for e in np.unique(episodes):
+        seq = [int(m) for j, m in enumerate(modes[episodes == e]) if j == 0 or m != modes[episodes == e][j - 1]]
+        assert {pick.INSERT, pick.SEAT, pick.LIFT} <= set(seq) and seq[-1] == pick.LIFT, seq
+        assert seq.index(pick.INSERT) < seq.index(pick.SEAT) < seq.index(pick.LIFT), seq

@@ -50,6 +50,7 @@ from hmer_data.keys import (
     OBS_NAV_MODE,
     OBS_OBSTACLES,
     OBS_PATH,
+    OBS_PICK_MODE,
     OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
     OBS_POSE_ERROR_FILTERED,
@@ -58,6 +59,7 @@ from hmer_data.keys import (
     OBSTACLE_NAMES,
     PATH_AHEAD_M,
     PATH_NAMES,
+    PICK_MODE_NAMES,
     PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
@@ -123,6 +125,15 @@ NAME_UNITS: dict[str, dict[str, str]] = {
         "the goal along its heading",
         "align_right": "as align_left, clockwise",
     },
+    OBS_PICK_MODE: {
+        "search": "1.0 while the pallet is not measured yet and the picker turns on the spot",
+        "approach": "1.0 while it drives the drive axle onto the pallet's axis, short of the standoff",
+        "back_up": "1.0 while, too close to the pallet to converge, it backs to the standoff",
+        "turn": "1.0 while, the axle on the axis, it turns onto the axis on the spot",
+        "insert": "1.0 while it drives the tines in, steering onto the axis",
+        "seat": "1.0 while at the face it creeps until the load is seated, the clamp closed",
+        "lift": "1.0 once latched: lift to the carry height, then hold",
+    },
     OBS_OBSTACLES: {
         "ahead_m": "the nearest moving obstacle in the 2 m corridor ahead, from the front of the forks or load (12 m if none) [m]",
         "sweep_m": "the nearest moving obstacle from the drive axle, in any direction (12 m if none) [m]",
@@ -159,7 +170,7 @@ assert tuple(NAME_UNITS[OBS_STATE]) == STATE_NAMES and tuple(NAME_UNITS[OBS_GOAL
 assert tuple(NAME_UNITS[OBS_PATH]) == PATH_NAMES and tuple(NAME_UNITS[OBS_NAV_GOAL]) == NAV_GOAL_NAMES
 assert tuple(NAME_UNITS[OBS_CLEARANCE]) == CLEARANCE_NAMES and tuple(NAME_UNITS[OBS_TARGET]) == TARGET_NAMES
 assert tuple(NAME_UNITS[OBS_PLACE_MEMORY]) == PLACE_MEMORY_NAMES and tuple(NAME_UNITS[OBS_NAV_MODE]) == NAV_MODE_NAMES
-assert tuple(NAME_UNITS[OBS_OBSTACLES]) == OBSTACLE_NAMES
+assert tuple(NAME_UNITS[OBS_OBSTACLES]) == OBSTACLE_NAMES and tuple(NAME_UNITS[OBS_PICK_MODE]) == PICK_MODE_NAMES
 assert tuple(NAME_UNITS[OBS_POSE_ERROR]) == POSE_ERROR_NAMES and tuple(NAME_UNITS[ACTION]) == ACTION_NAMES
 assert tuple(NAME_UNITS[PRIV_BASE_POSE]) == BASE_POSE_NAMES and tuple(NAME_UNITS[PRIV_CARGO_POSE]) == CARGO_POSE_NAMES
 
@@ -174,8 +185,8 @@ FEATURE_DOCS = {
     OBS_PATH: "the planner's A* path ahead on the static map, in the truck's frame at the drive axle (re-planned by the planner)",
     OBS_NAV_GOAL: "the planner's navigation goal in the truck's frame at the drive axle",
     OBS_CLEARANCE: "the static map's free space around the drive axle",
-    OBS_OBSTACLES: "gaps to the moving obstacles (from lidar_dynamic) where the navigator would meet them: ahead, "
-    "around it, behind",
+    OBS_OBSTACLES: "gaps to the moving obstacles (from lidar_dynamic) where the navigator would meet them: ahead, around it, behind",
+    OBS_PICK_MODE: "the picker's manoeuvre (one-hot), chosen by the pipeline from the record with hysteresis",
     OBS_NAV_MODE: "the navigator's manoeuvre (one-hot), chosen by the planner from the record with hysteresis so that "
     "the choice does not flip at a threshold",
     OBS_POSE_ERROR_FILTERED: "the pose error low-pass filtered while the load is on the forks (zeros otherwise)",

@@ -9,7 +9,9 @@ controller the truck's pose relative to the seated pose (``observation.target``)
 The controller (``pick_action``) is a function of one record: search while the pallet is not
 measured; otherwise drive the drive axle onto the pallet's axis (short of the standoff), turn onto
 the axis on the spot, insert while steering onto it, latch the clamp when the face is reached
-(creeping until the load is seated), then lift to the carry height.
+(creeping until the load is seated), then lift to the carry height. Which of these it does (the
+manoeuvre, ``observation.pick_mode``) is chosen by the pipeline with hysteresis (``next_mode``),
+so a learner is never asked to time a switch on a threshold of a centimetre or a degree.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from hmer_data.envs import layout as L
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.envs.geometry import to_frame, wrap_angle
 from hmer_data.envs.layout import Pose2D
-from hmer_data.keys import OBS_STATE, OBS_TARGET, STATE_NAMES, TARGET_NAMES, index
+from hmer_data.keys import OBS_PICK_MODE, OBS_STATE, OBS_TARGET, PICK_MODE_NAMES, STATE_NAMES, TARGET_NAMES, index
 from hmer_data.planner import motion
 from hmer_data.planner.skill import SkillStatus
 
@@ -108,6 +110,7 @@ class PickConfig:
     heading_tol_deg: float = 15.0  # driving to the standoff point: the speed fades to 0 at this heading error
     insert_tol_m: float = 0.03  # start inserting with the axle this close to the axis...
     insert_tol_deg: float = 1.5  # ...and the heading this close to it
+    turn_band_m: float = 0.05  # a turn onto the axis goes on while the axle stays this close to it
     inserted_tol_m: float = 0.08  # keep inserting within these once the tines are in the pockets
     inserted_tol_deg: float = 4.0
     tines_in_m: float = 0.35  # past the standoff by this much, the tines are in the pockets
@@ -137,34 +140,74 @@ def _insertion_remaining(t: np.ndarray, max_range: float) -> float:
     return remaining
 
 
-def pick_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: PickConfig = PICK) -> np.ndarray:
-    """The rule-based picker's action on one record (the clamp as a level: +1 closed, -1 open)."""
-    s = rec[OBS_STATE].astype(np.float64)
-    t = rec[OBS_TARGET].astype(np.float64)
-    if s[_CLAMP] > 0.5:  # latched: lift to the carry height, then hold
-        lift = env_cfg.h_dot_max if s[_H] < c.lift_height - 0.01 else 0.0
-        return motion.action(env_cfg, h_dot=lift, clamp=1.0)
-    if t[_VALID] < 0.5:
-        return motion.action(env_cfg, omega=c.search_rate, clamp=-1.0)
+SEARCH, APPROACH, BACK_UP, TURN, INSERT, SEAT, LIFT = range(len(PICK_MODE_NAMES))
+
+
+def _geometry(t: np.ndarray, c: PickConfig) -> tuple[float, float, bool, float]:
+    """The drive axle's offset from the axis, along it (pallet frame), whether the tines are in, the standoff."""
     along, lateral, dyaw = t[_ALONG], t[_LAT], t[_DYAW]
     axle_lat = lateral + L.DRIVE_AXLE_X * math.sin(dyaw)  # turning on the spot keeps the axle in place
-    tines_in = along > -c.standoff + c.tines_in_m
-    tol_m, tol_deg = (c.inserted_tol_m, c.inserted_tol_deg) if tines_in else (c.insert_tol_m, c.insert_tol_deg)
-    on_axis = abs(axle_lat) < tol_m
-    if on_axis and abs(dyaw) < math.radians(tol_deg):  # insert, steering onto the axis
+    axle_along = along + L.DRIVE_AXLE_X * math.cos(dyaw)  # pallet frame, as the seated base's "along"
+    return axle_lat, axle_along, along > -c.standoff + c.tines_in_m, -c.standoff + L.DRIVE_AXLE_X
+
+
+def next_mode(prev: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: PickConfig = PICK) -> int:
+    """The manoeuvre for this record, given the previous one (the pipeline's side: ``PickPipeline``).
+
+    Each switch has hysteresis: insertion, once started, goes on within the wider inserted
+    tolerances; backing up goes on until the standoff is reached; a turn onto the axis goes on while
+    the axle stays within a wider band of it. Within a manoeuvre the picker's law is continuous.
+    """
+    s = rec[OBS_STATE].astype(np.float64)
+    t = rec[OBS_TARGET].astype(np.float64)
+    if s[_CLAMP] > 0.5:
+        return LIFT
+    if t[_VALID] < 0.5:
+        return SEARCH
+    axle_lat, axle_along, tines_in, standoff_axle = _geometry(t, c)
+    dyaw = abs(t[_DYAW])
+    inserting = prev in (INSERT, SEAT) or tines_in
+    tol_m, tol_deg = (c.inserted_tol_m, c.inserted_tol_deg) if inserting else (c.insert_tol_m, c.insert_tol_deg)
+    if abs(axle_lat) < tol_m and dyaw < math.radians(tol_deg):
+        seated = prev == SEAT or _insertion_remaining(t, env_cfg.lidar_max_range) <= c.seat_margin
+        return SEAT if seated else INSERT
+    turn_band = c.turn_band_m if prev == TURN else c.insert_tol_m
+    if abs(axle_lat) < turn_band and not tines_in:  # the axle is on the axis: turning on the spot keeps it there
+        return TURN
+    past = axle_along - standoff_axle
+    if past > c.reverse_beyond_m or (prev == BACK_UP and past > 0.0):
+        return BACK_UP
+    return APPROACH
+
+
+def mode_of(rec: dict[str, np.ndarray]) -> int:
+    return int(np.argmax(rec[OBS_PICK_MODE]))
+
+
+def pick_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: PickConfig = PICK) -> np.ndarray:
+    """The rule-based picker's action on one record: the law of its manoeuvre (the clamp as a level: +1 closed, -1 open)."""
+    s = rec[OBS_STATE].astype(np.float64)
+    t = rec[OBS_TARGET].astype(np.float64)
+    mode = mode_of(rec)
+    if mode == LIFT:  # latched: lift to the carry height, then hold
+        lift = env_cfg.h_dot_max if s[_H] < c.lift_height - 0.01 else 0.0
+        return motion.action(env_cfg, h_dot=lift, clamp=1.0)
+    if mode == SEARCH:
+        return motion.action(env_cfg, omega=c.search_rate, clamp=-1.0)
+    lateral, dyaw = t[_LAT], t[_DYAW]
+    if mode == SEAT:
+        return motion.action(env_cfg, v=c.creep_speed, clamp=1.0)  # the env latches once seated
+    if mode == INSERT:  # steering onto the axis
         remaining = _insertion_remaining(t, env_cfg.lidar_max_range)
-        if remaining <= c.seat_margin:
-            return motion.action(env_cfg, v=c.creep_speed, clamp=1.0)  # the env latches once seated
-        v = min(c.insert_speed, 0.05 + remaining)
+        v = min(c.insert_speed, 0.05 + max(0.0, remaining))
         omega = -1.2 * dyaw - 1.5 * lateral
         return motion.action(env_cfg, v=v, omega=max(-0.15, min(0.15, omega)), clamp=-1.0)
-    if on_axis and not tines_in:  # the axle is on the axis: turning on the spot keeps it there
+    if mode == TURN:
         return motion.action(env_cfg, omega=motion.turn_rate(-dyaw, 1.5, 0.5, minimum=0.03), clamp=-1.0)
     # Off the axis (or misaligned with the tines in): pursue the axis, aiming at a point on it ahead
     # of the axle; back up to the standoff when too close to the pallet to converge.
-    axle_along = along + L.DRIVE_AXLE_X * math.cos(dyaw)  # pallet frame, as the seated base's "along"
-    standoff_axle = -c.standoff + L.DRIVE_AXLE_X
-    reverse = axle_along > standoff_axle + c.reverse_beyond_m
+    axle_lat, axle_along, _, standoff_axle = _geometry(t, c)
+    reverse = mode == BACK_UP
     aim = standoff_axle if reverse else axle_along + c.aim_ahead_m
     ex, ey = aim - axle_along, -axle_lat
     cy, sy = math.cos(dyaw), math.sin(dyaw)

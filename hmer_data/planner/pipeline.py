@@ -21,7 +21,8 @@ distance travelled since an observable event. They never keep a controller's own
 - place: the raw and the low-pass filtered pose error of the load, the ego state, and the distance
   backed out since the clamp opened.
 - pick: the fork camera image, the perceived pallet relative to the seated pose (camera bearing +
-  LiDAR face fit, averaged on the map) with the LiDAR's range to the face, and the ego state.
+  LiDAR face fit, averaged on the map) with the LiDAR's range to the face, the ego state, and the
+  manoeuvre (``pick_mode``), chosen with hysteresis like the navigator's (``planner.pick.next_mode``).
 
 Every record value is float32 (images uint8), as the datasets store it.
 """
@@ -54,6 +55,7 @@ from hmer_data.keys import (
     OBS_NAV_MODE,
     OBS_OBSTACLES,
     OBS_PATH,
+    OBS_PICK_MODE,
     OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
     OBS_POSE_ERROR_FILTERED,
@@ -62,6 +64,7 @@ from hmer_data.keys import (
     OBSTACLE_NAMES,
     PATH_AHEAD_M,
     PATH_NAMES,
+    PICK_MODE_NAMES,
     PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
@@ -92,7 +95,12 @@ RECORD_KEYS: dict[Expert, dict[str, tuple[int, ...]]] = {
         OBS_GOAL: (len(GOAL_NAMES),),
         OBS_STATE: (len(STATE_NAMES),),
     },
-    Expert.PICK: {OBS_IMAGE_FRONT: IMAGE_SHAPE, OBS_TARGET: (len(TARGET_NAMES),), OBS_STATE: (len(STATE_NAMES),)},
+    Expert.PICK: {
+        OBS_IMAGE_FRONT: IMAGE_SHAPE,
+        OBS_TARGET: (len(TARGET_NAMES),),
+        OBS_PICK_MODE: (len(PICK_MODE_NAMES),),
+        OBS_STATE: (len(STATE_NAMES),),
+    },
     Expert.PLACE: {
         OBS_POSE_ERROR: (len(POSE_ERROR_NAMES),),
         OBS_POSE_ERROR_FILTERED: (len(POSE_ERROR_NAMES),),
@@ -299,20 +307,31 @@ class PickPipeline:
     def __init__(self, env_cfg: EnvConfig):
         from hmer_data.planner.pick import PalletTracker
 
+        self.env_cfg = env_cfg
         self.tracker = PalletTracker(env_cfg)
+        self.mode = 0
 
     def reset(self, goal: Pose2D | None) -> None:
+        from hmer_data.planner.pick import SEARCH
+
         self.tracker.reset()
+        self.mode = SEARCH
 
     def update(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         pose: Pose2D = tuple(float(v) for v in obs[LOCALISATION_POSE])  # type: ignore[assignment]
         image = obs.get(OBS_IMAGE_FRONT)
         image = np.zeros(IMAGE_SHAPE, np.uint8) if image is None else np.asarray(image, dtype=np.uint8)
-        return {
+        from hmer_data.planner import pick
+
+        record = {
             OBS_IMAGE_FRONT: image,
             OBS_TARGET: _f32(self.tracker.update(image, obs[OBS_LIDAR], pose, loaded=bool(obs[OBS_STATE][_CLAMP] > 0.5))),
             OBS_STATE: _f32(obs[OBS_STATE]),
         }
+        # The manoeuvre is chosen on the float32 record, as it is stored, and kept as pipeline memory.
+        self.mode = pick.next_mode(self.mode, record, self.env_cfg)
+        record[OBS_PICK_MODE] = np.eye(len(PICK_MODE_NAMES), dtype=np.float32)[self.mode]
+        return record
 
 
 def make_pipeline(expert: Expert, env_cfg: EnvConfig) -> Pipeline:
