@@ -107,10 +107,11 @@ DEFAULTS: dict[str, Any] = {
 # docs/results.md), so it is not the default.
 ACTION_BINS = {"nav": 0, "pick": 0, "place": 0, FLAT: 0}
 # Low-dimensional inputs through their own MLP before they meet the image or scan features. Beside
-# the picker's 512 image features its 11 state and target values were nearly ignored: a picker cloned
+# the picker's 512 image features its state and target values were nearly ignored: a picker cloned
 # on 100 demonstrations turned at a constant rate while its target's lateral offset went from -0.5 to
-# +0.3 m (docs/results.md).
-VECTOR_EMBED = {"nav": 0, "pick": 0, "place": 0, FLAT: 0}
+# +0.3 m. Embedded (128), the same data gave half the validation error (0.0087 against 0.0187) and
+# 4 of 12 tuning picks against 0 (docs/notes/manoeuvres). The others are not measured yet.
+VECTOR_EMBED = {"nav": 0, "pick": 128, "place": 0, FLAT: 0}
 FLAT_DEFAULTS = {"hidden": [512, 512]}  # "one large network"
 
 STD_FLOOR = 1e-3  # a feature constant in the data is centred, not blown up
