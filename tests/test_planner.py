@@ -337,9 +337,13 @@ def test_subtasks_cli_writes_its_outputs_and_refuses_bad_input(tmp_path):
     args = ["--methods", "rule-based", "--tasks", "place", "--episodes", "2", "--split", "tuning", "--workers", "1", "--out", str(out)]
     done = subprocess.run([*cli, *args], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
-    summary = json.loads((out / "subtasks.json").read_text())["summary"]["rule-based"]
+    doc = json.loads((out / "subtasks.json").read_text())
+    summary = doc["summary"]["rule-based"]
     assert list(summary) == ["place"] and summary["place"]["episodes"] == 2
     assert sum(summary["place"]["outcomes"].values()) == 2
+    episodes = doc["results"]["rule-based"]
+    assert [(r["task"], r["seed"]) for r in episodes] == [("place", TUNING.start), ("place", TUNING.start + 1)]
+    assert sum(r["success"] for r in episodes) == round(summary["place"]["success_rate"] * 2)
     config = json.loads((out / "config.json").read_text())
     assert config["config"]["tasks"] == ["place"] and config["seeds"] == [TUNING.start, TUNING.start + 1]
     assert "| place | rule-based |" in (out / "table.md").read_text()

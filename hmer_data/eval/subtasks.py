@@ -14,8 +14,9 @@ approach pose. An episode succeeds when the expert reaches its sub-goal without 
 - pick: the load is lifted and clamped (stage ``carrying``);
 - place: the env's own success (the load released in the slot within tolerance).
 
-Writes ``subtasks.json``, ``table.md`` (success rate with Wilson 95% interval, collisions, mean
-steps, how the skill ended) and the resolved ``config.json`` into ``--out``, and prints the table.
+Writes ``subtasks.json`` (the summary, and every episode's seed and outcome), ``table.md`` (success
+rate with Wilson 95% interval, collisions, mean steps, how the skill ended) and the resolved
+``config.json`` into ``--out``, and prints the table.
 """
 
 from __future__ import annotations
@@ -268,8 +269,9 @@ def evaluate_subtasks(cfg: SubtaskConfig) -> dict[str, Any]:
         json.dumps({"config": asdict(cfg), "seeds": [seeds[0], seeds[-1]], "provenance": provenance()}, indent=2, default=str)
     )
     ckpt = None if cfg.checkpoints is None else str(cfg.checkpoints)
-    summary = {m: summarise(run(m, seeds, ckpt, cfg.workers, cfg.tasks)) for m in cfg.methods}
-    doc = {"split": cfg.split, "episodes": cfg.episodes, "summary": summary}
+    results = {m: run(m, seeds, ckpt, cfg.workers, cfg.tasks) for m in cfg.methods}
+    summary = {m: summarise(rs) for m, rs in results.items()}
+    doc = {"split": cfg.split, "episodes": cfg.episodes, "summary": summary, "results": results}
     (out / "subtasks.json").write_text(json.dumps(doc, indent=2))
     table = f"Sub-task resets, {cfg.episodes} {cfg.split} seeds each\n\n" + table_markdown(summary, cfg.methods, cfg.tasks)
     (out / "table.md").write_text(table)
