@@ -141,7 +141,7 @@ def trained(bc_run, tmp_path_factory) -> Path:
     base = tmp_path_factory.getbasetemp()
     shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
     out = shared / "bc_checkpoints"
-    epochs = {"nav": 4, "pick": 3, "place": 100, "flat": 1}
+    epochs = {"nav": 4, "pick": 10, "place": 100, "flat": 1}
     batch = {"nav": 256, "pick": 256, "place": 64, "flat": 256}
     with FileLock(str(shared / "bc_checkpoints.lock")):
         for kind in POLICY_KINDS:

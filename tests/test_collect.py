@@ -127,9 +127,12 @@ def _assert_same_datasets(a: Path, b: Path) -> None:
         assert ea.column_names == eb.column_names, name
         for c in ea.column_names:
             if c.startswith("stats/index/"):
-                # LeRobot's merge shifts the per-episode stats of `index` by each shard's offset: the
-                # same numbers up to float rounding when the shards are cut differently.
-                np.testing.assert_allclose(np.array(ea[c].to_pylist()), np.array(eb[c].to_pylist()), rtol=1e-9, err_msg=f"{name} {c}")
+                # LeRobot's merge shifts the per-episode stats of `index` (the global frame counter) by
+                # each shard's offset: the same numbers up to rounding when the shards are cut
+                # differently, and its quantile estimates up to a fraction of a frame.
+                np.testing.assert_allclose(
+                    np.array(ea[c].to_pylist()), np.array(eb[c].to_pylist()), rtol=1e-9, atol=1.0, err_msg=f"{name} {c}"
+                )
             else:
                 assert ea[c].equals(eb[c]), f"{name}: episode metadata {c} differs"
         ia, ib = (json.loads((r / name / "meta" / "info.json").read_text()) for r in (a, b))

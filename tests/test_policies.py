@@ -331,9 +331,17 @@ def test_streamed_images_equal_decoded_images(bc_run):
 
 @pytest.mark.parametrize("kind", POLICY_KINDS)
 def test_bc_beats_a_constant_predictor_on_held_out_trajectories(trained, kind):
+    """On the validation score (MSE of the mode plus the discrete heads' mean miss rate), against a
+    constant: the training mean and, for each discrete head, one class (balanced accuracy 1/K).
+
+    The score rather than the MSE alone: on the small run the held-out picking episode's speeds
+    barely vary (a constant's MSE 0.004), while the lift and clamp are what a picker must learn.
+    """
     s = json.loads((trained / kind / "summary.json").read_text())
     assert s["val_frames"] > 0
-    assert s["best"]["val_mse"] < s["best"]["val_mse_const"], s["best"]
+    heads = ExpertPolicy.load(trained / kind / "best").discrete
+    const_score = s["best"]["val_mse_const"] + (np.mean([1.0 - 1.0 / len(v) for _, v in heads]) if heads else 0.0)
+    assert s["best"]["val_score"] < const_score, s["best"]
     rows = (trained / kind / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + s["epochs"]
     for sub in ("best", "last"):
