@@ -438,21 +438,21 @@ def test_the_obstacle_gaps_are_measured_from_the_forks_the_axle_and_behind():
     """A moving obstacle straight ahead, abeam and behind: each gap where the navigator reads it."""
     from hmer_data.envs.layout import DRIVE_AXLE_X, LIDAR_POS
     from hmer_data.keys import LIDAR_BEAMS
-    from hmer_data.planner import nav
+    from hmer_data.planner import motion, nav
 
     cfg = EnvConfig()
     far = np.full(LIDAR_BEAMS, cfg.lidar_max_range, dtype=np.float32)
-    assert (nav.obstacle_gaps(far, cfg) == cfg.lidar_max_range).all()
+    assert (nav.obstacle_gaps(motion.lidar_points_body(far, cfg.lidar_max_range), cfg) == cfg.lidar_max_range).all()
     ahead = far.copy()
     ahead[0] = 4.0  # beam 0 points forward from the LiDAR
-    gaps = nav.obstacle_gaps(ahead, cfg)
+    gaps = nav.obstacle_gaps(motion.lidar_points_body(ahead, cfg.lidar_max_range), cfg)
     x = LIDAR_POS[0] + 4.0 - DRIVE_AXLE_X
     assert gaps[0] == pytest.approx(x - nav.NAV.front_extent, abs=1e-3)
     assert gaps[1] == pytest.approx(math.hypot(x, LIDAR_POS[1]), abs=1e-3)
     assert gaps[2] == cfg.lidar_max_range
     behind = far.copy()
     behind[180] = 2.0
-    gaps = nav.obstacle_gaps(behind, cfg)
+    gaps = nav.obstacle_gaps(motion.lidar_points_body(behind, cfg.lidar_max_range), cfg)
     assert gaps[0] == cfg.lidar_max_range
     assert gaps[2] == pytest.approx(DRIVE_AXLE_X - (LIDAR_POS[0] - 2.0), abs=1e-3)
 

@@ -98,10 +98,13 @@ REVERSE_LOOK_M = 3.0  # backing up waits for moving obstacles this close behind 
 _MIN_ALIGN_RATE = 0.05  # [rad/s]
 
 
-def obstacle_gaps(dynamic: np.ndarray, env_cfg: EnvConfig, c: NavConfig = NAV) -> np.ndarray:
-    """``observation.obstacles`` from the moving-obstacle scan: the gaps the navigator's stops read."""
+def obstacle_gaps(pts: np.ndarray, env_cfg: EnvConfig, c: NavConfig = NAV) -> np.ndarray:
+    """``observation.obstacles``: the gaps the navigator's stops read.
+
+    ``pts`` are the moving-obstacle returns in the body frame (``motion.lidar_points_body`` of
+    ``lidar_dynamic``), which the pipeline has already computed for its standing check.
+    """
     out = np.full(len(OBSTACLE_NAMES), env_cfg.lidar_max_range, dtype=np.float64)
-    pts = motion.lidar_points_body(dynamic, env_cfg.lidar_max_range)
     if len(pts) == 0:
         return out
     x, y = pts[:, 0] - DRIVE_AXLE_X, pts[:, 1]

@@ -72,7 +72,7 @@ from hmer_data.keys import (
     Expert,
     index,
 )
-from hmer_data.planner import motion, nav
+from hmer_data.planner import motion, nav, pick
 from hmer_data.planner.grid import OccupancyGrid, simplify
 
 _V = index(STATE_NAMES, "v")
@@ -250,7 +250,7 @@ class NavPipeline:
             OBS_PATH: _f32(self._ahead(axle, goal_axle, pose[2])),
             OBS_NAV_GOAL: _f32((gx, gy, math.sin(dyaw), math.cos(dyaw))),
             OBS_CLEARANCE: _f32(clearance),
-            OBS_OBSTACLES: _f32(nav.obstacle_gaps(dynamic, self.env_cfg)),
+            OBS_OBSTACLES: _f32(nav.obstacle_gaps(pts, self.env_cfg)),
             OBS_GOAL: _f32(obs[OBS_GOAL]),
             OBS_STATE: _f32(state),
         }
@@ -305,24 +305,18 @@ class PickPipeline:
     expert = Expert.PICK
 
     def __init__(self, env_cfg: EnvConfig):
-        from hmer_data.planner.pick import PalletTracker
-
         self.env_cfg = env_cfg
-        self.tracker = PalletTracker(env_cfg)
+        self.tracker = pick.PalletTracker(env_cfg)
         self.mode = 0
 
     def reset(self, goal: Pose2D | None) -> None:
-        from hmer_data.planner.pick import SEARCH
-
         self.tracker.reset()
-        self.mode = SEARCH
+        self.mode = pick.SEARCH
 
     def update(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         pose: Pose2D = tuple(float(v) for v in obs[LOCALISATION_POSE])  # type: ignore[assignment]
         image = obs.get(OBS_IMAGE_FRONT)
         image = np.zeros(IMAGE_SHAPE, np.uint8) if image is None else np.asarray(image, dtype=np.uint8)
-        from hmer_data.planner import pick
-
         record = {
             OBS_IMAGE_FRONT: image,
             OBS_TARGET: _f32(self.tracker.update(image, obs[OBS_LIDAR], pose, loaded=bool(obs[OBS_STATE][_CLAMP] > 0.5))),
