@@ -65,12 +65,21 @@ def progress(total: float | None = None, *, file: IO[str] | None = None, **kwarg
 
 
 def quiet_library_bars() -> None:
-    """Turn off the ``datasets`` library's bars unless stderr is a terminal.
+    """Turn off the ``datasets`` library's bars, and LeRobot's merge's own, unless stderr is a terminal.
 
-    It draws one on every map pass (each LeRobot finalize and merge): in a log, hundreds of lines
-    that say nothing.
+    ``datasets`` draws one on every map pass (each LeRobot finalize and merge), and LeRobot's
+    ``aggregate_datasets`` one per pass over the shards ("Copy data and videos"): in a log,
+    hundreds of lines that say nothing. LeRobot has no switch for its bars, so its merge module is
+    given a tqdm that is disabled.
     """
-    if not _is_terminal(sys.stderr):
-        import datasets
+    if _is_terminal(sys.stderr):
+        return
+    import functools
+    import types
 
-        datasets.disable_progress_bars()
+    import lerobot.datasets.aggregate as aggregate
+
+    import datasets
+
+    datasets.disable_progress_bars()
+    aggregate.tqdm = types.SimpleNamespace(tqdm=functools.partial(tqdm, disable=True))  # it calls tqdm.tqdm(...)

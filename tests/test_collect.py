@@ -195,6 +195,18 @@ def test_resume_keeps_the_shard_size_of_the_run_it_continues(tmp_path):
     assert resumed.shard_size == 6
 
 
+def test_a_resumed_run_counts_the_successes_it_already_holds(reference_run, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / reference_run.name
+    shutil.copytree(reference_run, out)
+    capsys.readouterr()
+    s = _collect(_cfg(out, shard_size=2, overlap_writes=False, resume=True, progress=True))
+    assert s["reused_shards"] == [0]  # nothing left to simulate
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("hmer-collect")]
+    assert lines and f"{N_REF}/{N_REF}" in lines[0], lines  # the bar starts at the reused successes, not at 0
+
+
 def test_bad_config_values_are_refused(tmp_path):
     from hmer_data.collect.cli import main
 

@@ -65,7 +65,7 @@ def test_disabled_writes_nothing():
 
 
 def test_the_datasets_librarys_bars_are_off_in_a_log():
-    """A LeRobot finalize or merge maps over its tables; with stderr a pipe, no bar is drawn."""
+    """A LeRobot finalize or merge maps over its tables and loops over shards; with stderr a pipe, no bar is drawn."""
     import subprocess
     import sys
 
@@ -74,8 +74,11 @@ def test_the_datasets_librarys_bars_are_off_in_a_log():
         "from hmer_data.progress import quiet_library_bars\n"
         "quiet_library_bars()\n"
         "datasets.Dataset.from_dict({'x': list(range(2000))}).map(lambda r: r)\n"
+        "import lerobot.datasets.aggregate as aggregate\n"
+        "for _ in aggregate.tqdm.tqdm(range(3), desc='Copy data and videos'): pass\n"
         "print(datasets.is_progress_bar_enabled())\n"
     )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert run.stdout.strip() == "False"
     assert "examples/s" not in run.stderr, run.stderr[-500:]
+    assert "Copy data and videos" not in run.stderr, run.stderr[-500:]

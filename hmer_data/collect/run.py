@@ -93,7 +93,7 @@ def worker_settings(cfg: CollectConfig) -> dict[str, Any]:
 class Progress:
     """Progress bar over kept successes, with trajectories/s, frames/s and the success rate."""
 
-    def __init__(self, cfg: CollectConfig):
+    def __init__(self, cfg: CollectConfig, reused_successes: int = 0):
         self.t0 = time.perf_counter()
         self.attempted = self.succeeded = self.frames = 0
         self.total = cfg.trajectories
@@ -101,7 +101,9 @@ class Progress:
         if cfg.progress:
             from hmer_data.progress import progress
 
-            self.bar = progress(cfg.trajectories, unit="traj", desc="hmer-collect")
+            # A resumed run starts from the successes its committed shards already hold, so the bar
+            # and its time left count only what is still to collect.
+            self.bar = progress(cfg.trajectories, unit="traj", desc="hmer-collect", initial=min(reused_successes, cfg.trajectories))
 
     def trajectory(self, outcome: dict[str, Any]) -> None:
         self.attempted += 1
@@ -340,7 +342,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
 
     cfg, committed = prepare_out(cfg)
     t0 = time.perf_counter()
-    progress = Progress(cfg)
+    progress = Progress(cfg, sum(bool(o["success"]) for m in committed.values() for o in m["outcomes"]))
     if cfg.workers == 1 and cfg.backend == "local":
         pin_threads()
     pool = make_pool(cfg.backend, cfg.out, worker_settings(cfg), cfg.workers)
