@@ -90,6 +90,9 @@ def render(cfg: RenderConfig) -> Path:
     env = make_env(run_cfg.get("max_episode_steps"))
     camera = FrontCamera(env.unwrapped.physics, camera=cfg.camera, shape=shape)
     bar = None
+    from hmer_data.progress import quiet_library_bars
+
+    quiet_library_bars()  # every saved episode maps over its table: a bar each, in a log
     if cfg.progress:
         from hmer_data.progress import progress
 
