@@ -13,4 +13,8 @@ if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
 # the same pixels. GPU drivers ignore the variable. Read when the first GL context is created.
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
+from hmer_data.lerobot.quiet import quiet_video_backend_probe  # noqa: E402  (logging only; no LeRobot import)
+
+quiet_video_backend_probe()
+
 __version__ = "0.1.0"

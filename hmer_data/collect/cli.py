@@ -4,6 +4,7 @@
                  [--keep-failures] [--full-images] [--shard-size=K] [--resume] [--backend=local|ray]
     hmer-collect render --run=DIR [--name=full_images] [--height=84 --width=84] [--camera=fork_cam]
     hmer-collect push --run=DIR --namespace=USER [--datasets nav pick place full]
+    hmer-collect env-state --run=DIR --out=DIR [--datasets nav pick place]
 
 Bad input gets a one-line error and exit status 2; a failed collection exits 1 and keeps its
 committed shards for ``--resume``.
@@ -15,7 +16,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from hmer_data.collect.config import CollectConfig, CollectError, ConfigError, PushConfig, RenderConfig
+from hmer_data.collect.config import CollectConfig, CollectError, ConfigError, EnvStateConfig, PushConfig, RenderConfig
 
 PROG = "hmer-collect"
 
@@ -39,6 +40,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             rcfg = tyro.cli(RenderConfig, args=args[1:], prog=f"{PROG} render")
             print(f"{PROG}: wrote {render(rcfg)}")
+        elif args and args[0] == "env-state":
+            from hmer_data.collect.env_state import add_environment_state_run
+
+            ecfg = tyro.cli(EnvStateConfig, args=args[1:], prog=f"{PROG} env-state")
+            print(f"{PROG}: wrote {', '.join(str(p) for p in add_environment_state_run(ecfg))}")
         elif args and args[0] == "push":
             from hmer_data.collect.push import push
 

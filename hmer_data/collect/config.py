@@ -181,6 +181,34 @@ class RenderConfig:
 
 
 @dataclass
+class EnvStateConfig:
+    """Copy a run's phase datasets with observation.environment_state added (runs collected before it was exported).
+
+    LeRobot's ACT and Diffusion read only observation.state, observation.images.* and
+    observation.environment_state; the copy's environment state is the rest of the expert's record,
+    concatenated from the columns the dataset already holds. The source is not changed.
+    """
+
+    run: Path
+    """Run folder written by hmer-collect (holds nav/, pick/, place/)."""
+    out: Path
+    """Where the copies go: OUT/<dataset>, each must not exist."""
+    datasets: tuple[Literal["nav", "pick", "place"], ...] = ("nav", "pick", "place")
+    """Which phase datasets to copy."""
+
+    def validate(self) -> None:
+        if not self.datasets or len(set(self.datasets)) != len(self.datasets):
+            raise ConfigError("--datasets: one or more of nav, pick, place, each once")
+        if self.out.resolve() == self.run.resolve():
+            raise ConfigError("--out must differ from --run (the source is not changed)")
+        for d in self.datasets:
+            if not (self.run / d / "meta" / "info.json").is_file():
+                raise ConfigError(f"{self.run / d} is not a dataset (no meta/info.json)")
+            if (self.out / d).exists():
+                raise ConfigError(f"{self.out / d} exists; choose a new --out")
+
+
+@dataclass
 class PushConfig:
     """Upload a run's datasets to the Hugging Face Hub with LeRobot's push_to_hub (needs a write token)."""
 

@@ -20,6 +20,7 @@ from hmer_data.keys import (
     NAV_GOAL_NAMES,
     NAV_MODE_NAMES,
     OBS_CLEARANCE,
+    OBS_ENV_STATE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
@@ -44,7 +45,7 @@ from hmer_data.keys import (
     Expert,
 )
 from hmer_data.planner.fsm import FsmState
-from hmer_data.planner.pipeline import RECORD_KEYS
+from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS
 
 FPS = 10
 ROBOT_TYPE = "hmer_forklift"
@@ -140,11 +141,18 @@ TAG_FEATURES = {
 NEXT_FEATURES = {NEXT_REWARD: _scalar("float32"), NEXT_DONE: _scalar("bool"), NEXT_SUCCESS: _scalar("bool")}
 
 
+def env_state_feature(expert: str) -> dict[str, Any]:
+    """``observation.environment_state`` of a phase dataset: its parts' names prefixed by their key, e.g. ``pose_error.dx``."""
+    names = [f"{k.removeprefix('observation.')}.{n}" for k in ENV_STATE_KEYS[Expert(expert)] for n in RECORD_FEATURES[k]["names"]]
+    return {"dtype": "float32", "shape": (len(names),), "names": names}
+
+
 def phase_features(expert: str, video: bool = False) -> dict[str, dict[str, Any]]:
     """Features of one phase dataset: the expert's record (``planner.pipeline``), action, next.*, tags."""
     if expert not in PHASES:
         raise KeyError(f"{expert!r} is not one of {PHASES}")
     inputs = {k: image_feature(video=video) if k == OBS_IMAGE_FRONT else RECORD_FEATURES[k] for k in RECORD_KEYS[Expert(expert)]}
+    inputs[OBS_ENV_STATE] = env_state_feature(expert)
     if expert == Expert.PICK:
         inputs[IMAGE_RENDERED] = _scalar("bool")
     return {

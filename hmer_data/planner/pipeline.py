@@ -47,6 +47,7 @@ from hmer_data.keys import (
     NAV_GOAL_NAMES,
     NAV_MODE_NAMES,
     OBS_CLEARANCE,
+    OBS_ENV_STATE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
@@ -332,6 +333,21 @@ def make_pipeline(expert: Expert, env_cfg: EnvConfig) -> Pipeline:
     return {Expert.NAV: NavPipeline, Expert.PICK: PickPipeline, Expert.PLACE: PlacePipeline}[Expert(expert)](env_cfg)
 
 
+# LeRobot's policies read the ego state, the images and one flat vector of the environment's state
+# and ignore every other key; so that they see everything the expert sees, the rest of the record
+# (in this order) is also stored concatenated as OBS_ENV_STATE. Our own policies read the parts.
+ENV_STATE_KEYS: dict[Expert, tuple[str, ...]] = {
+    e: tuple(k for k in keys if k not in (OBS_STATE, OBS_IMAGE_FRONT)) for e, keys in RECORD_KEYS.items()
+}
+
+
+def environment_state(expert: Expert, record: dict[str, np.ndarray]) -> np.ndarray:
+    """The record's fields other than the ego state and the image, concatenated (``ENV_STATE_KEYS``), float32."""
+    return np.concatenate([np.asarray(record[k], dtype=np.float32).reshape(-1) for k in ENV_STATE_KEYS[Expert(expert)]])
+
+
 def stored(expert: Expert, record: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """A record as the phase dataset stores it (copies)."""
-    return {k: np.array(record[k], copy=True) for k in RECORD_KEYS[Expert(expert)]}
+    """A record as the phase dataset stores it (copies), with its ``environment_state``."""
+    out = {k: np.array(record[k], copy=True) for k in RECORD_KEYS[Expert(expert)]}
+    out[OBS_ENV_STATE] = environment_state(expert, out)
+    return out

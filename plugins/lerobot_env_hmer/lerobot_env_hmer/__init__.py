@@ -1,0 +1,3 @@
+"""Imported by LeRobot's plugin discovery: registers the env type ``hmer`` (``hmer_data.lerobot``)."""
+
+from hmer_data.lerobot import HmerEnv  # noqa: F401  (registration happens on import)
