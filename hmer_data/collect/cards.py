@@ -42,6 +42,7 @@ from hmer_data.keys import (
     NAV_GOAL_NAMES,
     NAV_MODE_NAMES,
     OBS_CLEARANCE,
+    OBS_ENV_STATE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
@@ -192,6 +193,8 @@ FEATURE_DOCS = {
     OBS_POSE_ERROR_FILTERED: "the pose error low-pass filtered while the load is on the forks (zeros otherwise)",
     OBS_PLACE_MEMORY: "what the placer remembers: distance backed out since the release",
     OBS_TARGET: "the perceived pallet (camera bearing + LiDAR face fit, averaged on the map) relative to the seated pose",
+    OBS_ENV_STATE: "the record's other fields (neither ego state nor image) concatenated, each entry named `<field>.<name>`: "
+    "what LeRobot's ACT and Diffusion read besides observation.state and the images",
     ACTION: "normalised action the env executed",
     NEXT_REWARD: "reward of this step's result",
     NEXT_EXPERT_REWARDS: "all three experts' rewards of this step's result (info['rewards'])",
@@ -228,7 +231,7 @@ WHAT = {
 
 
 def _names_doc(key: str, names: list[str] | None) -> str:
-    if not names or key in (OBS_LIDAR, OBS_IMAGE_FRONT):
+    if not names or key in (OBS_LIDAR, OBS_IMAGE_FRONT, OBS_ENV_STATE):
         return ""
     units = NAME_UNITS.get(key, {})
     parts = []
@@ -256,6 +259,8 @@ def card_body(name: str, repo_id: str, features: dict[str, dict[str, Any]], prov
     rate = s.get("success_rate")
     reasons = ", ".join(f"{k}: {v}" for k, v in sorted(s.get("failure_reasons", {}).items())) or "none"
     folder = name
+    # Without video nothing is decoded: naming pyav skips LeRobot's noisy torchcodec probe (README).
+    backend = "" if any(ft["dtype"] == "video" for ft in features.values()) else ', video_backend="pyav"'
     lines = [
         f"**{repo_id}** ({name}). " + WHAT.get(name, ""),
         "",
@@ -307,11 +312,17 @@ def card_body(name: str, repo_id: str, features: dict[str, dict[str, Any]], prov
         "```python",
         "from lerobot.datasets.lerobot_dataset import LeRobotDataset",
         "",
-        f'ds = LeRobotDataset("{repo_id}", root="path/to/{folder}")  # no network needed',
+        f'ds = LeRobotDataset("{repo_id}", root="path/to/{folder}"{backend})  # no network needed',
         "frame = ds[0]",
         "```",
         "",
-        "Named indices come from `hmer_data.keys` (e.g. `STATE_NAMES`); `ds.meta.features[key]['names']` lists them too.",
+        "Named indices come from `hmer_data.keys` (e.g. `STATE_NAMES`); `ds.meta.features[key]['names']` lists them too."
+        + (
+            ""
+            if backend == ""
+            else " The dataset holds no video: `video_backend=\"pyav\"` only skips LeRobot's probe for torchcodec, which logs "
+            "its whole loading traceback where FFmpeg's libraries are missing."
+        ),
     ]
     return "\n".join(lines)
 
