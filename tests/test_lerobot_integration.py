@@ -250,7 +250,6 @@ def test_lerobot_eval_of_act_in_hmer_writes_the_episodes_success(tiny_act_place,
     assert PROBE not in run.stdout + run.stderr
 
 
-@pytest.mark.slow
 def test_lerobot_train_act_on_pick_with_images(bc_run, tmp_path):
     out = tmp_path / "pick"
     ckpt = _check_trained(_train(bc_run / "pick", "act", out), out, "pick")

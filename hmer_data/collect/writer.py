@@ -38,7 +38,8 @@ from hmer_data.collect.features import (
 )
 from hmer_data.collect.recorder import Trajectory
 from hmer_data.collect.upstream import fast_embed
-from hmer_data.keys import ACTION, EXPERTS, OBS_IMAGE_FRONT, Expert
+from hmer_data.keys import ACTION, EXPERTS, OBS_ENV_STATE, OBS_IMAGE_FRONT, Expert
+from hmer_data.planner.pipeline import environment_state
 from hmer_data.progress import quiet_library_bars
 
 logger = logging.getLogger(__name__)
@@ -123,6 +124,7 @@ def phase_episodes(traj: Trajectory, trajectory_index: int, frame_offset: int):
         for t in range(seg.start, seg.stop):
             last = t == seg.stop - 1
             frame: dict[str, Any] = dict(traj.inputs[t])
+            frame[OBS_ENV_STATE] = environment_state(seg.expert, frame)
             if seg.expert == Expert.PICK:
                 frame[IMAGE_RENDERED] = _b(traj.image_rendered[t])
             frame.update(

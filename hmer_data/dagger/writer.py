@@ -42,7 +42,8 @@ from hmer_data.collect.features import (
 )
 from hmer_data.collect.upstream import fast_embed
 from hmer_data.dagger.rollout import DaggerEpisode
-from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, Expert
+from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, OBS_ENV_STATE, Expert
+from hmer_data.planner.pipeline import environment_state
 
 DAGGER_ROUND = "dagger_round"
 EXECUTED_BY = "executed_by"
@@ -72,6 +73,7 @@ def episode_frames(ep: DaggerEpisode, round_index: int, trajectory_index: int):
     for t in range(ep.steps):
         last = t == ep.steps - 1
         frame: dict[str, Any] = dict(ep.records[t])
+        frame[OBS_ENV_STATE] = environment_state(expert, frame)
         if expert == Expert.PICK:
             frame[IMAGE_RENDERED] = np.array([ep.image_rendered[t]])
         frame.update(

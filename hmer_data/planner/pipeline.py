@@ -47,7 +47,6 @@ from hmer_data.keys import (
     NAV_GOAL_NAMES,
     NAV_MODE_NAMES,
     OBS_CLEARANCE,
-    OBS_ENV_STATE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
@@ -347,7 +346,5 @@ def environment_state(expert: Expert, record: dict[str, np.ndarray]) -> np.ndarr
 
 
 def stored(expert: Expert, record: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """A record as the phase dataset stores it (copies), with its ``environment_state``."""
-    out = {k: np.array(record[k], copy=True) for k in RECORD_KEYS[Expert(expert)]}
-    out[OBS_ENV_STATE] = environment_state(expert, out)
-    return out
+    """A record as the phase dataset stores it (copies); the writers add its ``environment_state``."""
+    return {k: np.array(record[k], copy=True) for k in RECORD_KEYS[Expert(expert)]}
