@@ -207,6 +207,21 @@ def test_a_resumed_run_counts_the_successes_it_already_holds(reference_run, tmp_
     assert lines and f"{N_REF}/{N_REF}" in lines[0], lines  # the bar starts at the reused successes, not at 0
 
 
+def test_a_run_recorded_with_other_columns_is_not_resumed(tmp_path):
+    """Shards with other features could not be merged into one dataset: the resume is refused up front."""
+    from hmer_data.collect.run import RUN_FILE, prepare_out
+
+    out = tmp_path / "run"
+    prepare_out(_cfg(out, trajectories=2))
+    doc = json.loads((out / RUN_FILE).read_text())
+    assert doc["fingerprint"]["features"] == _cfg(out).features_hash()
+    doc["fingerprint"]["features"] = "recorded-before"  # as a run from before a column was added
+    (out / RUN_FILE).write_text(json.dumps(doc))
+    with pytest.raises(ConfigError, match="features"):
+        prepare_out(_cfg(out, trajectories=2, resume=True))
+    assert _cfg(out, full_images=True).features_hash() != _cfg(out).features_hash()
+
+
 def test_bad_config_values_are_refused(tmp_path):
     from hmer_data.collect.cli import main
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -143,7 +144,21 @@ class CollectConfig:
             "env_id": ENV_ID,
             "env_version": ENV_VERSION,
             "model_hash": model_hash(),
+            "features": self.features_hash(),
         }
+
+    def features_hash(self) -> str:
+        """SHA-256 of the four datasets' feature specs.
+
+        A run recorded with other columns cannot be resumed into one dataset: LeRobot's merge needs
+        every shard's features to agree.
+        """
+        import hashlib
+
+        from hmer_data.collect.features import DATASETS, features_for
+
+        specs = {name: features_for(name, images=self.full_images, video=self.video) for name in DATASETS}
+        return hashlib.sha256(json.dumps(specs, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 @dataclass
