@@ -37,16 +37,9 @@ from hmer_data.collect.features import TASKS
 from hmer_data.envs.forklift_env import ForkliftWarehouseEnv
 from hmer_data.eval.subtasks import MAX_STEPS, subtask_goal, subtask_outcome
 from hmer_data.keys import (
-    GOAL_NAMES,
-    IMAGE_SHAPE,
-    LIDAR_BEAMS,
     OBS_ENV_STATE,
-    OBS_GOAL,
     OBS_IMAGE_FRONT,
-    OBS_LIDAR,
-    OBS_POSE_ERROR,
     OBS_STATE,
-    POSE_ERROR_NAMES,
     STATE_NAMES,
     Expert,
     index,
@@ -54,6 +47,7 @@ from hmer_data.keys import (
 from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS, environment_state, make_pipeline
 from hmer_data.planner.runner import skill_obs
 from hmer_data.planner.skill import SkillStatus
+from hmer_data.policies.policy import FLAT, INPUTS
 from hmer_data.policies.skill import LearnedSkillConfig
 from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
@@ -64,13 +58,7 @@ _V = index(STATE_NAMES, "v")
 
 # Our feature keys under the names preprocess_observation maps back onto them (module docstring).
 AGENT_POS, PIXELS, ENV_STATE = "agent_pos", "pixels", "environment_state"
-FULL_KEYS: dict[str, tuple[int, ...]] = {
-    OBS_LIDAR: (LIDAR_BEAMS,),
-    OBS_STATE: (len(STATE_NAMES),),
-    OBS_GOAL: (len(GOAL_NAMES),),
-    OBS_POSE_ERROR: (len(POSE_ERROR_NAMES),),
-    OBS_IMAGE_FRONT: IMAGE_SHAPE,
-}
+FULL_KEYS: dict[str, tuple[int, ...]] = INPUTS[FLAT]  # the raw observations of full, as our Flat policy reads them
 
 
 def input_keys(task: str) -> dict[str, tuple[int, ...]]:
