@@ -249,6 +249,18 @@ class ForkliftWarehouseEnv(gym.Env):
         """Render the fork camera from the next observation on (the planner asks while picking)."""
         self._camera_requested = enabled or self.cfg.camera_always
 
+    @property
+    def camera_requested(self) -> bool:
+        """Whether the next observation renders the fork camera.
+
+        Settable, as ``request_camera``, so a vector env's ``set_attr`` can ask per sub-environment.
+        """
+        return self._camera_requested
+
+    @camera_requested.setter
+    def camera_requested(self, enabled: bool) -> None:
+        self.request_camera(bool(enabled))
+
     # -- scenario ---------------------------------------------------------------------------------
     def _sample_scenario(self, task: str) -> Scenario:
         rng, dr, lay = self.np_random, self.cfg.randomization, self.layout

@@ -26,9 +26,15 @@ class EvalConfig:
 
     method: Annotated[list[str], tyro.conf.arg(aliases=["-m"])] = field(default_factory=lambda: ["rule-based-fsm"])
     """One or more methods: rule-based (sequential heuristics, the paper's row), rule-based-fsm (heuristics under the
-    planner), hbc (BC experts under the planner), flat-bc (one BC policy over all sensors, no planner)."""
+    planner), hbc (BC experts under the planner), flat-bc (one BC policy over all sensors, no planner), hmer (PPO-fine-tuned
+    experts under the planner), hrl (experts trained by PPO from scratch, under the planner), seq-hybrid (fine-tuned
+    experts in the fixed sequence, no recovery)."""
     checkpoints: Path | None = None
-    """hbc / flat-bc: folder of hmer-train-bc outputs, DIR/{nav,pick,place}/best and DIR/flat/best."""
+    """The learned methods' experts: hbc, flat-bc: hmer-train-bc outputs (DIR/{nav,pick,place}/best, DIR/flat/best);
+    hmer, hrl, seq-hybrid: a step folder of hmer-finetune (DIR/step-N)."""
+    checkpoints_of: dict[str, Path] = field(default_factory=dict)
+    """Per-method folders overriding --checkpoints, to compare learned methods on the same scenarios:
+    `--checkpoints-of hbc BC_DIR hmer FT_DIR/step-N`."""
     episodes: int = 500
     """Scenarios per method (the paper uses 500)."""
     seed: int = 0
@@ -49,19 +55,26 @@ class EvalConfig:
     rerun_episodes: int = 3
     """Episodes per method logged by --rerun (the first scenarios)."""
 
+    def checkpoints_for(self, method: str) -> Path | None:
+        return self.checkpoints_of.get(method, self.checkpoints)
+
     def __post_init__(self) -> None:
         for m in self.method:
             if m not in AVAILABLE:
                 raise ValueError(f"unknown method {m!r}; available: {', '.join(AVAILABLE)}")
-        if any(m in LEARNED for m in self.method):
-            if self.checkpoints is None:
-                raise ValueError("hbc and flat-bc need --checkpoints (a folder of hmer-train-bc outputs)")
-            from hmer_data.policies.skill import policy_dir
+        unknown = set(self.checkpoints_of) - set(self.method)
+        if unknown:
+            raise ValueError(f"--checkpoints-of names methods not in --method: {sorted(unknown)}")
+        from hmer_data.policies.skill import policy_dir
 
+        for m in [m for m in self.method if m in LEARNED]:
+            d = self.checkpoints_for(m)
+            if d is None:
+                raise ValueError(f"{m} needs --checkpoints (or --checkpoints-of {m} DIR)")
             # Checked here: a policy missing inside a worker process would only surface as a hang.
-            for kind in [k for m in self.method if m in LEARNED for k in (("nav", "pick", "place") if m == "hbc" else ("flat",))]:
+            for kind in ("flat",) if m == "flat-bc" else ("nav", "pick", "place"):
                 try:
-                    policy_dir(self.checkpoints, kind)
+                    policy_dir(d, kind)
                 except FileNotFoundError as e:
                     raise ValueError(str(e)) from None
         if len(set(self.method)) != len(self.method):
@@ -101,7 +114,7 @@ def run(cfg: EvalConfig) -> dict:
                 seeds,
                 cfg.workers,
                 progress=cfg.progress,
-                checkpoints=None if cfg.checkpoints is None else str(cfg.checkpoints),
+                checkpoints=None if cfg.checkpoints_for(m) is None else str(cfg.checkpoints_for(m)),
                 runner=None if live is None else live.runner(m),
             )
             for m in cfg.method

@@ -22,10 +22,15 @@ LABELS = {
     "rule-based-fsm": "Rule-Based + Semantic Planner (demonstrator)",
     "hbc": "HBC (BC experts under the Semantic Planner)",
     "flat-bc": "Flat-BC (one BC policy, no planner)",
+    "hmer": "HMER (PPO-fine-tuned experts under the Semantic Planner)",
+    "hrl": "HRL (experts trained by PPO from scratch, under the Semantic Planner)",
+    "seq-hybrid": "Seq-Hybrid (PPO-fine-tuned experts in fixed sequence, no recovery)",
 }
 
-# Methods that run learned policies need --checkpoints.
-LEARNED = ("hbc", "flat-bc")
+# Methods that run learned policies need --checkpoints: hbc, hmer and hrl are the same runtime (the
+# experts under the planner) on BC, hmer-finetune and hmer-finetune --from-scratch checkpoints.
+UNDER_PLANNER = ("hbc", "hmer", "hrl")
+LEARNED = (*UNDER_PLANNER, "seq-hybrid", "flat-bc")
 AVAILABLE = (*RULE_BASED_METHODS, *LEARNED)
 
 
@@ -41,8 +46,10 @@ def make_planner(method: str, env_cfg: EnvConfig, checkpoints: str | Path | None
         from hmer_data.policies.skill import FlatController, learned_skills, load_policy
 
         torch.set_num_threads(1)  # one episode per process; the networks are small
-        if method == "hbc":
+        if method in UNDER_PLANNER:
             return SemanticTaskPlanner(learned_skills(checkpoints, env_cfg), env_cfg, PlannerConfig(mode="fsm"))  # type: ignore[arg-type]
+        if method == "seq-hybrid":
+            return SemanticTaskPlanner(learned_skills(checkpoints, env_cfg), env_cfg, PlannerConfig(mode="sequential"))  # type: ignore[arg-type]
         return FlatController(load_policy(checkpoints, "flat"))
     raise ValueError(f"unknown or not yet available method {method!r}; available: {', '.join(AVAILABLE)}")
 

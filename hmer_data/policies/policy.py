@@ -262,6 +262,12 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         self.log_std_param = nn.Parameter(torch.full((len(self.continuous),), float(config["log_std_init"])))
         self.feature_dim = feat
 
+    def update_config(self, **changes: Any) -> None:
+        """Change options in the config, and in what ``save`` writes (the hub mixin keeps its own copy)."""
+        self.config.update(changes)
+        if isinstance(self._hub_mixin_config, dict):
+            self._hub_mixin_config.update(changes)
+
     # -- normalisation ------------------------------------------------------------------------------
     def set_normalisation(self, stats: dict[str, dict[str, Any]]) -> None:
         """Set the low-dimensional inputs' mean/std from LeRobot-style stats (``meta/stats.json``)."""
@@ -318,7 +324,12 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         return self.actor(f), self.critic(f).squeeze(-1)
 
     def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[HybridDistribution, torch.Tensor]:
-        out, value = self(obs)
+        f = self.features(obs)
+        return self.distribution_from_features(f), self.critic(f).squeeze(-1)
+
+    def distribution_from_features(self, f: torch.Tensor) -> HybridDistribution:
+        """The actor's distribution on encoder features ``f`` (PPO detaches them for the critic)."""
+        out = self.actor(f)
         nc, k = len(self.continuous), self.n_bins
         std = self.log_std.exp()
         if k:
@@ -330,7 +341,7 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         for n in self.n_logits:
             cats.append(Categorical(logits=out[..., i : i + n]))
             i += n
-        return HybridDistribution(cont, cats, self.cont_index, self._disc), value
+        return HybridDistribution(cont, cats, self.cont_index, self._disc)
 
     def act(self, obs: dict[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
         """Env actions ``[B, 4]``: the mode (deterministic) or a sample; unowned columns at ``HOLD_ACTION``.

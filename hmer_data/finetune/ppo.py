@@ -1,0 +1,210 @@
+"""The PPO update of one expert, and what a BC warm start needs around it.
+
+The loss is PPO's clipped surrogate on the expert's joint log-probability (the Gaussian's plus each
+discrete head's, ``HybridDistribution``), a value loss and an entropy bonus (paper Table I: clip 0.2,
+value 0.5, entropy 0.01). Around it, the choices that BC-then-RL work found necessary so that the
+first updates do not wreck a policy that already works:
+
+- **critic warm-up**: for the first updates only the critic head learns (the actor's learning rate
+  is 0 and its loss is not applied), because advantages from a random critic are noise that the
+  actor would follow;
+- **actor learning-rate ramp** from 0 to ``lr`` over ``actor_ramp_updates`` after the warm-up;
+- **the critic learns on detached features** when warm-started (``value_grad_to_encoder=False``):
+  the encoder is shared with the actor, and value gradients through it move the BC actor's features;
+- **target KL**: an update stops its epochs once the approximate KL to the rollout policy exceeds
+  ``target_kl``; **gradient clipping** at ``max_grad_norm``;
+- observation normalisation stays at BC's statistics (buffers, never trained) and the initial std is
+  small (``init_std``), never 1: noise that BC's precise experts never met fails them (``PPOConfig``).
+
+Rewards are scaled per expert by the running std of its discounted return (no mean shift, which
+would change what an episode's end is worth): :class:`ReturnScaler`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from hmer_data.policies.policy import ExpertPolicy
+
+
+@dataclass
+class PPOConfig:
+    """PPO hyper-parameters (paper Table I) and the warm-start safeguards."""
+
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    entropy_coef: float = 0.01
+    value_coef: float = 0.5
+    lr: float = 1e-4
+    epochs: int = 10
+    """Passes over each update's transitions."""
+    minibatch_size: int = 256
+    max_grad_norm: float = 0.5
+    target_kl: float | None = 0.02
+    """Stop an update's epochs when the approximate KL to the rollout policy exceeds this (None: never)."""
+    critic_warmup_updates: int = 5
+    """Updates at the start in which only the critic learns (0 from scratch)."""
+    actor_ramp_updates: int = 10
+    """Updates over which the actor's learning rate ramps from 0 to lr, after the warm-up."""
+    value_grad_to_encoder: bool = False
+    """Let the value loss train the shared encoder (from scratch yes; warm-started no, see the module doc)."""
+    normalize_advantages: bool = True
+    init_std: float | None = 0.05
+    """Std of the continuous actions at a warm start (None: the checkpoint's own). BC's std sits at
+    its floor (0.135), far above BC's error; sampled at it, the BC placer succeeded in 6 of 16
+    stochastic episodes against 100% by its mode (0.05: 10 of 14; 0.02: 13 of 14)."""
+    min_std: float = 0.01
+    """Floor of the std during PPO (the policy's ``log_std_min``)."""
+
+
+def set_std(policy: ExpertPolicy, std: float | None, min_std: float) -> None:
+    """Set the continuous actions' std (None: keep it) and its floor, in the policy and its saved config."""
+    policy.update_config(log_std_min=math.log(min_std))
+    if std is not None:
+        with torch.no_grad():
+            policy.log_std_param.fill_(math.log(std))
+
+
+def param_groups(policy: ExpertPolicy) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
+    """The actor's parameters (encoder, actor head, log-std) and the critic head's."""
+    critic = list(policy.critic.parameters())
+    ids = {id(p) for p in critic}
+    return [p for p in policy.parameters() if id(p) not in ids], critic
+
+
+def make_optimizer(policy: ExpertPolicy, cfg: PPOConfig) -> torch.optim.Adam:
+    actor, critic = param_groups(policy)
+    return torch.optim.Adam([{"params": actor, "lr": cfg.lr, "name": "actor"}, {"params": critic, "lr": cfg.lr, "name": "critic"}], eps=1e-5)
+
+
+def actor_lr_scale(update: int, cfg: PPOConfig) -> float:
+    """The actor's share of ``lr`` at ``update`` (0-based): 0 during warm-up, then a linear ramp to 1."""
+    k = update - cfg.critic_warmup_updates
+    if k < 0:
+        return 0.0
+    return 1.0 if cfg.actor_ramp_updates <= 0 else min(1.0, (k + 1) / cfg.actor_ramp_updates)
+
+
+def _value(policy: ExpertPolicy, obs: dict[str, torch.Tensor], detach: bool) -> tuple[Any, torch.Tensor]:
+    f = policy.features(obs)
+    dist = policy.distribution_from_features(f)
+    return dist, policy.critic(f.detach() if detach else f).squeeze(-1)
+
+
+def ppo_losses(policy: ExpertPolicy, batch: dict[str, Any], cfg: PPOConfig) -> dict[str, torch.Tensor]:
+    """The clipped surrogate, value and entropy losses on ``batch`` (and diagnostics).
+
+    ``batch``: ``obs`` (feature key -> tensor), ``actions`` [B, 4] env actions as sampled,
+    ``log_probs``, ``advantages``, ``returns`` [B].
+    """
+    dist, value = _value(policy, batch["obs"], detach=not cfg.value_grad_to_encoder)
+    logp = dist.log_prob(batch["actions"])
+    log_ratio = logp - batch["log_probs"]
+    ratio = log_ratio.exp()
+    adv = batch["advantages"]
+    if cfg.normalize_advantages and adv.numel() > 1:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    surrogate = torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv)
+    entropy = dist.entropy().mean()
+    with torch.no_grad():
+        approx_kl = ((ratio - 1) - log_ratio).mean()  # k3 estimator, >= 0
+        clip_frac = ((ratio - 1).abs() > cfg.clip).float().mean()
+    return {
+        "policy": -surrogate.mean(),
+        "value": 0.5 * (value - batch["returns"]).pow(2).mean(),
+        "entropy": entropy,
+        "approx_kl": approx_kl,
+        "clip_frac": clip_frac,
+    }
+
+
+def _minibatch(batch: dict[str, Any], idx: torch.Tensor) -> dict[str, Any]:
+    out = {k: v[idx] for k, v in batch.items() if k != "obs"}
+    out["obs"] = {k: v[idx] for k, v in batch["obs"].items()}
+    return out
+
+
+def ppo_update(
+    policy: ExpertPolicy, opt: torch.optim.Optimizer, batch: dict[str, Any], cfg: PPOConfig, update: int, generator: torch.Generator
+) -> dict[str, float]:
+    """Epochs of minibatch PPO on one expert's transitions; the mean losses, KL and clip fraction."""
+    scale = actor_lr_scale(update, cfg)
+    train_actor = scale > 0
+    for g in opt.param_groups:
+        g["lr"] = cfg.lr * (scale if g["name"] == "actor" else 1.0)
+    n = len(batch["returns"])
+    stats: dict[str, list[float]] = {"policy": [], "value": [], "entropy": [], "approx_kl": [], "clip_frac": []}
+    epochs_done = 0
+    policy.train()
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(n, generator=generator)
+        stop = False
+        for i in range(0, n, cfg.minibatch_size):
+            mb = _minibatch(batch, perm[i : i + cfg.minibatch_size])
+            losses = ppo_losses(policy, mb, cfg)
+            loss = cfg.value_coef * losses["value"]
+            if train_actor:
+                loss = loss + losses["policy"] - cfg.entropy_coef * losses["entropy"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+            opt.step()
+            for k in stats:
+                stats[k].append(float(losses[k].detach()))
+            if train_actor and cfg.target_kl is not None and float(losses["approx_kl"]) > 1.5 * cfg.target_kl:
+                stop = True
+                break
+        epochs_done += 1
+        if stop:
+            break
+    policy.eval()
+    with torch.no_grad():
+        v = torch.cat([_value(policy, _minibatch(batch, torch.arange(i, min(i + 1024, n)))["obs"], True)[1] for i in range(0, n, 1024)])
+    ret = batch["returns"]
+    var = float(ret.var()) if n > 1 else 0.0
+    explained = float("nan") if var == 0 else 1.0 - float((ret - v).var()) / var
+    out = {k: float(np.mean(s)) if s else float("nan") for k, s in stats.items()}
+    out.update(epochs=float(epochs_done), explained_variance=explained, actor_lr=cfg.lr * scale, transitions=float(n))
+    return out
+
+
+class ReturnScaler:
+    """Divides one expert's rewards by the running std of its discounted return (no mean shift).
+
+    Each env keeps its own running return (``ret``), zeroed where the expert's segment ends.
+    """
+
+    def __init__(self, num_envs: int, gamma: float, eps: float = 1e-8):
+        self.gamma, self.eps = gamma, eps
+        self.ret = np.zeros(num_envs)
+        self.count, self.mean, self.m2 = 0, 0.0, 0.0
+
+    def _push(self, x: float) -> None:
+        self.count += 1
+        d = x - self.mean
+        self.mean += d / self.count
+        self.m2 += d * (x - self.mean)
+
+    @property
+    def std(self) -> float:
+        return float(np.sqrt(self.m2 / self.count)) if self.count > 1 else 1.0
+
+    def scale(self, env: int, reward: float) -> float:
+        """``reward`` divided by the running std of the return (the caller zeroes ``ret[env]`` where a segment ends)."""
+        self.ret[env] = self.ret[env] * self.gamma + reward
+        self._push(float(self.ret[env]))
+        return reward / max(self.std, self.eps)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"ret": self.ret.tolist(), "count": self.count, "mean": self.mean, "m2": self.m2}
+
+    def load_state_dict(self, s: dict[str, Any]) -> None:
+        self.ret = np.asarray(s["ret"], dtype=np.float64)
+        self.count, self.mean, self.m2 = int(s["count"]), float(s["mean"]), float(s["m2"])

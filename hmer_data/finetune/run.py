@@ -1,0 +1,379 @@
+"""``hmer-finetune``: PPO fine-tuning of BC experts (the paper's HMER) or training from scratch (HRL).
+
+    hmer-finetune --checkpoints BC_DIR --experts nav pick place --tasks full --steps 200000 --out DIR
+
+Each update collects ``--rollout-steps`` environment steps (all sub-environments together) with the
+current experts, sampling, then updates every trained expert by PPO on its own transitions only
+(``finetune.rollout``, ``finetune.ppo``). Every ``--eval-every`` steps the experts are saved to
+``DIR/step-NNNNNNNN/<expert>/`` (the ``hmer-train-bc`` format: ``hmer-eval --checkpoints`` and
+``hmer-finetune --checkpoints`` load it) and evaluated by their mode on fixed tuning seeds: the
+full task under the planner (``hmer-eval``'s HBC runner) and each sub-task in ``--tasks`` alone
+(``eval.subtasks``). The first evaluation is the starting point's (step 0).
+
+Writes ``updates.csv`` (per update and expert: losses, KL, clip fraction, explained variance,
+epochs done, returns), ``evals.csv`` and ``curves.png`` (success against environment steps),
+``config.json`` (the resolved config and provenance) and ``resume.pt``. Episodes start afresh at
+every evaluation, so ``--resume`` continues from the last one exactly as an uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hmer_data.finetune.ppo import PPOConfig, make_optimizer, ppo_update, set_std
+from hmer_data.finetune.rollout import TASKS
+from hmer_data.keys import Expert
+from hmer_data.policies.policy import ExpertPolicy, policy_config
+from hmer_data.progress import progress
+from hmer_data.provenance import provenance, refuse_nonempty
+from hmer_data.seeds import COLLECTION, tuning_seeds
+
+EXPERTS = tuple(e.value for e in Expert)
+TRAINING_SEEDS_START = COLLECTION.start + 500_000
+"""PPO's scenarios: the collection range's upper half (demonstrations use its first seeds), never a
+tuning or evaluation seed."""
+
+
+UPDATE_STATS = ("policy", "value", "entropy", "approx_kl", "clip_frac", "epochs", "explained_variance", "actor_lr", "transitions")
+"""The per-expert columns of ``updates.csv`` (``ppo.ppo_update``'s statistics)."""
+
+
+class FinetuneError(ValueError):
+    """Bad input to hmer-finetune (reported as a one-line error)."""
+
+
+@dataclass
+class FinetuneConfig:
+    """PPO on the experts, warm-started from BC (HMER) or from scratch (HRL)."""
+
+    checkpoints: Path
+    """BC experts (``hmer-train-bc`` outputs: DIR/nav, DIR/pick, DIR/place) or a step folder of an
+    earlier hmer-finetune run. From scratch, only their observation statistics are used."""
+    out: Path
+    """Output folder; refused if it exists and is not empty, unless --force or --resume."""
+    experts: tuple[str, ...] = EXPERTS
+    """The experts PPO trains; the others act by their mode."""
+    tasks: tuple[str, ...] = ("full",)
+    """Where the experts act: full (the whole task under the Semantic Task Planner) and/or the
+    sub-task resets nav, pick, place; sub-environment i runs tasks[i % len(tasks)]."""
+    steps: int = 200_000
+    """Environment steps in all (every sub-environment's steps count)."""
+    envs: int = 2
+    """Sub-environments (one process each; the paper used 32)."""
+    rollout_steps: int = 2048
+    """Environment steps per update, all sub-environments together (paper Table I: batch 2048)."""
+    from_scratch: bool = False
+    """Fresh networks (the paper's HRL): no critic warm-up or actor ramp, value gradients train the encoder."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    eval_every: int = 20_480
+    """Environment steps between evaluations (and checkpoints; rounded up to whole updates)."""
+    eval_episodes: int = 20
+    """Tuning seeds per evaluated task."""
+    eval_workers: int = 2
+    seed: int = 0
+    threads: int = 1
+    """Torch CPU threads (as hmer-train-bc: one by default on a small shared machine)."""
+    device: str = "auto"
+    """Where the PPO updates run: auto (cuda if available), cpu or cuda. Rollouts run on the CPU."""
+    force: bool = False
+    resume: bool = False
+    """Continue the run in --out from its last evaluation (the same settings; --steps may grow)."""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.experts = tuple(self.experts)
+        self.tasks = tuple(self.tasks)
+        bad = [e for e in self.experts if e not in EXPERTS]
+        if bad or not self.experts:
+            raise FinetuneError(f"--experts must be some of {', '.join(EXPERTS)}, got {list(self.experts)}")
+        bad = [t for t in self.tasks if t not in TASKS]
+        if bad or not self.tasks:
+            raise FinetuneError(f"--tasks must be some of {', '.join(TASKS)}, got {list(self.tasks)}")
+        acting = {"nav": {"nav"}, "pick": {"pick"}, "place": {"place"}, "full": set(EXPERTS)}
+        idle = set(self.experts) - set().union(*(acting[t] for t in self.tasks))
+        if idle:
+            raise FinetuneError(f"--experts {sorted(idle)} never act in --tasks {list(self.tasks)}")
+        if min(self.steps, self.envs, self.rollout_steps, self.eval_every, self.eval_episodes) <= 0:
+            raise FinetuneError("--steps, --envs, --rollout-steps, --eval-every and --eval-episodes must be positive")
+        if self.rollout_steps % self.envs:
+            raise FinetuneError(f"--rollout-steps ({self.rollout_steps}) must be a multiple of --envs ({self.envs})")
+        if self.from_scratch:
+            self.ppo = replace(self.ppo, critic_warmup_updates=0, actor_ramp_updates=0, value_grad_to_encoder=True)
+
+    @property
+    def updates_per_eval(self) -> int:
+        return max(1, math.ceil(self.eval_every / self.rollout_steps))
+
+    @property
+    def total_updates(self) -> int:
+        return max(1, math.ceil(self.steps / self.rollout_steps))
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def load_start(cfg: FinetuneConfig) -> dict[str, ExpertPolicy]:
+    """The three experts to start from: the BC checkpoints, or fresh networks with their statistics."""
+    from hmer_data.policies.skill import load_policy
+
+    try:
+        bc = {e: load_policy(cfg.checkpoints, e) for e in EXPERTS}
+    except FileNotFoundError as e:
+        raise FinetuneError(str(e)) from None
+    if not cfg.from_scratch:
+        for e in cfg.experts:
+            set_std(bc[e], cfg.ppo.init_std, cfg.ppo.min_std)
+        return bc
+    torch.manual_seed(cfg.seed)
+    out = {}
+    for e in EXPERTS:
+        if e not in cfg.experts:
+            out[e] = bc[e]
+            continue
+        p = ExpertPolicy(policy_config(e, vector_embed=bc[e].config.get("vector_embed")))
+        p.set_normalisation(bc[e].normalisation())
+        set_std(p, None, cfg.ppo.min_std)
+        p.eval()
+        out[e] = p
+    return out
+
+
+class SeedStream:
+    """The run's scenario seeds in the order episodes start; its position is saved for --resume."""
+
+    def __init__(self, seed: int, position: int = 0):
+        self.start = TRAINING_SEEDS_START + 100_000 * seed
+        self.position = position
+
+    def __iter__(self) -> SeedStream:
+        return self
+
+    def __next__(self) -> int:
+        s = self.start + self.position
+        self.position += 1
+        if s >= COLLECTION.stop:
+            raise FinetuneError("the training seed range is exhausted; use another --seed")
+        return s
+
+
+def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
+    """Success of the experts (by their mode) on tuning seeds: the full task and each sub-task in --tasks."""
+    from hmer_data.eval import subtasks
+    from hmer_data.eval.evaluate import run_method
+
+    seeds = tuning_seeds(cfg.eval_episodes)
+    out: dict[str, float] = {}
+    if "full" in cfg.tasks:
+        res = run_method("hbc", seeds, cfg.eval_workers, progress=False, checkpoints=str(step_dir))
+        out["full"] = float(np.mean([r.success for r in res]))
+        out["full_collision"] = float(np.mean([r.collision for r in res]))
+    sub = tuple(t for t in cfg.tasks if t != "full")
+    if sub:
+        res = subtasks.run("bc", seeds, str(step_dir), cfg.eval_workers, sub)
+        for t in sub:
+            rs = [r for r in res if r["task"] == t]
+            out[t] = float(np.mean([r["success"] for r in rs]))
+            out[f"{t}_collision"] = float(np.mean([r["collision"] for r in rs]))
+    return out
+
+
+def _save_step(step_dir: Path, policies: dict[str, ExpertPolicy], cfg: FinetuneConfig, step: int) -> None:
+    tmp = step_dir.with_name(step_dir.name + ".tmp")
+    if tmp.exists():
+        import shutil
+
+        shutil.rmtree(tmp)
+    for e, p in policies.items():
+        p.save(tmp / e, provenance=provenance({"finetune_step": step, "trained": e in cfg.experts, "source": str(cfg.checkpoints)}))
+    tmp.rename(step_dir)
+
+
+def _plot(evals: list[dict[str, Any]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for t in TASKS:
+        if evals and t in evals[0]:
+            ax.plot([r["step"] for r in evals], [100 * r[t] for r in evals], marker="o", label=t)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success on tuning seeds [%]")
+    ax.set_ylim(-2, 102)
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
+
+
+def _truncate_updates(path: Path, updates: int) -> None:
+    """Drop ``updates.csv`` rows of updates after the last checkpoint (a resumed run redoes them)."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["update"]) < updates]
+    if rows:
+        _write_csv(path, rows)
+    else:
+        path.unlink()
+
+
+def _append_csv(path: Path, row: dict[str, Any]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+def _update_experts(r, cfg: FinetuneConfig, policies, learners, optims, update: int, gen, device) -> dict[str, Any]:
+    """One PPO update of every trained expert on its own transitions of rollout ``r``; the CSV columns."""
+    row: dict[str, Any] = {}
+    for e in cfg.experts:
+        batch = r.batch(e, learners[e], cfg.ppo.gamma, cfg.ppo.gae_lambda, device)
+        stats = dict.fromkeys(UPDATE_STATS, float("nan"))
+        if batch is not None:
+            stats = ppo_update(learners[e], optims[e], batch, cfg.ppo, update, gen)
+        if learners[e] is not policies[e]:
+            policies[e].load_state_dict(learners[e].state_dict())
+        row.update({f"{e}_{k}": v for k, v in stats.items()})
+        rets = [ep.returns[e] for ep in r.episodes if e in ep.returns]
+        row[f"{e}_episode_return"] = float(np.mean(rets)) if rets else float("nan")
+    return row
+
+
+def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
+    """Run PPO as ``cfg`` says; returns the summary (also in ``DIR/summary.json``)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from gymnasium.vector import AutoresetMode
+
+    import hmer_data.envs  # noqa: F401 - registers the env
+    from hmer_data.envs.forklift_env import EnvConfig
+    from hmer_data.envs.vector import SharedMemoryVectorEnv
+    from hmer_data.finetune.rollout import RolloutRunner, env_fn
+
+    out = Path(cfg.out)
+    resume_path = out / "resume.pt"
+    if cfg.resume:
+        if not resume_path.is_file():
+            raise FileNotFoundError(f"--resume: no {resume_path}")
+    else:
+        refuse_nonempty(out, cfg.force)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    device = _device(cfg.device)
+
+    policies = load_start(cfg)
+    learners = {e: (copy.deepcopy(policies[e]).to(device) if device.type != "cpu" else policies[e]) for e in cfg.experts}
+    optims = {e: make_optimizer(learners[e], cfg.ppo) for e in cfg.experts}
+    gen = torch.Generator().manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    seeds = SeedStream(cfg.seed)
+    update, step = 0, 0
+    evals: list[dict[str, Any]] = []
+    resolved = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "provenance": provenance()}
+    if cfg.resume:
+        state = torch.load(resume_path, weights_only=False)
+        free = dict.fromkeys(("steps", "resume", "progress", "force"))
+        if state["config"]["config"] | free != resolved["config"] | free:
+            raise FinetuneError(f"--resume: the settings differ from the run in {out} (only --steps may change)")
+        for e in cfg.experts:
+            learners[e].load_state_dict(state["policies"][e])
+            policies[e].load_state_dict(state["policies"][e])
+            optims[e].load_state_dict(state["optimizers"][e])
+        gen.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        seeds.position, update, step, evals = state["seed_position"], state["update"], state["step"], state["evals"]
+        scalers_state = state["scalers"]
+        _truncate_updates(out / "updates.csv", update)
+    else:
+        (out / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
+        scalers_state = None
+
+    tasks = [cfg.tasks[i % len(cfg.tasks)] for i in range(cfg.envs)]
+    env_cfg = EnvConfig()
+    envs = SharedMemoryVectorEnv([env_fn(t) for t in tasks], autoreset_mode=AutoresetMode.DISABLED)
+    try:
+        runner = RolloutRunner(envs, tasks, policies, cfg.experts, env_cfg, seeds, cfg.ppo.gamma)
+        if scalers_state:
+            for e, s in scalers_state.items():
+                runner.scalers[e].load_state_dict(s)
+
+        def checkpoint() -> None:
+            step_dir = out / f"step-{step:08d}"
+            if not step_dir.exists():
+                _save_step(step_dir, policies, cfg, step)
+            row = {"step": step, "update": update, **evaluate(step_dir, cfg)}
+            evals.append(row)
+            _write_csv(out / "evals.csv", evals)
+            _plot(evals, out / "curves.png", f"PPO {'from scratch' if cfg.from_scratch else 'from BC'}: {', '.join(cfg.experts)}")
+            state = {
+                "config": resolved,
+                "policies": {e: learners[e].state_dict() for e in cfg.experts},
+                "optimizers": {e: optims[e].state_dict() for e in cfg.experts},
+                "scalers": {e: s.state_dict() for e, s in runner.scalers.items()},
+                "generator": gen.get_state(),
+                "torch_rng": torch.get_rng_state(),
+                "seed_position": seeds.position,
+                "update": update,
+                "step": step,
+                "evals": evals,
+            }
+            torch.save(state, resume_path.with_suffix(".tmp"))
+            resume_path.with_suffix(".tmp").replace(resume_path)
+
+        if not evals:
+            checkpoint()
+        bar = progress(cfg.total_updates * cfg.rollout_steps, desc="ppo", unit="step", disable=not cfg.progress, initial=step)
+        t0 = time.perf_counter()
+        runner.start()
+        while update < cfg.total_updates:
+            t_roll = time.perf_counter()
+            r = runner.collect(cfg.rollout_steps // cfg.envs)
+            t_upd = time.perf_counter()
+            step += r.env_steps
+            row: dict[str, Any] = {"update": update, "step": step, "rollout_s": t_upd - t_roll}
+            row |= _update_experts(r, cfg, policies, learners, optims, update, gen, device)
+            row["update_s"] = time.perf_counter() - t_upd
+            row["episodes"] = len(r.episodes)
+            row["episode_success"] = float(np.mean([ep.success for ep in r.episodes])) if r.episodes else float("nan")
+            _append_csv(out / "updates.csv", row)
+            update += 1
+            bar.update(r.env_steps)
+            bar.set_postfix(success=f"{row['episode_success']:.2f}", refresh=False)
+            if update % cfg.updates_per_eval == 0 or update == cfg.total_updates:
+                checkpoint()
+                runner.start()  # episodes restart at every checkpoint (so --resume equals an uninterrupted run)
+        bar.close()
+    finally:
+        envs.close()
+    summary = {"steps": step, "updates": update, "evals": evals, "train_s": time.perf_counter() - t0, "out": str(out)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary

@@ -1,0 +1,186 @@
+"""hmer-finetune: GAE, the PPO update, and short runs on the session's BC experts (``trained``)."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hmer_data.finetune.gae import gae
+from hmer_data.finetune.ppo import PPOConfig, make_optimizer, ppo_losses, ppo_update
+from hmer_data.policies.policy import INPUTS, ExpertPolicy, policy_config
+
+
+def test_gae_cuts_at_a_hand_over_and_bootstraps_a_truncation_by_hand():
+    # Five steps of one expert: a segment of two ending at a hand-over (bootstrapped from 7.0),
+    # then three ending at a truncation (bootstrapped from 9.0). gamma 0.9, lambda 0.8.
+    r = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    v = np.array([0.5, 0.4, 0.3, 0.2, 0.1])
+    nv = np.array([0.4, 7.0, 0.2, 0.1, 9.0])
+    end = np.array([False, True, False, False, True])
+    adv, ret = gae(r, v, nv, np.zeros(5, bool), end, gamma=0.9, lam=0.8)
+    # deltas: 0.86, 7.9, 2.88, 3.89, 13.0; A_t = delta_t + 0.72 A_{t+1} inside a segment
+    expected = np.array([0.86 + 0.72 * 7.9, 7.9, 2.88 + 0.72 * (3.89 + 0.72 * 13.0), 3.89 + 0.72 * 13.0, 13.0])
+    np.testing.assert_allclose(adv, expected, rtol=1e-6)
+    np.testing.assert_allclose(ret, expected + v, rtol=1e-6)
+    # The same stream terminated at the end: no bootstrap there, the rest unchanged.
+    term = np.array([False, False, False, False, True])
+    adv_t, _ = gae(r, v, nv, term, end, gamma=0.9, lam=0.8)
+    np.testing.assert_allclose(adv_t[4], 5.0 - 0.1, rtol=1e-6)
+    np.testing.assert_allclose(adv_t[2], 2.88 + 0.72 * (3.89 + 0.72 * 4.9), rtol=1e-6)
+    np.testing.assert_allclose(adv_t[:2], expected[:2], rtol=1e-6)
+
+
+def test_gae_refuses_a_stream_whose_last_segment_is_open():
+    with pytest.raises(ValueError, match="must end its segment"):
+        gae(np.ones(2), np.ones(2), np.ones(2), np.zeros(2, bool), np.zeros(2, bool), 0.99, 0.95)
+
+
+def _batch(policy: ExpertPolicy, n: int = 64, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    obs = {k: torch.randn((n, *s), generator=g) for k, s in INPUTS[policy.kind].items()}
+    with torch.no_grad():
+        dist, _ = policy.distribution(obs)
+        actions = dist.sample()
+        logp = dist.log_prob(actions)
+    return {"obs": obs, "actions": actions, "log_probs": logp, "advantages": torch.randn(n, generator=g), "returns": torch.randn(n, generator=g)}
+
+
+def _place_policy() -> ExpertPolicy:
+    torch.manual_seed(0)
+    return ExpertPolicy(policy_config("place")).eval()
+
+
+def _total(policy, batch, cfg):
+    losses = ppo_losses(policy, batch, cfg)
+    return float((losses["policy"] + cfg.value_coef * losses["value"] - cfg.entropy_coef * losses["entropy"]).detach())
+
+
+def test_a_ppo_update_on_a_fixed_batch_lowers_the_clipped_loss():
+    policy = _place_policy()
+    batch = _batch(policy)
+    cfg = PPOConfig(lr=1e-3, epochs=1, minibatch_size=64, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None)
+    before = _total(policy, batch, cfg)
+    ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
+    assert _total(policy, batch, cfg) < before
+
+
+def test_with_lr_zero_the_policy_is_unchanged():
+    policy = _place_policy()
+    batch = _batch(policy)
+    cfg = PPOConfig(lr=0.0, epochs=2, minibatch_size=16, critic_warmup_updates=0, actor_ramp_updates=0)
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
+    for k, v in policy.state_dict().items():
+        assert torch.equal(v, before[k]), k
+
+
+def test_during_critic_warm_up_only_the_critic_learns():
+    policy = _place_policy()
+    batch = _batch(policy)
+    cfg = PPOConfig(lr=1e-3, epochs=1, minibatch_size=64, critic_warmup_updates=2)
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=1, generator=torch.Generator().manual_seed(0))
+    after = policy.state_dict()
+    changed = {k for k in after if not torch.equal(after[k], before[k])}
+    assert changed and all(k.startswith("critic.") for k in changed), changed
+
+
+def test_the_joint_log_prob_of_a_hybrid_action_is_the_sum_of_its_parts():
+    policy = _place_policy()  # v, omega Gaussian; h_dot lower/hold/raise and clamp open/closed categorical
+    batch = _batch(policy, n=32)
+    logp, _, _ = policy.evaluate_actions(batch["obs"], batch["actions"])
+    dist, _ = policy.distribution(batch["obs"])
+    g, parts = dist.log_prob_parts(batch["actions"])
+    assert len(parts) == 2
+    torch.testing.assert_close(logp, g + parts[0] + parts[1])
+    ent = dist.entropy()
+    torch.testing.assert_close(ent, dist.cont.entropy() + dist.cats[0].entropy() + dist.cats[1].entropy())
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def _args(trained, out, **kw) -> list[str]:
+    opts = {
+        "checkpoints": trained,
+        "out": out,
+        "experts": "place",
+        "tasks": "place",
+        "steps": 768,
+        "rollout-steps": 256,
+        "eval-every": 256,
+        "eval-episodes": 4,
+        "eval-workers": 1,
+        "ppo.critic-warmup-updates": 1,
+        "ppo.actor-ramp-updates": 1,
+        **kw,
+    }
+    return [x for k, v in opts.items() for x in (f"--{k}", str(v))] + ["--no-progress"]
+
+
+def test_a_short_warm_started_run_on_place_does_not_fall_below_its_bc_success(trained, tmp_path):
+    from hmer_data.finetune.cli import main
+    from hmer_data.policies.skill import load_policy
+
+    out = tmp_path / "ft"
+    assert main(_args(trained, out)) == 0
+    evals = _rows(out / "evals.csv")
+    assert [int(r["step"]) for r in evals] == [0, 256, 512, 768]
+    start, end = float(evals[0]["place"]), float(evals[-1]["place"])
+    assert end >= start, evals
+    # Not vacuous: after the warm-up the actor did change.
+    a, b = load_policy(out / "step-00000000", "place"), load_policy(out / "step-00000768", "place")
+    assert not torch.equal(a.actor[0].weight, b.actor[0].weight)
+    ups = _rows(out / "updates.csv")
+    assert float(ups[0]["place_actor_lr"]) == 0.0 and float(ups[-1]["place_actor_lr"]) > 0.0
+    # Every transition is a policy's step: at most the rollout's steps (a finished skill's stop is not one).
+    assert all(0 < int(float(r["place_transitions"])) <= 256 for r in ups)
+
+
+def test_resume_after_kill_equals_an_uninterrupted_run(trained, tmp_path):
+    from hmer_data.finetune.cli import main
+    from hmer_data.policies.skill import load_policy
+
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    kw = {"steps": 768, "eval-every": 512, "eval-episodes": 1}
+    assert main(_args(trained, whole, **kw)) == 0
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    proc = subprocess.Popen([sys.executable, "-m", "hmer_data.finetune.cli", *_args(trained, parts, **kw)], env=env, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if (parts / "evals.csv").exists() and len(_rows(parts / "evals.csv")) >= 2:
+            break
+        time.sleep(0.05)
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert main([*_args(trained, parts, **kw), "--resume"]) == 0
+    for s in ("step-00000512", "step-00000768"):
+        a, b = load_policy(whole / s, "place"), load_policy(parts / s, "place")
+        for k, v in a.state_dict().items():
+            assert torch.equal(v, b.state_dict()[k]), (s, k)
+    assert _rows(whole / "evals.csv") == _rows(parts / "evals.csv")
+    drop = ("rollout_s", "update_s")  # wall-clock
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in drop} for r in rows]  # noqa: E731
+    assert strip(_rows(whole / "updates.csv")) == strip(_rows(parts / "updates.csv"))
+
+
+def test_experts_that_never_act_in_the_tasks_are_refused(trained, tmp_path, capsys):
+    from hmer_data.finetune.cli import main
+
+    with pytest.raises(SystemExit) as e:  # tyro reports a config's own check as a usage error
+        main(["--checkpoints", str(trained), "--out", str(tmp_path / "x"), "--experts", "nav", "--tasks", "place"])
+    assert e.value.code == 2
+    assert "never act" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
