@@ -184,3 +184,27 @@ def test_experts_that_never_act_in_the_tasks_are_refused(trained, tmp_path, caps
     assert e.value.code == 2
     assert "never act" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_the_finetuned_methods_run_the_experts_under_the_planner_or_in_sequence(trained):
+    from hmer_data.envs.forklift_env import EnvConfig
+    from hmer_data.eval.methods import make_planner
+    from hmer_data.policies.skill import LearnedSkill
+
+    for method, mode in (("hmer", "fsm"), ("hrl", "fsm"), ("seq-hybrid", "sequential"), ("hbc", "fsm")):
+        planner = make_planner(method, EnvConfig(), trained)
+        assert planner.cfg.mode == mode, method
+        assert all(isinstance(s, LearnedSkill) for s in planner.skills.values())
+
+
+def test_eval_takes_per_method_checkpoints_and_refuses_unknown_ones(trained, tmp_path):
+    from hmer_data.eval.cli import EvalConfig
+
+    cfg = EvalConfig(method=["hbc", "hmer"], checkpoints_of={"hbc": trained, "hmer": trained}, out=tmp_path / "e")
+    assert cfg.checkpoints_for("hmer") == trained and cfg.checkpoints_for("rule-based") is None
+    with pytest.raises(ValueError, match="not in --method"):
+        EvalConfig(method=["hbc"], checkpoints=trained, checkpoints_of={"hmer": trained})
+    with pytest.raises(ValueError, match="needs --checkpoints"):
+        EvalConfig(method=["hmer"])
+    with pytest.raises(ValueError, match="no saved"):
+        EvalConfig(method=["hmer"], checkpoints_of={"hmer": tmp_path})
