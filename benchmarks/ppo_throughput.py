@@ -16,6 +16,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import csv
+import functools
 import tempfile
 import time
 from dataclasses import dataclass
@@ -44,9 +45,9 @@ def random_steps_per_s(task: str, envs: int, steps: int) -> float:
 
     import hmer_data.envs  # noqa: F401
     from hmer_data.envs.vector import SharedMemoryVectorEnv
-    from hmer_data.finetune.rollout import env_fn
+    from hmer_data.finetune.rollout import make_env
 
-    v = SharedMemoryVectorEnv([env_fn(task)] * envs, autoreset_mode=AutoresetMode.DISABLED)
+    v = SharedMemoryVectorEnv([functools.partial(make_env, task)] * envs, autoreset_mode=AutoresetMode.DISABLED)
     try:
         rng = np.random.default_rng(0)
         opts = {} if task == "full" else {"task": task}

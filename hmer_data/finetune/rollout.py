@@ -12,14 +12,13 @@ A transition is one step on which an expert's policy chose the action. Its rewar
 own reward of the step (``info["rewards"][expert]``, scaled by that expert's :class:`ReturnScaler`).
 An expert's segment ends when the next action in that env is not its policy's (a hand-over, a
 recovery, its sub-goal reached, the episode over) and at the end of every rollout; see
-``finetune.gae`` for how each end is bootstrapped. Sub-environments are stepped without autoreset:
-the controller, not only the env, decides when an episode is over, and each is reset on its own
-with the next seed of the run's seed stream.
+``finetune.gae`` for how each end is bootstrapped. The env is stepped without autoreset:
+the controller, not only the env, decides when an episode is over, and it resets the env with the
+next seed of its seed stream.
 """
 
 from __future__ import annotations
 
-import functools
 from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
@@ -64,7 +63,7 @@ class SampledSkill(LearnedSkill):
         self.decisions = 0
         super().__init__(expert, policy, env_cfg, cfg)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
         if self._finished(record):
             return np.zeros(4, np.float32), SkillStatus(done=True)
@@ -106,26 +105,8 @@ def make_controller(task: str, policies: dict[str, ExpertPolicy], trained: tuple
     return SubtaskController(task, skills[Expert("nav" if task == "nav" else task)])
 
 
-def env_fn(task: str) -> functools.partial:
-    return functools.partial(gym.make, ENV_ID, camera=task in ("full", "pick"))
-
-
-def info_row(infos: dict[str, Any], i: int) -> dict[str, Any]:
-    """Sub-environment ``i``'s info dict out of a vector env's batched one."""
-    out: dict[str, Any] = {}
-    for k, v in infos.items():
-        if k.startswith("_") or not infos.get(f"_{k}", np.zeros(i + 1, bool))[i]:
-            continue
-        if isinstance(v, dict):
-            out[k] = info_row(v, i)
-        else:
-            x = v[i]
-            out[k] = x.item() if isinstance(x, np.generic) else x
-    return out
-
-
-def obs_row(obs: dict[str, np.ndarray], i: int) -> dict[str, np.ndarray]:
-    return {k: v[i] for k, v in obs.items()}
+def make_env(task: str) -> gym.Env:
+    return gym.make(ENV_ID, camera=task in ("full", "pick"))
 
 
 @dataclass
@@ -190,139 +171,100 @@ class Rollout:
 
 
 class RolloutRunner:
-    """Steps ``envs`` (a vector env without autoreset) under one controller per sub-environment."""
+    """Steps one env (no autoreset: it resets the env itself) under its controller, collecting transitions."""
 
-    def __init__(
-        self,
-        envs: gym.vector.VectorEnv,
-        tasks: list[str],
-        policies: dict[str, ExpertPolicy],
-        trained: tuple[str, ...],
-        env_cfg: EnvConfig,
-        seeds: Any,
-        gamma: float,
-    ):
-        self.envs, self.tasks, self.trained = envs, tasks, trained
-        self.n = envs.num_envs
-        self.controllers = [make_controller(t, policies, trained, env_cfg) for t in tasks]
+    def __init__(self, env: gym.Env, task: str, policies: dict[str, ExpertPolicy], trained: tuple[str, ...], env_cfg: EnvConfig, seeds: Any, gamma: float):
+        self.env, self.task, self.trained = env, task, trained
+        self.base = env.unwrapped
+        self.controller = make_controller(task, policies, trained, env_cfg)
         self.seeds = seeds  # an iterator of scenario seeds, drawn in the order episodes start
-        self.scalers = {e: ReturnScaler(self.n, gamma) for e in trained}
-        self.obs: list[dict[str, np.ndarray]] = [{} for _ in range(self.n)]
-        self.info: list[dict[str, Any]] = [{} for _ in range(self.n)]
-        self.pending: list[Decision | None] = [None] * self.n  # the policy decision behind the next action
-        self.actions = np.zeros((self.n, 4), np.float32)
-        self.last: list[dict[str, Transition]] = [{} for _ in range(self.n)]  # awaiting their next value
-        self.ep: list[dict[str, Any]] = [{} for _ in range(self.n)]
-        self.camera = np.zeros(self.n, bool)
+        self.scalers = {e: ReturnScaler(1, gamma) for e in trained}
+        self.limit = MAX_STEPS.get(task, FULL_MAX_STEPS)
+        self.obs: dict[str, np.ndarray] = {}
+        self.info: dict[str, Any] = {}
+        self.pending: Decision | None = None  # the policy decision behind the next action
+        self.action = np.zeros(4, np.float32)
+        self.camera = False
+        self.last: dict[str, Transition] = {}  # an expert's last transition, awaiting its next value
+        self.ep: dict[str, Any] = {}
 
     # -- episodes -------------------------------------------------------------------------------
     def start(self) -> None:
-        """Start a fresh episode in every sub-environment (the start of a run, and after a checkpoint)."""
-        for i in range(self.n):
-            self._reset(i)
-            self._decide(i)
+        """Start a fresh episode (the start of a run, and after a checkpoint)."""
+        self._reset()
+        self._decide()
 
-    def _reset(self, i: int) -> None:
+    def _reset(self) -> None:
         seed = int(next(self.seeds))
-        mask = np.zeros(self.n, bool)
-        mask[i] = True
-        task = self.tasks[i]
-        options: dict[str, Any] = {"reset_mask": mask} | ({} if task == "full" else {"task": task})
-        obs, infos = self.envs.reset(seed=[seed if j == i else None for j in range(self.n)], options=options)
-        self.obs[i], self.info[i] = obs_row(obs, i), info_row(infos, i)
-        self.controllers[i].reset(self.info[i])
-        for e in self.trained:
-            self.scalers[e].ret[i] = 0.0
-        self.ep[i] = {"seed": seed, "steps": 0, "returns": defaultdict(float)}
+        self.obs, self.info = self.env.reset(seed=seed, options=None if self.task == "full" else {"task": self.task})
+        self.controller.reset(self.info)
+        for s in self.scalers.values():
+            s.ret[0] = 0.0
+        self.ep = {"seed": seed, "steps": 0, "returns": defaultdict(float)}
 
-    def _close(self, i: int, expert: str, terminal: bool) -> None:
-        t = self.last[i].pop(expert)
+    def _close(self, expert: str, terminal: bool) -> None:
+        t = self.last.pop(expert)
         t.terminal, t.segment_end = terminal, True
         t.next_value = 0.0 if terminal else t.decision.value  # V of the last state it acted in (see gae)
-        self.scalers[expert].ret[i] = 0.0
+        self.scalers[expert].ret[0] = 0.0
 
-    def _skill_done(self, i: int, expert: str) -> bool:
-        skill = self.controllers[i].skills.get(Expert(expert))
+    def _skill_done(self, expert: str) -> bool:
+        skill = self.controller.skills.get(Expert(expert))
         return bool(skill is not None and skill.status.done)
 
-    def _decide(self, i: int) -> bool:
-        """The controller's next action in env ``i``; False when the episode is over by the controller."""
-        ctrl = self.controllers[i]
+    def _decide(self) -> bool:
+        """The controller's next action; False when the controller ends the episode."""
+        ctrl = self.controller
         before = {e: s.decisions for e, s in ctrl.skills.items()}
-        wants = bool(ctrl.wants_camera)  # as the evaluation runner asks: before the planner acts
-        action, expert = ctrl.act(skill_obs(self.obs[i], self.info[i]), self.info[i])
-        self.camera[i] = wants
-        self.actions[i] = action
+        self.camera = bool(ctrl.wants_camera)  # as the evaluation runner asks: before the planner acts
+        action, expert = ctrl.act(skill_obs(self.obs, self.info), self.info)
+        self.action = action
         d = None
-        if expert is not None and getattr(ctrl, "state", None) != "backoff":
-            skill = ctrl.skills[expert]
-            if skill.decisions != before[expert] and expert.value in self.trained:
-                d = skill.decision
-        self.pending[i] = d
-        for e in list(self.last[i]):
+        if expert is not None and expert.value in self.trained and ctrl.skills[expert].decisions != before[expert]:
+            d = ctrl.skills[expert].decision  # its policy chose this step's action (not a recovery motion)
+        self.pending = d
+        for e in list(self.last):
             if d is not None and d.expert == e:
-                self.last[i][e].next_value = d.value  # the segment goes on
-                del self.last[i][e]
+                self.last.pop(e).next_value = d.value  # the segment goes on
             else:
-                self._close(i, e, terminal=self._skill_done(i, e))
+                self._close(e, terminal=self._skill_done(e))
         return expert is not None
 
-    def _episode_over(self, i: int, rollout: Rollout, success: bool, collision: bool, why: str) -> None:
-        ep = self.ep[i]
-        rollout.episodes.append(EpisodeStats(ep["seed"], self.tasks[i], success, collision, ep["steps"], dict(ep["returns"]), why))
-
-    def _outcome(self, i: int) -> tuple[bool, bool, str]:
-        """Success, collision and why it ended (the env's failure reason, else how the skill ended)."""
-        info, task = self.info[i], self.tasks[i]
-        if task == "full":
-            return bool(info.get("is_success", False)), bool(info.get("collision", False)), str(info.get("failure_reason", ""))
-        o = subtask_outcome(task, self.controllers[i].skill.status, info)
-        return o["success"], o["collision"], str(o["failure_reason"] or o["skill_status"])
+    def _end_episode(self, rollout: Rollout, terminated: bool) -> None:
+        for e in list(self.last):
+            self._close(e, terminal=terminated or self._skill_done(e))
+        info = self.info
+        if self.task == "full":
+            success, collision, why = bool(info.get("is_success", False)), bool(info.get("collision", False)), str(info.get("failure_reason", ""))
+        else:
+            o = subtask_outcome(self.task, self.controller.skill.status, info)
+            success, collision, why = o["success"], o["collision"], str(o["failure_reason"] or o["skill_status"])
+        ep = self.ep
+        rollout.episodes.append(EpisodeStats(ep["seed"], self.task, success, collision, ep["steps"], dict(ep["returns"]), why))
+        self._reset()
+        self._decide()
 
     # -- one rollout ----------------------------------------------------------------------------
-    def collect(self, steps_per_env: int) -> Rollout:
-        """Step every sub-environment ``steps_per_env`` times; segments still open are cut at the end."""
+    def collect(self, steps: int) -> Rollout:
+        """Step the env ``steps`` times; the segments still open are cut at the end."""
         r = Rollout()
-        for _ in range(steps_per_env):
-            self._sync_camera()
-            obs, _, term, trunc, infos = self.envs.step(self.actions)
-            r.env_steps += self.n
-            for i in range(self.n):
-                self.obs[i], self.info[i] = obs_row(obs, i), info_row(infos, i)
-                ep = self.ep[i]
-                ep["steps"] += 1
-                d = self.pending[i]
-                if d is not None:
-                    raw = float(self.info[i]["rewards"][d.expert])
-                    t = Transition(i, d, reward=self.scalers[d.expert].scale(i, raw), raw_reward=raw)
-                    r.transitions[d.expert].append(t)
-                    self.last[i][d.expert] = t
-                    ep["returns"][d.expert] += raw
-                limit = MAX_STEPS.get(self.tasks[i], FULL_MAX_STEPS)
-                if term[i] or trunc[i] or ep["steps"] >= limit:
-                    for e in list(self.last[i]):
-                        self._close(i, e, terminal=bool(term[i]) or self._skill_done(i, e))
-                    self._episode_over(i, r, *self._outcome(i))
-                    self._reset(i)
-                    self._decide(i)
-                elif not self._decide(i):
-                    self._episode_over(i, r, *self._outcome(i))
-                    self._reset(i)
-                    self._decide(i)
-        for i in range(self.n):  # the rollout's end cuts every segment (its next value is already known)
-            for ts in r.transitions.values():
-                mine = [t for t in ts if t.env == i]
-                if mine:
-                    mine[-1].segment_end = True
+        for _ in range(steps):
+            self.base.request_camera(self.camera)
+            self.obs, _, term, trunc, self.info = self.env.step(self.action)
+            r.env_steps += 1
+            self.ep["steps"] += 1
+            d = self.pending
+            if d is not None:
+                raw = float(self.info["rewards"][d.expert])
+                t = Transition(0, d, reward=self.scalers[d.expert].scale(0, raw), raw_reward=raw)
+                r.transitions[d.expert].append(t)
+                self.last[d.expert] = t
+                self.ep["returns"][d.expert] += raw
+            if term or trunc or self.ep["steps"] >= self.limit:
+                self._end_episode(r, terminated=bool(term))
+            elif not self._decide():
+                self._end_episode(r, terminated=False)
+        for ts in r.transitions.values():  # the rollout's end cuts every segment (its next value is already known)
+            if ts:
+                ts[-1].segment_end = True
         return r
-
-    def cut_all(self) -> None:
-        """End every open segment (before episodes are restarted at a checkpoint)."""
-        for i in range(self.n):
-            for e in list(self.last[i]):
-                self._close(i, e, terminal=False)
-
-    def _sync_camera(self) -> None:
-        if getattr(self, "_camera_sent", None) is None or not np.array_equal(self._camera_sent, self.camera):
-            self.envs.set_attr("camera_requested", [bool(c) for c in self.camera])
-            self._camera_sent = self.camera.copy()

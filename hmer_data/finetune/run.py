@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import functools
 import json
 import math
 import os
@@ -152,24 +153,6 @@ def load_start(cfg: FinetuneConfig) -> dict[str, ExpertPolicy]:
     return out
 
 
-class SeedStream:
-    """The run's scenario seeds in the order episodes start; its position is saved for --resume."""
-
-    def __init__(self, seed: int, position: int = 0):
-        self.start = TRAINING_SEEDS_START + 100_000 * seed
-        self.position = position
-
-    def __iter__(self) -> SeedStream:
-        return self
-
-    def __next__(self) -> int:
-        s = self.start + self.position
-        self.position += 1
-        if s >= COLLECTION.stop:
-            raise FinetuneError("the training seed range is exhausted; use another --seed")
-        return s
-
-
 def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
     """Success of the experts (by their mode) on tuning seeds: the full task and each sub-task in --tasks."""
     from hmer_data.eval import subtasks
@@ -274,9 +257,8 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
     from gymnasium.vector import AutoresetMode
 
     import hmer_data.envs  # noqa: F401 - registers the env
-    from hmer_data.envs.forklift_env import EnvConfig
     from hmer_data.envs.vector import SharedMemoryVectorEnv
-    from hmer_data.finetune.rollout import RolloutRunner, env_fn
+    from hmer_data.finetune.actor import RolloutActor, merge, policy_spec
 
     out = Path(cfg.out)
     resume_path = out / "resume.pt"
@@ -294,10 +276,9 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
     learners = {e: (copy.deepcopy(policies[e]).to(device) if device.type != "cpu" else policies[e]) for e in cfg.experts}
     optims = {e: make_optimizer(learners[e], cfg.ppo) for e in cfg.experts}
     gen = torch.Generator().manual_seed(cfg.seed)
-    torch.manual_seed(cfg.seed)
-    seeds = SeedStream(cfg.seed)
     update, step = 0, 0
     evals: list[dict[str, Any]] = []
+    actor_states = None
     resolved = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "provenance": provenance()}
     if cfg.resume:
         state = torch.load(resume_path, weights_only=False)
@@ -309,22 +290,22 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
             policies[e].load_state_dict(state["policies"][e])
             optims[e].load_state_dict(state["optimizers"][e])
         gen.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
-        seeds.position, update, step, evals = state["seed_position"], state["update"], state["step"], state["evals"]
-        scalers_state = state["scalers"]
+        update, step, evals, actor_states = state["update"], state["step"], state["evals"], state["actors"]
         _truncate_updates(out / "updates.csv", update)
     else:
         (out / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
-        scalers_state = None
 
     tasks = [cfg.tasks[i % len(cfg.tasks)] for i in range(cfg.envs)]
-    env_cfg = EnvConfig()
-    envs = SharedMemoryVectorEnv([env_fn(t) for t in tasks], autoreset_mode=AutoresetMode.DISABLED)
+    spec = policy_spec(policies)
+    seed_range = (TRAINING_SEEDS_START + 100_000 * cfg.seed, COLLECTION.stop)
+    actors = [
+        functools.partial(RolloutActor, i, cfg.envs, t, spec, cfg.experts, seed_range, 1000 * cfg.seed, cfg.ppo.gamma)
+        for i, t in enumerate(tasks)
+    ]
+    envs = SharedMemoryVectorEnv(actors, autoreset_mode=AutoresetMode.DISABLED)
     try:
-        runner = RolloutRunner(envs, tasks, policies, cfg.experts, env_cfg, seeds, cfg.ppo.gamma)
-        if scalers_state:
-            for e, s in scalers_state.items():
-                runner.scalers[e].load_state_dict(s)
+        if actor_states is not None:
+            envs.set_attr("resume_state", list(actor_states))
 
         def checkpoint() -> None:
             step_dir = out / f"step-{step:08d}"
@@ -338,10 +319,8 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
                 "config": resolved,
                 "policies": {e: learners[e].state_dict() for e in cfg.experts},
                 "optimizers": {e: optims[e].state_dict() for e in cfg.experts},
-                "scalers": {e: s.state_dict() for e, s in runner.scalers.items()},
                 "generator": gen.get_state(),
-                "torch_rng": torch.get_rng_state(),
-                "seed_position": seeds.position,
+                "actors": list(envs.get_attr("resume_state")),
                 "update": update,
                 "step": step,
                 "evals": evals,
@@ -353,14 +332,15 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
             checkpoint()
         bar = progress(cfg.total_updates * cfg.rollout_steps, desc="ppo", unit="step", disable=not cfg.progress, initial=step)
         t0 = time.perf_counter()
-        runner.start()
+        envs.call("start")
         while update < cfg.total_updates:
             t_roll = time.perf_counter()
-            r = runner.collect(cfg.rollout_steps // cfg.envs)
+            r = merge(list(envs.call("collect", cfg.rollout_steps // cfg.envs)))
             t_upd = time.perf_counter()
             step += r.env_steps
             row: dict[str, Any] = {"update": update, "step": step, "rollout_s": t_upd - t_roll}
             row |= _update_experts(r, cfg, policies, learners, optims, update, gen, device)
+            envs.call("load_policies", {e: {k: v.detach().cpu() for k, v in policies[e].state_dict().items()} for e in cfg.experts})
             row["update_s"] = time.perf_counter() - t_upd
             row["episodes"] = len(r.episodes)
             row["episode_success"] = float(np.mean([ep.success for ep in r.episodes])) if r.episodes else float("nan")
@@ -370,7 +350,7 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
             bar.set_postfix(success=f"{row['episode_success']:.2f}", refresh=False)
             if update % cfg.updates_per_eval == 0 or update == cfg.total_updates:
                 checkpoint()
-                runner.start()  # episodes restart at every checkpoint (so --resume equals an uninterrupted run)
+                envs.call("start")  # episodes restart at every checkpoint (so --resume equals an uninterrupted run)
         bar.close()
     finally:
         envs.close()
