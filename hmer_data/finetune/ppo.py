@@ -58,9 +58,11 @@ class PPOConfig:
     normalize_advantages: bool = True
     init_std: float | None = 0.05
     """Std of the continuous actions at a warm start (None: the checkpoint's own). BC's std sits at
-    its floor (0.135), far above BC's error; sampled at it, the BC placer succeeded in 6 of 16
-    stochastic episodes against 100% by its mode (0.05: 10 of 14; 0.02: 13 of 14)."""
-    min_std: float = 0.01
+    its floor (0.135), far above BC's error (RMS of the mode 0.0035-0.04); sampled at it, the BC
+    placer succeeded in 6 of 16 episodes against 100% by its mode (0.05: 10 of 14; 0.02: 13 of 14).
+    0.01 keeps sampled episodes succeeding on the full task, but the modes still drift (and the
+    short place run of the tests falls below BC at 0.01): docs/results.md, "PPO fine-tuning"."""
+    min_std: float = 0.005
     """Floor of the std during PPO (the policy's ``log_std_min``)."""
 
 
