@@ -208,3 +208,20 @@ def test_eval_takes_per_method_checkpoints_and_refuses_unknown_ones(trained, tmp
         EvalConfig(method=["hmer"])
     with pytest.raises(ValueError, match="no saved"):
         EvalConfig(method=["hmer"], checkpoints_of={"hmer": tmp_path})
+
+
+def test_the_kl_anchor_keeps_an_update_closer_to_the_starting_policy():
+    import copy
+
+    from hmer_data.finetune.ppo import kl_from
+
+    start = _place_policy()
+    batch = _batch(start)
+    kls = {}
+    for coef in (0.0, 50.0):
+        policy = copy.deepcopy(start)
+        cfg = PPOConfig(lr=1e-3, epochs=3, minibatch_size=32, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, bc_kl_coef=coef)
+        ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0), reference=start)
+        with torch.no_grad():
+            kls[coef] = float(kl_from(start.distribution(batch["obs"])[0], policy.distribution(batch["obs"])[0]).mean())
+    assert 0.0 < kls[50.0] < kls[0.0], kls

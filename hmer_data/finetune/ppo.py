@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from hmer_data.policies.bins import DiagGaussian
 from hmer_data.policies.policy import ExpertPolicy
 
 
@@ -64,6 +65,9 @@ class PPOConfig:
     short place run of the tests falls below BC at 0.01): docs/results.md, "PPO fine-tuning"."""
     min_std: float = 0.005
     """Floor of the std during PPO (the policy's ``log_std_min``)."""
+    bc_kl_coef: float = 0.0
+    """Weight of the KL from the starting (BC) policy to the current one on each update's states, an
+    anchor against the drift measured without it (docs/results.md); 0: off. Warm starts only."""
 
 
 def set_std(policy: ExpertPolicy, std: float | None, min_std: float) -> None:
@@ -100,11 +104,24 @@ def _value(policy: ExpertPolicy, obs: dict[str, torch.Tensor], detach: bool) -> 
     return dist, policy.critic(f.detach() if detach else f).squeeze(-1)
 
 
-def ppo_losses(policy: ExpertPolicy, batch: dict[str, Any], cfg: PPOConfig) -> dict[str, torch.Tensor]:
+def kl_from(reference: Any, dist: Any) -> torch.Tensor:
+    """KL(reference || dist) ``[B]`` of two hybrid distributions: the Gaussians' plus each categorical's."""
+    from torch.distributions import kl_divergence
+
+    if not (isinstance(reference.cont, DiagGaussian) and isinstance(dist.cont, DiagGaussian)):
+        raise ValueError("the KL anchor needs single-Gaussian policies (action_bins 0)")
+    kl = kl_divergence(reference.cont.normal, dist.cont.normal).sum(-1)
+    for r, c in zip(reference.cats, dist.cats, strict=True):
+        kl = kl + kl_divergence(r, c)
+    return kl
+
+
+def ppo_losses(policy: ExpertPolicy, batch: dict[str, Any], cfg: PPOConfig, reference: ExpertPolicy | None = None) -> dict[str, torch.Tensor]:
     """The clipped surrogate, value and entropy losses on ``batch`` (and diagnostics).
 
     ``batch``: ``obs`` (feature key -> tensor), ``actions`` [B, 4] env actions as sampled,
-    ``log_probs``, ``advantages``, ``returns`` [B].
+    ``log_probs``, ``advantages``, ``returns`` [B]. With ``reference`` (the starting policy) and
+    ``cfg.bc_kl_coef`` > 0, also ``bc_kl``, the mean KL from the reference.
     """
     dist, value = _value(policy, batch["obs"], detach=not cfg.value_grad_to_encoder)
     logp = dist.log_prob(batch["actions"])
@@ -118,13 +135,19 @@ def ppo_losses(policy: ExpertPolicy, batch: dict[str, Any], cfg: PPOConfig) -> d
     with torch.no_grad():
         approx_kl = ((ratio - 1) - log_ratio).mean()  # k3 estimator, >= 0
         clip_frac = ((ratio - 1).abs() > cfg.clip).float().mean()
-    return {
+    out = {
         "policy": -surrogate.mean(),
         "value": 0.5 * (value - batch["returns"]).pow(2).mean(),
         "entropy": entropy,
         "approx_kl": approx_kl,
         "clip_frac": clip_frac,
+        "bc_kl": torch.zeros(()),
     }
+    if reference is not None and cfg.bc_kl_coef > 0:
+        with torch.no_grad():
+            ref, _ = reference.distribution(batch["obs"])
+        out["bc_kl"] = kl_from(ref, dist).mean()
+    return out
 
 
 def _minibatch(batch: dict[str, Any], idx: torch.Tensor) -> dict[str, Any]:
@@ -134,15 +157,24 @@ def _minibatch(batch: dict[str, Any], idx: torch.Tensor) -> dict[str, Any]:
 
 
 def ppo_update(
-    policy: ExpertPolicy, opt: torch.optim.Optimizer, batch: dict[str, Any], cfg: PPOConfig, update: int, generator: torch.Generator
+    policy: ExpertPolicy,
+    opt: torch.optim.Optimizer,
+    batch: dict[str, Any],
+    cfg: PPOConfig,
+    update: int,
+    generator: torch.Generator,
+    reference: ExpertPolicy | None = None,
 ) -> dict[str, float]:
-    """Epochs of minibatch PPO on one expert's transitions; the mean losses, KL and clip fraction."""
+    """Epochs of minibatch PPO on one expert's transitions; the mean losses, KL and clip fraction.
+
+    ``reference``: the starting policy, for the ``bc_kl_coef`` anchor.
+    """
     scale = actor_lr_scale(update, cfg)
     train_actor = scale > 0
     for g in opt.param_groups:
         g["lr"] = cfg.lr * (scale if g["name"] == "actor" else 1.0)
     n = len(batch["returns"])
-    stats: dict[str, list[float]] = {"policy": [], "value": [], "entropy": [], "approx_kl": [], "clip_frac": []}
+    stats: dict[str, list[float]] = {"policy": [], "value": [], "entropy": [], "approx_kl": [], "clip_frac": [], "bc_kl": []}
     epochs_done = 0
     policy.train()
     for _ in range(cfg.epochs):
@@ -150,10 +182,10 @@ def ppo_update(
         stop = False
         for i in range(0, n, cfg.minibatch_size):
             mb = _minibatch(batch, perm[i : i + cfg.minibatch_size])
-            losses = ppo_losses(policy, mb, cfg)
+            losses = ppo_losses(policy, mb, cfg, reference)
             loss = cfg.value_coef * losses["value"]
             if train_actor:
-                loss = loss + losses["policy"] - cfg.entropy_coef * losses["entropy"]
+                loss = loss + losses["policy"] - cfg.entropy_coef * losses["entropy"] + cfg.bc_kl_coef * losses["bc_kl"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)

@@ -46,7 +46,7 @@ TRAINING_SEEDS_START = COLLECTION.start + 500_000
 tuning or evaluation seed."""
 
 
-UPDATE_STATS = ("policy", "value", "entropy", "approx_kl", "clip_frac", "epochs", "explained_variance", "actor_lr", "transitions")
+UPDATE_STATS = ("policy", "value", "entropy", "approx_kl", "clip_frac", "bc_kl", "epochs", "explained_variance", "actor_lr", "transitions")
 """The per-expert columns of ``updates.csv`` (``ppo.ppo_update``'s statistics)."""
 
 
@@ -109,6 +109,8 @@ class FinetuneConfig:
             raise FinetuneError("--steps, --envs, --rollout-steps, --eval-every and --eval-episodes must be positive")
         if self.rollout_steps % self.envs:
             raise FinetuneError(f"--rollout-steps ({self.rollout_steps}) must be a multiple of --envs ({self.envs})")
+        if self.from_scratch and self.ppo.bc_kl_coef > 0:
+            raise FinetuneError("--ppo.bc-kl-coef anchors a warm start to its BC policy; there is none --from-scratch")
         if self.from_scratch:
             self.ppo = replace(self.ppo, critic_warmup_updates=0, actor_ramp_updates=0, value_grad_to_encoder=True)
 
@@ -235,14 +237,14 @@ def _append_csv(path: Path, row: dict[str, Any]) -> None:
         w.writerow(row)
 
 
-def _update_experts(r, cfg: FinetuneConfig, policies, learners, optims, update: int, gen, device) -> dict[str, Any]:
+def _update_experts(r, cfg: FinetuneConfig, policies, learners, optims, update: int, gen, device, references) -> dict[str, Any]:
     """One PPO update of every trained expert on its own transitions of rollout ``r``; the CSV columns."""
     row: dict[str, Any] = {}
     for e in cfg.experts:
         batch = r.batch(e, learners[e], cfg.ppo.gamma, cfg.ppo.gae_lambda, device)
         stats = dict.fromkeys(UPDATE_STATS, float("nan"))
         if batch is not None:
-            stats = ppo_update(learners[e], optims[e], batch, cfg.ppo, update, gen)
+            stats = ppo_update(learners[e], optims[e], batch, cfg.ppo, update, gen, references.get(e))
         if learners[e] is not policies[e]:
             policies[e].load_state_dict(learners[e].state_dict())
         row.update({f"{e}_{k}": v for k, v in stats.items()})
@@ -274,6 +276,8 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
 
     policies = load_start(cfg)
     learners = {e: (copy.deepcopy(policies[e]).to(device) if device.type != "cpu" else policies[e]) for e in cfg.experts}
+    # The starting policies, frozen, for the KL anchor (the same on --resume: load_start is deterministic).
+    references = {e: copy.deepcopy(learners[e]).eval().requires_grad_(False) for e in cfg.experts} if cfg.ppo.bc_kl_coef > 0 else {}
     optims = {e: make_optimizer(learners[e], cfg.ppo) for e in cfg.experts}
     gen = torch.Generator().manual_seed(cfg.seed)
     update, step = 0, 0
@@ -339,7 +343,7 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
             t_upd = time.perf_counter()
             step += r.env_steps
             row: dict[str, Any] = {"update": update, "step": step, "rollout_s": t_upd - t_roll}
-            row |= _update_experts(r, cfg, policies, learners, optims, update, gen, device)
+            row |= _update_experts(r, cfg, policies, learners, optims, update, gen, device, references)
             envs.call("load_policies", {e: {k: v.detach().cpu() for k, v in policies[e].state_dict().items()} for e in cfg.experts})
             row["update_s"] = time.perf_counter() - t_upd
             row["episodes"] = len(r.episodes)
