@@ -182,7 +182,7 @@ def ppo_update(
         stop = False
         for i in range(0, n, cfg.minibatch_size):
             mb = _minibatch(batch, perm[i : i + cfg.minibatch_size])
-            losses = ppo_losses(policy, mb, cfg, reference)
+            losses = ppo_losses(policy, mb, cfg, reference if train_actor else None)  # no anchor while the actor is frozen
             loss = cfg.value_coef * losses["value"]
             if train_actor:
                 loss = loss + losses["policy"] - cfg.entropy_coef * losses["entropy"] + cfg.bc_kl_coef * losses["bc_kl"]

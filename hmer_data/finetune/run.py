@@ -35,7 +35,7 @@ import torch
 from hmer_data.finetune.ppo import PPOConfig, make_optimizer, ppo_update, set_std
 from hmer_data.finetune.rollout import TASKS
 from hmer_data.keys import Expert
-from hmer_data.policies.policy import ExpertPolicy, policy_config
+from hmer_data.policies.policy import ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
 from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.seeds import COLLECTION, tuning_seeds
@@ -121,12 +121,6 @@ class FinetuneConfig:
     @property
     def total_updates(self) -> int:
         return max(1, math.ceil(self.steps / self.rollout_steps))
-
-
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def load_start(cfg: FinetuneConfig) -> dict[str, ExpertPolicy]:
@@ -272,7 +266,7 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
-    device = _device(cfg.device)
+    device = resolve_device(cfg.device)
 
     policies = load_start(cfg)
     learners = {e: (copy.deepcopy(policies[e]).to(device) if device.type != "cpu" else policies[e]) for e in cfg.experts}

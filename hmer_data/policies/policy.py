@@ -117,6 +117,13 @@ FLAT_DEFAULTS = {"hidden": [512, 512]}  # "one large network"
 STD_FLOOR = 1e-3  # a feature constant in the data is centred, not blown up
 
 
+def resolve_device(name: str) -> torch.device:
+    """A ``--device`` value as a torch device: ``auto`` is cuda where available, else cpu."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
 def policy_config(kind: str, **overrides: Any) -> dict[str, Any]:
     """The full, JSON-serialisable config of a policy of ``kind`` with ``overrides`` applied."""
     if kind not in POLICY_KINDS:

@@ -34,7 +34,7 @@ import torch
 
 from hmer_data.keys import ACTION, ACTION_NAMES
 from hmer_data.policies.bins import kmeans
-from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config
+from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
 from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
@@ -96,12 +96,6 @@ class BCConfig:
             raise BCDataError("--epochs, --batch-size and --lr must be positive")
         if not 0.0 <= self.val_fraction < 1.0:
             raise BCDataError("--val-fraction must be in [0, 1)")
-
-
-def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def class_weights(policy: ExpertPolicy, actions: np.ndarray, power: float = 0.5) -> list[torch.Tensor]:
@@ -252,7 +246,7 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    device = _device(cfg.device)
+    device = resolve_device(cfg.device)
     if cfg.init is not None:
         policy = ExpertPolicy.load(cfg.init)
         if policy.kind != cfg.expert:
