@@ -83,6 +83,42 @@ def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
     assert prov["dagger"]["round"] == 1 and prov["dagger"]["beta"] == 0.5 and len(prov["dagger"]["init_hash"]) == 16
 
 
+def test_max_trajectories_limits_the_demonstrations_not_the_rounds(bc_run, dagger_run):
+    from hmer_data.train.data import load_bc_data
+
+    rounds = dagger_run / "round-1" / "data"
+    whole = load_bc_data([bc_run, rounds], "place")
+    cut = load_bc_data([bc_run, rounds], "place", max_trajectories=1)
+    only_round = load_bc_data(rounds, "place")
+    n_round = len(np.unique(only_round.trajectory))
+    assert n_round == 2  # the round's two episodes
+    assert len(np.unique(cut.trajectory)) == 1 + n_round < len(np.unique(whole.trajectory))
+    # the round's frames are all there, after the one demonstration's
+    assert len(cut.trajectory) - int(np.sum(cut.trajectory == cut.trajectory[0])) == len(only_round.trajectory)
+
+
+def test_a_full_task_round_labels_each_expert_while_it_acts_under_the_planner(bc_run, trained, tmp_path):
+    from hmer_data.dagger.loop import rollouts
+    from hmer_data.dagger.rollout import TASK_OF_STATE
+    from hmer_data.planner.demonstrator import demonstrator_action
+
+    cfg = _cfg(bc_run, trained, tmp_path / "full", experts=("nav", "pick", "place"), tasks="full", episodes_per_round=1, beta=0.5)
+    segments = rollouts(cfg, trained, 1)
+    assert segments and segments[0].task == "nav"  # the full task starts in nav_to_pick
+    assert {s.seed for s in segments} == set(cfg.rollout_seeds(1))
+    for seg in segments:
+        assert seg.task in TASK_OF_STATE.values() and seg.steps > 0
+        assert len(seg.records) == len(seg.labels) == len(seg.executed) == len(seg.rewards) == seg.steps
+        for rec, label, executed, by_demo in zip(seg.records, seg.labels, seg.executed, seg.by_demonstrator, strict=True):
+            assert np.array_equal(label, demonstrator_action(seg.expert, rec))
+            if by_demo:
+                assert np.array_equal(executed, label)
+    by = [b for seg in segments for b in seg.by_demonstrator]
+    assert 0 < sum(by) < len(by)  # beta 0.5 mixes both controllers
+    # only the last segment can have ended the episode; every earlier one was ended by its skill
+    assert not any(seg.outcome["collision"] for seg in segments[:-1])
+
+
 def test_with_beta_one_a_rounds_frames_are_the_demonstration(bc_run, trained):
     import gymnasium as gym
 

@@ -8,7 +8,8 @@ Round 0 is the BC experts given by ``--checkpoints``. Round k (1..K):
    episodes in turn; pick; place) from training seeds of the collection range that no
    demonstration uses, executing the demonstrator's action with probability
    ``beta * beta_decay ** (k - 1)`` and recording the demonstrator's label at every step
-   (``rollout``);
+   (``rollout``); with ``--tasks full`` all experts run together on the full task under the
+   planner instead, each stretch of one FSM state labelled for its expert;
 2. the round's frames are written as LeRobot datasets, ``DIR/round-k/data/<expert>`` (``writer``),
    committed by an atomic rename: a round killed before it is simulated again on ``--resume``;
 3. each expert is trained by BC on the demonstrations plus every round's frames so far
@@ -67,8 +68,11 @@ class DaggerConfig:
     """Probability that the demonstrator's action is executed in round 1."""
     beta_decay: float = 0.5
     """beta of round k = beta * beta_decay ** (k - 1)."""
-    tasks: Literal["subtasks"] = "subtasks"
-    """Where the learners act: their sub-task resets (the full task under the planner is not built yet)."""
+    tasks: Literal["subtasks", "full"] = "subtasks"
+    """Where the learners act: ``subtasks``, each expert on its own sub-task resets (nav: nav and
+    transport in turn); ``full``, all experts together on the full task under the Semantic Task
+    Planner (the HBC runtime), each labelled while it acts: the hand-overs the experts give each
+    other, and the states after their own mistakes, become data too."""
     epochs: int = 5
     """BC epochs per round, continuing from the previous round's expert."""
     max_trajectories: int | None = None
@@ -109,6 +113,17 @@ class DaggerConfig:
 
     def beta_of(self, k: int) -> float:
         return self.beta * self.beta_decay ** (k - 1)
+
+    def rollout_jobs(self, k: int) -> list[tuple[str, int, float, int, int]]:
+        """(task, seed, beta, round, run seed) of every episode of round ``k``, in order."""
+        seeds = self.rollout_seeds(k)
+        if self.tasks == "full":
+            return [("full", s, self.beta_of(k), k, self.seed) for s in seeds]
+        jobs = []
+        for e in self.experts:
+            tasks = EXPERT_TASKS[e]
+            jobs += [(tasks[i % len(tasks)], s, self.beta_of(k), k, self.seed) for i, s in enumerate(seeds)]
+        return jobs
 
     def rollout_seeds(self, k: int) -> list[int]:
         return [SEED_BASE + self.seed * 100_000 + k * 1000 + i for i in range(self.episodes_per_round)]
@@ -157,53 +172,57 @@ def _copy_policy(src_ckpt: Path, kind: str, dst: Path) -> None:
 _w: dict[str, Any] = {}
 
 
-def _init(checkpoints: str) -> None:
+def _init(checkpoints: str, experts: tuple[str, ...] = ()) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import gymnasium as gym
     import torch
 
     import hmer_data.envs  # noqa: F401
     from hmer_data.eval.methods import make_planner
+    from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
     from hmer_data.policies.skill import learned_skills
 
     torch.set_num_threads(1)
     env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
-    _w.update(env=env, skills=learned_skills(checkpoints, env.unwrapped.cfg), handover=make_planner("rule-based-fsm", env.unwrapped.cfg))
+    skills = learned_skills(checkpoints, env.unwrapped.cfg)
+    hbc = SemanticTaskPlanner(skills, env.unwrapped.cfg, PlannerConfig(mode="fsm"))  # hmer-eval's hbc, on these skills
+    _w.update(env=env, skills=skills, handover=make_planner("rule-based-fsm", env.unwrapped.cfg), hbc=hbc, experts=experts)
 
 
-def _episode(job: tuple[str, int, float, int, int]):
-    from hmer_data.dagger.rollout import run_dagger_episode
+def _episode(job: tuple[str, int, float, int, int]) -> list:
+    """The labelled episodes of one job: one for a sub-task, one per FSM segment of a full-task run."""
+    from hmer_data.dagger.rollout import run_dagger_episode, run_dagger_full_episode
     from hmer_data.eval.subtasks import EXPERT_OF
 
     task, seed, beta, k, run_seed = job
+    if task == "full":
+        rng = np.random.default_rng([run_seed, k, seed, 9])
+        return run_dagger_full_episode(_w["env"], _w["hbc"], seed, beta, _w["experts"], rng)
     rng = np.random.default_rng([run_seed, k, seed, list(EXPERT_TASKS[EXPERT_OF[task]]).index(task)])
-    return run_dagger_episode(_w["env"], _w["skills"][EXPERT_OF[task]], task, seed, beta, _w["handover"], rng)
+    ep = run_dagger_episode(_w["env"], _w["skills"][EXPERT_OF[task]], task, seed, beta, _w["handover"], rng)
+    return [] if ep is None else [ep]
 
 
 def rollouts(cfg: DaggerConfig, ckpt: Path, k: int) -> list:
     """Every episode of round ``k`` with the experts in ``ckpt``, in job order (deterministic)."""
-    seeds = cfg.rollout_seeds(k)
-    jobs = []
-    for e in cfg.experts:
-        tasks = EXPERT_TASKS[e]
-        jobs += [(tasks[i % len(tasks)], s, cfg.beta_of(k), k, cfg.seed) for i, s in enumerate(seeds)]
+    jobs = cfg.rollout_jobs(k)
     bar = progress(len(jobs), desc=f"dagger round {k}", unit="ep", disable=not cfg.progress)
     out: list = []
     if cfg.workers <= 1:
-        _init(str(ckpt))
+        _init(str(ckpt), cfg.experts)
         try:
             for j in jobs:
-                out.append(_episode(j))
+                out += _episode(j)
                 bar.update(1)
         finally:
             _w.pop("env").close()
     else:
-        with mp.get_context("spawn").Pool(cfg.workers, initializer=_init, initargs=(str(ckpt),)) as pool:
-            for ep in pool.imap(_episode, jobs):
-                out.append(ep)
+        with mp.get_context("spawn").Pool(cfg.workers, initializer=_init, initargs=(str(ckpt), cfg.experts)) as pool:
+            for eps in pool.imap(_episode, jobs):
+                out += eps
                 bar.update(1)
     bar.close()
-    return [ep for ep in out if ep is not None]
+    return out
 
 
 # -- the loop ------------------------------------------------------------------------------------------
@@ -215,7 +234,7 @@ def evaluate_round(cfg: DaggerConfig, ckpt: Path) -> dict[str, Any]:
     from hmer_data.eval.subtasks import run, summarise
     from hmer_data.seeds import tuning_seeds
 
-    results = run("bc", tuning_seeds(cfg.eval_episodes), str(ckpt), cfg.workers, _eval_tasks(cfg))
+    results = run("bc", tuning_seeds(cfg.eval_episodes), str(ckpt), cfg.workers, _eval_tasks(cfg), cfg.progress)
     return {"summary": summarise(results), "episodes": results}
 
 

@@ -85,3 +85,71 @@ def run_dagger_episode(env, skill, task: str, seed: int, beta: float, handover_p
             break
     ep.outcome = subtask_outcome(task, skill.status, info)
     return ep
+
+
+# The sub-task whose start each FSM state is (the fsm_state tag of a full-task segment).
+TASK_OF_STATE = {"nav_to_pick": "nav", "pick": "pick", "nav_to_slot": "transport", "place": "place"}
+
+
+def run_dagger_full_episode(
+    env, planner, seed: int, beta: float, experts: tuple[str, ...], rng: np.random.Generator
+) -> list[DaggerEpisode]:
+    """Roll out the learned experts under ``planner`` (the HBC runtime) on the full task from ``seed``.
+
+    Every step an expert in ``experts`` acts (not the planner's back-off recoveries, which no expert
+    learns) is labelled by the demonstrator and, with probability ``beta``, the label executed
+    instead. Each stretch of one FSM state becomes its own :class:`DaggerEpisode` (task ``nav``,
+    ``pick``, ``transport`` or ``place`` after the state it ran in), so a round's datasets look the
+    same whichever way they were collected. A segment succeeded when its skill reported done.
+    """
+    from hmer_data.planner.fsm import FsmState
+    from hmer_data.planner.runner import skill_obs as _skill_obs
+
+    env_cfg = env.unwrapped.cfg
+    obs, info = env.reset(seed=seed)
+    planner.reset(info)
+    segments: list[DaggerEpisode] = []
+    cur: DaggerEpisode | None = None
+    cur_state: FsmState | None = None
+
+    def close(seg: DaggerEpisode | None, last: bool) -> None:
+        """End a segment: by a state change (its skill done or failed) or with the episode (``last``)."""
+        if seg is None:
+            return
+        status = planner.skills[Expert(EXPERT_OF[seg.task])].status
+        collided = last and bool(info.get("collision", False))
+        succeeded = (bool(status.done) or (last and bool(info.get("is_success", False)))) and not collided
+        seg.outcome = {
+            "success": succeeded,
+            "collision": collided,
+            "ended": "done" if succeeded else (status.reason or info.get("failure_reason") or "interrupted"),
+        }
+        segments.append(seg)
+
+    while True:
+        env.unwrapped.request_camera(planner.wants_camera)
+        proposed, expert = planner.act(_skill_obs(obs, info), info)
+        if expert is None:
+            break
+        state = planner.state
+        learning = state != FsmState.BACKOFF and expert.value in experts
+        if state != cur_state:
+            close(cur, last=False)
+            cur, cur_state = (DaggerEpisode(TASK_OF_STATE[state.value], seed) if learning else None), state
+        action = proposed
+        if cur is not None:
+            label = demonstrator_action(expert, planner.record, env_cfg)
+            use_label = bool(rng.random() < beta)
+            action = label if use_label else proposed
+            cur.records.append(stored(expert, planner.record))
+            cur.image_rendered.append(bool(info["image_rendered"]))
+            cur.labels.append(np.asarray(label, np.float32).copy())
+            cur.executed.append(np.asarray(action, np.float32).copy())
+            cur.by_demonstrator.append(use_label)
+        obs, _, term, trunc, info = env.step(action)
+        if cur is not None:
+            cur.rewards.append(float(info["rewards"][expert.value]))
+        if term or trunc:
+            break
+    close(cur, last=True)
+    return segments

@@ -160,10 +160,12 @@ def _handover_to_transport(env, seed: int, planner):
     return None, info
 
 
-def run(method: str, seeds: list[int], checkpoints: str | None, workers: int, tasks: tuple[str, ...] = TASKS) -> list[dict]:
+def run(
+    method: str, seeds: list[int], checkpoints: str | None, workers: int, tasks: tuple[str, ...] = TASKS, show_progress: bool = True
+) -> list[dict]:
     jobs = [(t, s) for t in tasks for s in seeds]
     experts = tuple(sorted({EXPERT_OF[t] for t in tasks}))
-    bar = progress(len(jobs), desc=f"{method} sub-tasks", unit="ep")
+    bar = progress(len(jobs), desc=f"{method} sub-tasks", unit="ep", disable=not show_progress)
     out = []
     if workers <= 1:
         _init(method, checkpoints, experts)

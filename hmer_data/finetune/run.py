@@ -162,7 +162,7 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
         out["full_collision"] = float(np.mean([r.collision for r in res]))
     sub = tuple(t for t in cfg.tasks if t != "full")
     if sub:
-        res = subtasks.run("bc", seeds, str(step_dir), cfg.eval_workers, sub)
+        res = subtasks.run("bc", seeds, str(step_dir), cfg.eval_workers, sub, show_progress=False)
         for t in sub:
             rs = [r for r in res if r["task"] == t]
             out[t] = float(np.mean([r["success"] for r in rs]))

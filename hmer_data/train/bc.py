@@ -71,7 +71,8 @@ class BCConfig:
     include_recovery: bool | None = None
     """Also learn the planner's recovery motions (default: only for flat, which has no planner)."""
     max_trajectories: int | None = None
-    """Use only the first N source trajectories (quick runs)."""
+    """Use only the first N trajectories of each demonstration source (quick runs, small-data
+    studies); hmer-dagger's round datasets are always used whole."""
     image_cache_gb: float = 8.0
     """Decode all images up front when they fit in this much memory; else decode batch by batch."""
     threads: int = 1

@@ -175,7 +175,9 @@ def load_bc_data(
     ``include_recovery`` defaults to True for flat only. With several sources (runs, round
     datasets of ``hmer-dagger``) their frames are concatenated, their statistics pooled, and each
     source's trajectories renumbered after the previous source's, so that the validation split by
-    trajectory never mixes them; ``max_trajectories`` applies per source.
+    trajectory never mixes them. ``max_trajectories`` applies per demonstration source; a source
+    that is an ``hmer-dagger`` round (it has a ``dagger_round`` column) is always used whole, so
+    "the first 100 demonstrations plus every round" means what it says.
     """
     sources = [Path(run_or_dataset)] if isinstance(run_or_dataset, (str, Path)) else [Path(p) for p in run_or_dataset]
     if not sources:
@@ -202,7 +204,8 @@ def load_bc_data(
         table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
         keep = np.ones(table.num_rows, bool)
         trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
-        if max_trajectories is not None:
+        is_round = all("dagger_round" in json.loads((r / "meta" / "info.json").read_text())["features"] for r in roots)
+        if max_trajectories is not None and not is_round:
             m = np.isin(trajectory, np.unique(trajectory)[:max_trajectories])
             _count(dropped, "beyond_max_trajectories", keep & ~m)
             keep &= m
