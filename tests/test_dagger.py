@@ -83,6 +83,22 @@ def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
     assert prov["dagger"]["round"] == 1 and prov["dagger"]["beta"] == 0.5 and len(prov["dagger"]["init_hash"]) == 16
 
 
+def test_the_curve_report_evaluates_each_round_once_and_continues(dagger_run, trained, tmp_path):
+    from hmer_data.dagger.curve import CurveConfig, evaluate
+
+    cfg = CurveConfig(
+        runs=(dagger_run,), out=tmp_path / "curve", episodes=1, split="tuning", baseline_checkpoints=trained, workers=1, progress=False
+    )
+    rows = evaluate(cfg)
+    assert [(r["round"], r["task"]) for r in rows] == [(0, "place"), (1, "place")]
+    assert all(r["ci95_low"] <= r["success_rate"] <= r["ci95_high"] for r in rows)
+    assert rows[1]["labelled_frames"] > 0 == rows[0]["labelled_frames"]
+    first = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "curve" / dagger_run.name).glob("round-*.json")}
+    assert evaluate(cfg) == rows  # a second report reuses every round's result
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "curve" / dagger_run.name).glob("round-*.json")} == first
+    assert (tmp_path / "curve" / "curve.png").stat().st_size > 0 and (tmp_path / "curve" / "baseline.json").is_file()
+
+
 def test_max_trajectories_limits_the_demonstrations_not_the_rounds(bc_run, dagger_run):
     from hmer_data.train.data import load_bc_data
 

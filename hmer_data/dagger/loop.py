@@ -316,7 +316,8 @@ def _curve_rows(cfg: DaggerConfig, states: list[dict[str, Any]]) -> list[dict[st
     return rows
 
 
-def plot_curve(rows: list[dict[str, Any]], baseline: dict[str, Any] | None, path: Path) -> None:
+def plot_curve(rows: list[dict[str, Any]], baseline: dict[str, Any] | None, path: Path, split: str = "tuning") -> None:
+    """Success per sub-task against round and against labelled frames; dashed: the baseline's."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -327,14 +328,17 @@ def plot_curve(rows: list[dict[str, Any]], baseline: dict[str, Any] | None, path
     for i, task in enumerate(tasks):
         rs = [r for r in rows if r["task"] == task]
         color = f"C{i}"
-        axes[0].plot([r["round"] for r in rs], [100 * r["success_rate"] for r in rs], "o-", color=color, label=task)
-        axes[1].plot([r["labelled_frames"] for r in rs], [100 * r["success_rate"] for r in rs], "o-", color=color, label=task)
+        y = [100 * r["success_rate"] for r in rs]
+        for ax, x in ((axes[0], [r["round"] for r in rs]), (axes[1], [r["labelled_frames"] for r in rs])):
+            ax.plot(x, y, "o-", color=color, label=task)
+            if "ci95_low" in rs[0]:
+                ax.fill_between(x, [100 * r["ci95_low"] for r in rs], [100 * r["ci95_high"] for r in rs], color=color, alpha=0.12, lw=0)
         if baseline and task in baseline:
             for ax in axes:
                 ax.axhline(100 * baseline[task]["success_rate"], color=color, ls="--", lw=1)
     axes[0].set_xlabel("DAgger round (0 = BC on the demonstrations)")
     axes[1].set_xlabel("labelled frames from the learners' own states")
-    axes[0].set_ylabel("sub-task success on tuning seeds [%]")
+    axes[0].set_ylabel(f"sub-task success on {split} seeds [%]")
     axes[0].legend(title="dashed: baseline" if baseline else None)
     for ax in axes:
         ax.set_ylim(-3, 103)

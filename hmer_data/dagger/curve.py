@@ -1,0 +1,137 @@
+"""The learning curve of finished hmer-dagger runs on evaluation seeds: every round's experts on their sub-tasks.
+
+    python -m hmer_data.dagger.curve --runs DAGGER_DIR [DAGGER_DIR ...] --episodes 100 --out DIR \
+        [--baseline-checkpoints BC_DIR]
+
+``hmer-dagger`` draws its curve on tuning seeds while it runs (that is what a run may look at); this
+is the report afterwards, on the evaluation seeds, as ``hmer-eval`` and ``eval.subtasks`` use them.
+Each run contributes its own ``--experts`` (two runs may improve different experts side by side),
+each round ``k`` evaluated once into ``OUT/<run name>/round-k.json``, so an interrupted report
+continues where it stopped. ``OUT/curve.csv`` and ``OUT/curve.png`` hold success (with its Wilson
+95% interval) against round and against labelled frames, beside the baseline experts (e.g. BC on
+the whole collection) evaluated on the same seeds; ``OUT/config.json`` the resolved settings.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from hmer_data.dagger.loop import EXPERT_TASKS, STATE_FILE, _write_json, plot_curve, round_dir
+
+
+@dataclass
+class CurveConfig:
+    """Every round of finished hmer-dagger runs on evaluation seeds, beside a baseline."""
+
+    runs: tuple[Path, ...]
+    """hmer-dagger output folders (each with dagger.json and round-0, round-1, ...)."""
+    out: Path
+    """Where the per-round results, curve.csv and curve.png go (continued if it exists)."""
+    episodes: int = 100
+    """Seeds per sub-task."""
+    split: Literal["evaluation", "tuning"] = "evaluation"
+    baseline_checkpoints: Path | None = None
+    """Experts drawn as dashed lines (e.g. BC on the whole collection), on the same seeds."""
+    workers: int = max(1, min(2, os.cpu_count() or 1))
+    progress: bool = True
+
+
+def _run_experts(run: Path) -> tuple[tuple[str, ...], dict[str, Any]]:
+    state = run / STATE_FILE
+    if not state.is_file():
+        raise FileNotFoundError(f"{run} holds no {STATE_FILE}: not an hmer-dagger output folder")
+    cfg = json.loads(state.read_text())["config"]
+    return tuple(cfg["experts"]), cfg
+
+
+def _rounds(run: Path) -> list[int]:
+    ks = sorted(int(p.name.split("-")[1]) for p in run.glob("round-*") if (p / "round.json").is_file())
+    if not ks:
+        raise FileNotFoundError(f"{run} has no finished round")
+    return ks
+
+
+def evaluate(cfg: CurveConfig) -> list[dict[str, Any]]:
+    from hmer_data.eval.stats import wilson_interval
+    from hmer_data.eval.subtasks import EXPERT_OF, run, summarise
+    from hmer_data.provenance import provenance
+    from hmer_data.seeds import evaluation_seeds, tuning_seeds
+
+    seeds = (evaluation_seeds if cfg.split == "evaluation" else tuning_seeds)(cfg.episodes)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    _write_json(cfg.out / "config.json", provenance({"curve": json.loads(json.dumps(asdict(cfg), default=str))}))
+
+    def once(path: Path, ckpt: Path, tasks: tuple[str, ...]) -> dict[str, Any]:
+        if path.is_file():
+            doc = json.loads(path.read_text())
+            if doc["seeds"] == seeds and tuple(doc["tasks"]) == tasks:
+                return doc
+        results = run("bc", seeds, str(ckpt), cfg.workers, tasks, cfg.progress)
+        doc = {"checkpoints": str(ckpt), "seeds": seeds, "tasks": list(tasks), "summary": summarise(results), "episodes": results}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _write_json(path, doc)
+        return doc
+
+    rows: list[dict[str, Any]] = []
+    all_tasks: list[str] = []
+    for r in cfg.runs:
+        experts, dcfg = _run_experts(r)
+        tasks = tuple(t for e in experts for t in EXPERT_TASKS[e])
+        all_tasks += [t for t in tasks if t not in all_tasks]
+        labelled = dict.fromkeys(experts, 0)
+        for k in _rounds(r):
+            data = round_dir(r, k) / "data" / "round.json"
+            counts = json.loads(data.read_text()).get("datasets", {}) if data.is_file() else {}
+            for e in experts:
+                labelled[e] += counts.get(e, {}).get("frames", 0)
+            doc = once(cfg.out / r.name / f"round-{k}.json", round_dir(r, k), tasks)
+            for task, s in doc["summary"].items():
+                n, p = s["episodes"], s["success_rate"]
+                lo, hi = wilson_interval(round(p * n), n)
+                rows.append(
+                    {
+                        "run": r.name,
+                        "round": k,
+                        "beta": dcfg["beta"] * dcfg["beta_decay"] ** (k - 1) if k else 1.0,
+                        "task": task,
+                        "labelled_frames": labelled[EXPERT_OF[task]],
+                        "episodes": n,
+                        "success_rate": p,
+                        "ci95_low": lo,
+                        "ci95_high": hi,
+                        "collision_rate": s["collision_rate"],
+                    }
+                )
+    baseline = None
+    if cfg.baseline_checkpoints is not None:
+        baseline = once(cfg.out / "baseline.json", cfg.baseline_checkpoints, tuple(all_tasks))["summary"]
+    with (cfg.out / "curve.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    plot_curve(rows, baseline, cfg.out / "curve.png", split=cfg.split)
+    return rows
+
+
+def main() -> None:
+    import tyro
+
+    try:
+        cfg = tyro.cli(CurveConfig)
+        rows = evaluate(cfg)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"hmer_data.dagger.curve: error: {str(e).splitlines()[0]}", file=sys.stderr)
+        sys.exit(2)
+    for r in rows:
+        print(f"{r['run']} round {r['round']} {r['task']}: {r['success_rate']:.0%} of {r['episodes']}")
+    print(f"curve in {cfg.out}/curve.csv and curve.png")
+
+
+if __name__ == "__main__":
+    main()
