@@ -79,6 +79,11 @@ def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
     for k in (0, 1):
         for e in ("nav", "pick", "place"):
             assert load_policy(dagger_run / f"round-{k}", e).kind == e
+    # the selected experts: place from its best tuning round (a tie goes to round 1), the rest from round 0
+    rows = [r.split(",") for r in curve[1:]]
+    best = max(range(2), key=lambda k: (float(rows[k][5]), k))
+    assert json.loads((dagger_run / "selected" / "selected.json").read_text())["rounds"] == {"nav": 0, "pick": 0, "place": best}
+    assert load_policy(dagger_run / "selected", "place").kind == "place"
     prov = json.loads((dagger_run / "round-1" / "place" / "best" / "provenance.json").read_text())
     assert prov["dagger"]["round"] == 1 and prov["dagger"]["beta"] == 0.5 and len(prov["dagger"]["init_hash"]) == 16
 

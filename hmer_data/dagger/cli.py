@@ -37,6 +37,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if r["round"] in (0, last):
             print(f"{PROG}: round {r['round']} {r['task']}: {r['success_rate']:.0%} of {r['episodes']} tuning episodes")
     print(f"{PROG}: curve in {cfg.out}/curve.csv and curve.png; experts of round k in {cfg.out}/round-k")
+    import json
+
+    chosen = json.loads((cfg.out / "selected" / "selected.json").read_text())["rounds"]
+    picks = ", ".join(f"{e} round {chosen[e]}" for e in cfg.experts)
+    print(f"{PROG}: best tuning round per expert ({picks}) in {cfg.out}/selected")
     return 0
 
 

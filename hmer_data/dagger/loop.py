@@ -398,7 +398,40 @@ def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
         _write_curve(out, rows, baseline)
     rows = _curve_rows(cfg, states)
     _write_curve(out, rows, baseline)
+    select_rounds(cfg, rows)
     return rows
+
+
+SELECTED = "selected"
+
+
+def select_rounds(cfg: DaggerConfig, rows: list[dict[str, Any]]) -> dict[str, int]:
+    """Each expert's round with the best tuning success, copied to ``DIR/selected/<expert>``.
+
+    The score is the mean success over the expert's sub-tasks; a tie goes to the later round,
+    trained on more data. DAgger returns the best of its policies on held-out seeds (Ross et al.
+    2011), and the last round is not always it. Experts not improved come from round 0;
+    ``selected.json`` names every expert's round.
+    """
+    chosen: dict[str, int] = {}
+    for e in cfg.experts:
+        score: dict[int, list[float]] = {}
+        for r in rows:
+            if r["task"] in EXPERT_TASKS[e]:
+                score.setdefault(r["round"], []).append(r["success_rate"])
+        chosen[e] = max(score, key=lambda k: (sum(score[k]) / len(score[k]), k))
+    sel = cfg.out / SELECTED
+    for e in ("nav", "pick", "place"):
+        k = chosen.get(e, 0)
+        dst = sel / e
+        marker = dst / "round.txt"
+        if marker.is_file() and marker.read_text().strip() == str(k):
+            continue
+        shutil.rmtree(dst, ignore_errors=True)
+        _copy_policy(round_dir(cfg.out, k), e, dst)
+        marker.write_text(f"{k}\n")
+    _write_json(sel / "selected.json", {"rounds": {e: chosen.get(e, 0) for e in ("nav", "pick", "place")}, "by": "tuning-seed success"})
+    return chosen
 
 
 def _write_curve(out: Path, rows: list[dict[str, Any]], baseline: dict[str, Any] | None) -> None:
