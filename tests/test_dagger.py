@@ -82,7 +82,8 @@ def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
     # the selected experts: place from its best tuning round (a tie goes to round 1), the rest from round 0
     rows = [r.split(",") for r in curve[1:]]
     best = max(range(2), key=lambda k: (float(rows[k][5]), k))
-    assert json.loads((dagger_run / "selected" / "selected.json").read_text())["rounds"] == {"nav": 0, "pick": 0, "place": best}
+    chosen = json.loads((dagger_run / "selected" / "selected.json").read_text())["rounds"]
+    assert {e: c["round"] for e, c in chosen.items()} == {"nav": 0, "pick": 0, "place": best}
     assert load_policy(dagger_run / "selected", "place").kind == "place"
     prov = json.loads((dagger_run / "round-1" / "place" / "best" / "provenance.json").read_text())
     assert prov["dagger"]["round"] == 1 and prov["dagger"]["beta"] == 0.5 and len(prov["dagger"]["init_hash"]) == 16
@@ -102,6 +103,10 @@ def test_the_curve_report_evaluates_each_round_once_and_continues(dagger_run, tr
     assert evaluate(cfg) == rows  # a second report reuses every round's result
     assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "curve" / dagger_run.name).glob("round-*.json")} == first
     assert (tmp_path / "curve" / "curve.png").stat().st_size > 0 and (tmp_path / "curve" / "baseline.json").is_file()
+    # on tuning seeds it picks the best round per expert (a tie to the later one)
+    chosen = json.loads((tmp_path / "curve" / "selected" / "selected.json").read_text())["rounds"]
+    assert chosen["place"]["round"] == max(range(2), key=lambda k: (rows[k]["success_rate"], k))
+    assert chosen["nav"]["round"] == chosen["pick"]["round"] == 0
 
 
 def test_max_trajectories_limits_the_demonstrations_not_the_rounds(bc_run, dagger_run):

@@ -40,7 +40,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import json
 
     chosen = json.loads((cfg.out / "selected" / "selected.json").read_text())["rounds"]
-    picks = ", ".join(f"{e} round {chosen[e]}" for e in cfg.experts)
+    picks = ", ".join(f"{e} round {chosen[e]['round']}" for e in cfg.experts)
     print(f"{PROG}: best tuning round per expert ({picks}) in {cfg.out}/selected")
     return 0
 

@@ -10,6 +10,11 @@ each round ``k`` evaluated once into ``OUT/<run name>/round-k.json``, so an inte
 continues where it stopped. ``OUT/curve.csv`` and ``OUT/curve.png`` hold success (with its Wilson
 95% interval) against round and against labelled frames, beside the baseline experts (e.g. BC on
 the whole collection) evaluated on the same seeds; ``OUT/config.json`` the resolved settings.
+
+On tuning seeds (``--split tuning``) the report also picks each expert's best round, as
+``hmer-dagger`` does on its own few tuning seeds but on as many as ``--episodes`` says, into
+``OUT/selected/<expert>`` (``selected.json`` names the run and round): a folder ``hmer-eval
+--checkpoints`` takes. Experts no run improves come from the first run's round 0.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from hmer_data.dagger.loop import EXPERT_TASKS, STATE_FILE, _write_json, plot_curve, round_dir
+from hmer_data.dagger.loop import EXPERT_TASKS, SELECTED, STATE_FILE, _write_json, best_rounds, plot_curve, round_dir, write_selected
 
 
 @dataclass
@@ -80,8 +85,12 @@ def evaluate(cfg: CurveConfig) -> list[dict[str, Any]]:
 
     rows: list[dict[str, Any]] = []
     all_tasks: list[str] = []
+    sources: dict[str, tuple[Path, int]] = {}
     for r in cfg.runs:
         experts, dcfg = _run_experts(r)
+        if overlap := set(experts) & set(sources):
+            raise ValueError(f"{r}: {', '.join(sorted(overlap))} improved by an earlier --runs folder too")
+        first_row = len(rows)
         tasks = tuple(t for e in experts for t in EXPERT_TASKS[e])
         all_tasks += [t for t in tasks if t not in all_tasks]
         labelled = dict.fromkeys(experts, 0)
@@ -108,6 +117,7 @@ def evaluate(cfg: CurveConfig) -> list[dict[str, Any]]:
                         "collision_rate": s["collision_rate"],
                     }
                 )
+        sources.update({e: (r, k) for e, k in best_rounds(rows[first_row:], experts).items()})
     baseline = None
     if cfg.baseline_checkpoints is not None:
         baseline = once(cfg.out / "baseline.json", cfg.baseline_checkpoints, tuple(all_tasks))["summary"]
@@ -116,6 +126,10 @@ def evaluate(cfg: CurveConfig) -> list[dict[str, Any]]:
         w.writeheader()
         w.writerows(rows)
     plot_curve(rows, baseline, cfg.out / "curve.png", split=cfg.split)
+    if cfg.split == "tuning":
+        for e in ("nav", "pick", "place"):
+            sources.setdefault(e, (cfg.runs[0], 0))
+        write_selected(cfg.out / SELECTED, sources, f"success on {cfg.episodes} tuning seeds per sub-task")
     return rows
 
 

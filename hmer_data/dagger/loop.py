@@ -405,32 +405,41 @@ def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
 SELECTED = "selected"
 
 
-def select_rounds(cfg: DaggerConfig, rows: list[dict[str, Any]]) -> dict[str, int]:
-    """Each expert's round with the best tuning success, copied to ``DIR/selected/<expert>``.
-
-    The score is the mean success over the expert's sub-tasks; a tie goes to the later round,
-    trained on more data. DAgger returns the best of its policies on held-out seeds (Ross et al.
-    2011), and the last round is not always it. Experts not improved come from round 0;
-    ``selected.json`` names every expert's round.
-    """
+def best_rounds(rows: list[dict[str, Any]], experts: tuple[str, ...]) -> dict[str, int]:
+    """Each expert's round with the best success: the mean over its sub-tasks, a tie to the later round."""
     chosen: dict[str, int] = {}
-    for e in cfg.experts:
+    for e in experts:
         score: dict[int, list[float]] = {}
         for r in rows:
             if r["task"] in EXPERT_TASKS[e]:
                 score.setdefault(r["round"], []).append(r["success_rate"])
         chosen[e] = max(score, key=lambda k: (sum(score[k]) / len(score[k]), k))
-    sel = cfg.out / SELECTED
-    for e in ("nav", "pick", "place"):
-        k = chosen.get(e, 0)
+    return chosen
+
+
+def write_selected(sel: Path, sources: dict[str, tuple[Path, int]], by: str) -> None:
+    """Copy each expert's chosen round, ``sources[expert] = (run folder, round)``, into ``sel/<expert>``."""
+    for e, (run, k) in sources.items():
         dst = sel / e
         marker = dst / "round.txt"
-        if marker.is_file() and marker.read_text().strip() == str(k):
+        if marker.is_file() and marker.read_text().strip() == f"{run} {k}":
             continue
         shutil.rmtree(dst, ignore_errors=True)
-        _copy_policy(round_dir(cfg.out, k), e, dst)
-        marker.write_text(f"{k}\n")
-    _write_json(sel / "selected.json", {"rounds": {e: chosen.get(e, 0) for e in ("nav", "pick", "place")}, "by": "tuning-seed success"})
+        _copy_policy(round_dir(run, k), e, dst)
+        marker.write_text(f"{run} {k}\n")
+    _write_json(sel / "selected.json", {"rounds": {e: {"run": str(r), "round": k} for e, (r, k) in sources.items()}, "by": by})
+
+
+def select_rounds(cfg: DaggerConfig, rows: list[dict[str, Any]]) -> dict[str, int]:
+    """Each expert's round with the best tuning success, copied to ``DIR/selected/<expert>``.
+
+    A tie goes to the later round, trained on more data. DAgger returns the best of its policies on
+    held-out seeds (Ross et al. 2011), and the last round is not always it. Experts not improved
+    come from round 0; ``selected.json`` names every expert's round.
+    """
+    chosen = best_rounds(rows, cfg.experts)
+    sources = {e: (cfg.out, chosen.get(e, 0)) for e in ("nav", "pick", "place")}
+    write_selected(cfg.out / SELECTED, sources, f"success on {cfg.eval_episodes} tuning seeds per sub-task")
     return chosen
 
 
