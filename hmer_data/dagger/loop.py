@@ -340,8 +340,11 @@ def plot_curve(rows: list[dict[str, Any]], baseline: dict[str, Any] | None, path
     axes[1].set_xlabel("labelled frames from the learners' own states")
     axes[0].set_ylabel(f"sub-task success on {split} seeds [%]")
     axes[0].legend(title="dashed: baseline" if baseline else None)
+    # Zoom to where the points are (successes near the top would otherwise crowd into a sliver).
+    lows = [r.get("ci95_low", r["success_rate"]) for r in rows] + [b["success_rate"] for b in (baseline or {}).values()]
+    bottom = max(0.0, 10 * (int(100 * min(lows)) // 10) - 5) if lows else 0.0
     for ax in axes:
-        ax.set_ylim(-3, 103)
+        ax.set_ylim(bottom - 3, 103)
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
