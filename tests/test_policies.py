@@ -318,6 +318,23 @@ def test_bc_resumed_after_an_epoch_equals_an_uninterrupted_run(bc_run, tmp_path)
         train(cfg(tmp_path / "parts", 4, resume=True, lr=1e-4))
 
 
+def test_cosine_schedule_decays_within_the_run_and_binds_its_epochs(bc_run, tmp_path):
+    from hmer_data.train.bc import BCConfig, lr_at, train
+    from hmer_data.train.data import BCDataError
+
+    def cfg(out, epochs, **kw):
+        return BCConfig(dataset=bc_run, expert="place", out=out, epochs=epochs, batch_size=64, threads=1, progress=False, **kw)
+
+    c = cfg(tmp_path / "x", 8, lr_schedule="cosine")
+    rates = [lr_at(c, e) for e in range(1, 9)]
+    assert rates[0] == c.lr and all(a > b > 0 for a, b in zip(rates, rates[1:], strict=False))
+    assert all(lr_at(cfg(tmp_path / "y", 8), e) == 1e-3 for e in range(1, 9))
+    # a cosine run's schedule is fixed by its epochs: resuming with more of them is refused
+    train(cfg(tmp_path / "cos", 1, lr_schedule="cosine"))
+    with pytest.raises(BCDataError, match="lr-schedule"):
+        train(cfg(tmp_path / "cos", 2, lr_schedule="cosine", resume=True))
+
+
 def test_streamed_images_equal_decoded_images(bc_run):
     from hmer_data.train.data import batches
 

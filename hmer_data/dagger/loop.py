@@ -31,7 +31,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
@@ -75,6 +75,11 @@ class DaggerConfig:
     other, and the states after their own mistakes, become data too."""
     epochs: int = 5
     """BC epochs per round, continuing from the previous round's expert."""
+    lr: float = 1e-3
+    """BC learning rate of each round (hmer-train-bc's --lr)."""
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    """hmer-train-bc's --lr-schedule for each round: ``cosine`` ends every round's few epochs at a
+    small rate, so a round's expert is not caught mid-jitter (see docs/results.md, DAgger)."""
     max_trajectories: int | None = None
     """Use only the first N trajectories of each --dataset (e.g. 100 demonstrations)."""
     eval_episodes: int = 20
@@ -278,6 +283,8 @@ def _train_round(cfg: DaggerConfig, k: int, prev: Path, prov: dict[str, Any]) ->
             expert=e,
             out=dst,
             epochs=cfg.epochs,
+            lr=cfg.lr,
+            lr_schedule=cfg.lr_schedule,
             init=policy_dir(prev, e),
             max_trajectories=cfg.max_trajectories,
             seed=cfg.seed,
@@ -360,9 +367,10 @@ def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
             raise DaggerError(f"--resume: {out} holds no {STATE_FILE} of an hmer-dagger run")
         before = json.loads(state_file.read_text())["config"]
         now = json.loads(json.dumps(asdict(cfg), default=str))
-        diff = [
-            k for k in now if k not in ("rounds", "resume", "force", "progress", "workers", "threads", "device") and before.get(k) != now[k]
-        ]
+        defaults = {f.name: f.default for f in fields(DaggerConfig)}  # settings newer than the run: their defaults
+        defaults = json.loads(json.dumps(defaults, default=str))
+        skip = ("rounds", "resume", "force", "progress", "workers", "threads", "device")
+        diff = [k for k in now if k not in skip and before.get(k, defaults.get(k)) != now[k]]
         if diff:
             raise DaggerError(f"--resume with settings that differ from the run in {out}: {', '.join(diff)}")
     else:

@@ -25,9 +25,9 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -53,6 +53,10 @@ class BCConfig:
     """Output folder; refused if it exists and is not empty, unless --force."""
     epochs: int = 50
     lr: float = 1e-3
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    """``cosine`` decays the learning rate from --lr to 0 over --epochs (set at each epoch's start),
+    so the last epochs settle instead of jittering at the full rate: what a few epochs of continued
+    training on a grown dataset (hmer-dagger's rounds) need to end near a minimum."""
     batch_size: int = 256
     val_fraction: float = 0.1
     """Share of source trajectories held out for validation."""
@@ -214,13 +218,23 @@ def _check_resumable(out: Path, cfg: BCConfig) -> dict[str, Any]:
         raise BCDataError(f"--resume: {out} holds no {RESUME_FILE} and config.json of an hmer-train-bc run")
     before = json.loads(cfg_file.read_text())["config"]
     now = json.loads(json.dumps(asdict(cfg), default=str))
-    diff = [k for k in now if k not in RESUMABLE_CHANGES and before.get(k) != now[k]]
+    defaults = {f.name: f.default for f in fields(BCConfig)}  # settings newer than the run: their defaults
+    diff = [k for k in now if k not in RESUMABLE_CHANGES and before.get(k, defaults.get(k)) != now[k]]
+    if cfg.lr_schedule != "constant" and before.get("epochs") != cfg.epochs:
+        diff.append("epochs (the --lr-schedule depends on them)")
     if diff:
         raise BCDataError(f"--resume with settings that differ from the run in {out}: {', '.join(diff)}")
     state = torch.load(state_file, map_location="cpu", weights_only=False)
     if state["epoch"] > cfg.epochs:
         raise BCDataError(f"--resume: {out} has already trained {state['epoch']} epochs, more than --epochs {cfg.epochs}")
     return state
+
+
+def lr_at(cfg: BCConfig, epoch: int) -> float:
+    """The learning rate of epoch ``epoch`` (1-based) under ``cfg.lr_schedule``."""
+    if cfg.lr_schedule == "cosine":
+        return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * (epoch - 1) / cfg.epochs))
+    return cfg.lr
 
 
 def _save_state(out: Path, state: dict[str, Any]) -> None:
@@ -312,6 +326,8 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
             writer.writerows(rows)
             fh.flush()
         for epoch in range(first, cfg.epochs + 1):
+            for g in opt.param_groups:
+                g["lr"] = lr_at(cfg, epoch)
             policy.train()
             te = time.perf_counter()
             tot_nll = tot_se = 0.0
