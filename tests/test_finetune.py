@@ -51,7 +51,13 @@ def _batch(policy: ExpertPolicy, n: int = 64, seed: int = 0) -> dict:
         dist, _ = policy.distribution(obs)
         actions = dist.sample()
         logp = dist.log_prob(actions)
-    return {"obs": obs, "actions": actions, "log_probs": logp, "advantages": torch.randn(n, generator=g), "returns": torch.randn(n, generator=g)}
+    return {
+        "obs": obs,
+        "actions": actions,
+        "log_probs": logp,
+        "advantages": torch.randn(n, generator=g),
+        "returns": torch.randn(n, generator=g),
+    }
 
 
 def _place_policy() -> ExpertPolicy:
@@ -220,8 +226,26 @@ def test_the_kl_anchor_keeps_an_update_closer_to_the_starting_policy():
     kls = {}
     for coef in (0.0, 50.0):
         policy = copy.deepcopy(start)
-        cfg = PPOConfig(lr=1e-3, epochs=3, minibatch_size=32, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, bc_kl_coef=coef)
+        cfg = PPOConfig(
+            lr=1e-3, epochs=3, minibatch_size=32, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, bc_kl_coef=coef
+        )
         ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0), reference=start)
         with torch.no_grad():
             kls[coef] = float(kl_from(start.distribution(batch["obs"])[0], policy.distribution(batch["obs"])[0]).mean())
     assert 0.0 < kls[50.0] < kls[0.0], kls
+
+
+def test_compare_draws_runs_on_one_figure_and_finds_each_first_peak(tmp_path):
+    from hmer_data.finetune.compare import CompareConfig, compare
+
+    rows = {"a": [(0, 0.5), (2048, 0.9), (4096, 0.9), (6144, 0.7)], "b": [(0, 0.0), (2048, 0.0), (4096, 0.1), (6144, 0.0)]}
+    for name, pts in rows.items():
+        (tmp_path / name).mkdir()
+        lines = ["step,update,full,full_collision"] + [f"{s},{i},{v},0.1" for i, (s, v) in enumerate(pts)]
+        (tmp_path / name / "evals.csv").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "fig" / "curves.png"
+    result = compare(CompareConfig(runs=(tmp_path / "a", tmp_path / "b"), labels=("HMER", "HRL"), out=out))
+    assert result == {"HMER": {"full": (2048, 0.9)}, "HRL": {"full": (4096, 0.1)}}
+    assert out.stat().st_size > 0
+    with pytest.raises(ValueError, match="labels"):
+        compare(CompareConfig(runs=(tmp_path / "a",), labels=("x", "y"), out=out))
