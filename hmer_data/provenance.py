@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import platform
 import subprocess
 import sys
@@ -53,6 +54,19 @@ def refuse_nonempty(out: Path, force: bool) -> None:
         raise FileExistsError(f"{out} is a file, not a folder; choose another --out")
     if out.exists() and any(out.iterdir()) and not force:
         raise FileExistsError(f"{out} exists and is not empty; choose another --out or pass --force")
+
+
+def changed_settings(before: dict[str, Any], cfg: Any, free: tuple[str, ...]) -> list[str]:
+    """The settings of dataclass ``cfg`` that differ from a run's saved ``before`` (its ``asdict``).
+
+    ``free`` names the settings a resumed run may change. A setting the saved run predates counts
+    at its default, so adding an option does not make older runs unresumable.
+    """
+    from dataclasses import MISSING, asdict, fields
+
+    now = json.loads(json.dumps(asdict(cfg), default=str))
+    defaults = json.loads(json.dumps({f.name: f.default for f in fields(cfg) if f.default is not MISSING}, default=str))
+    return [k for k in now if k not in free and before.get(k, defaults.get(k)) != now[k]]
 
 
 def provenance(extra: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -24,10 +24,22 @@ import json
 import os
 import sys
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
-from hmer_data.dagger.loop import EXPERT_TASKS, SELECTED, STATE_FILE, _write_json, best_rounds, plot_curve, round_dir, write_selected
+from hmer_data.dagger.loop import (
+    EXPERT_TASKS,
+    SELECTED,
+    STATE_FILE,
+    _write_json,
+    best_rounds,
+    beta_of_round,
+    curve_rows,
+    plot_curve,
+    round_dir,
+    write_selected,
+)
 
 
 @dataclass
@@ -63,8 +75,7 @@ def _rounds(run: Path) -> list[int]:
 
 
 def evaluate(cfg: CurveConfig) -> list[dict[str, Any]]:
-    from hmer_data.eval.stats import wilson_interval
-    from hmer_data.eval.subtasks import EXPERT_OF, run, summarise
+    from hmer_data.eval.subtasks import run, summarise
     from hmer_data.provenance import provenance
     from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
@@ -93,30 +104,14 @@ def evaluate(cfg: CurveConfig) -> list[dict[str, Any]]:
         first_row = len(rows)
         tasks = tuple(t for e in experts for t in EXPERT_TASKS[e])
         all_tasks += [t for t in tasks if t not in all_tasks]
-        labelled = dict.fromkeys(experts, 0)
+        states = []
         for k in _rounds(r):
             data = round_dir(r, k) / "data" / "round.json"
             counts = json.loads(data.read_text()).get("datasets", {}) if data.is_file() else {}
-            for e in experts:
-                labelled[e] += counts.get(e, {}).get("frames", 0)
             doc = once(cfg.out / r.name / f"round-{k}.json", round_dir(r, k), tasks)
-            for task, s in doc["summary"].items():
-                n, p = s["episodes"], s["success_rate"]
-                lo, hi = wilson_interval(round(p * n), n)
-                rows.append(
-                    {
-                        "run": r.name,
-                        "round": k,
-                        "beta": dcfg["beta"] * dcfg["beta_decay"] ** (k - 1) if k else 1.0,
-                        "task": task,
-                        "labelled_frames": labelled[EXPERT_OF[task]],
-                        "episodes": n,
-                        "success_rate": p,
-                        "ci95_low": lo,
-                        "ci95_high": hi,
-                        "collision_rate": s["collision_rate"],
-                    }
-                )
+            states.append({"round": k, "datasets": counts, "eval": {"summary": doc["summary"]}})
+        beta_of = partial(beta_of_round, dcfg["beta"], dcfg["beta_decay"])
+        rows += [{"run": r.name, **row} for row in curve_rows(experts, beta_of, states)]
         sources.update({e: (r, k) for e, k in best_rounds(rows[first_row:], experts).items()})
     baseline = None
     if cfg.baseline_checkpoints is not None:

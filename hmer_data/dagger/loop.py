@@ -31,14 +31,14 @@ import json
 import multiprocessing as mp
 import os
 import shutil
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
 from hmer_data.progress import progress
-from hmer_data.provenance import provenance, refuse_nonempty
+from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
 
 EXPERT_TASKS = {"nav": ("nav", "transport"), "pick": ("pick",), "place": ("place",)}
 SEED_BASE = 500_000  # rollout seeds: collection range, far above any demonstration's seed
@@ -117,7 +117,7 @@ class DaggerConfig:
                     raise DaggerError(str(e)) from None
 
     def beta_of(self, k: int) -> float:
-        return self.beta * self.beta_decay ** (k - 1)
+        return beta_of_round(self.beta, self.beta_decay, k)
 
     def rollout_jobs(self, k: int) -> list[tuple[str, int, float, int, int]]:
         """(task, seed, beta, round, run seed) of every episode of round ``k``, in order."""
@@ -132,6 +132,11 @@ class DaggerConfig:
 
     def rollout_seeds(self, k: int) -> list[int]:
         return [SEED_BASE + self.seed * 100_000 + k * 1000 + i for i in range(self.episodes_per_round)]
+
+
+def beta_of_round(beta: float, decay: float, k: int) -> float:
+    """The probability that the demonstrator acts in round ``k`` (1, 2, ...)."""
+    return beta * decay ** (k - 1)
 
 
 # -- files ---------------------------------------------------------------------------------------------
@@ -299,24 +304,31 @@ def _train_round(cfg: DaggerConfig, k: int, prev: Path, prov: dict[str, Any]) ->
         )
 
 
-def _curve_rows(cfg: DaggerConfig, states: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def curve_rows(experts: tuple[str, ...], beta_of, states: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per round and sub-task: success (Wilson 95% interval) against round and labelled frames.
+
+    ``states`` are rounds in order, each with its ``round``, the round's ``datasets`` counts (none
+    for round 0) and ``eval.summary`` (``eval.subtasks.summarise``); ``beta_of(k)`` is round k's beta.
+    """
+    from hmer_data.eval.subtasks import EXPERT_OF
+
     rows = []
-    labelled = dict.fromkeys(cfg.experts, 0)
+    labelled = dict.fromkeys(experts, 0)
     for st in states:
         k = st["round"]
-        for e in cfg.experts:
+        for e in experts:
             labelled[e] += st.get("datasets", {}).get(e, {}).get("frames", 0)
         for task, s in st["eval"]["summary"].items():
-            from hmer_data.eval.subtasks import EXPERT_OF
-
             rows.append(
                 {
                     "round": k,
-                    "beta": cfg.beta_of(k) if k else 1.0,
+                    "beta": beta_of(k) if k else 1.0,
                     "task": task,
                     "labelled_frames": labelled[EXPERT_OF[task]],
                     "episodes": s["episodes"],
                     "success_rate": s["success_rate"],
+                    "ci95_low": s["success_ci95"][0],
+                    "ci95_high": s["success_ci95"][1],
                     "collision_rate": s["collision_rate"],
                 }
             )
@@ -366,11 +378,7 @@ def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
         if not state_file.is_file():
             raise DaggerError(f"--resume: {out} holds no {STATE_FILE} of an hmer-dagger run")
         before = json.loads(state_file.read_text())["config"]
-        now = json.loads(json.dumps(asdict(cfg), default=str))
-        defaults = {f.name: f.default for f in fields(DaggerConfig)}  # settings newer than the run: their defaults
-        defaults = json.loads(json.dumps(defaults, default=str))
-        skip = ("rounds", "resume", "force", "progress", "workers", "threads", "device")
-        diff = [k for k in now if k not in skip and before.get(k, defaults.get(k)) != now[k]]
+        diff = changed_settings(before, cfg, ("rounds", "resume", "force", "progress", "workers", "threads", "device"))
         if diff:
             raise DaggerError(f"--resume with settings that differ from the run in {out}: {', '.join(diff)}")
     else:
@@ -405,9 +413,9 @@ def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
         st["eval"] = evaluate_round(cfg, rd)
         _write_json(done, st)
         states.append(st)
-        rows = _curve_rows(cfg, states)
+        rows = curve_rows(cfg.experts, cfg.beta_of, states)
         _write_curve(out, rows, baseline)
-    rows = _curve_rows(cfg, states)
+    rows = curve_rows(cfg.experts, cfg.beta_of, states)
     _write_curve(out, rows, baseline)
     select_rounds(cfg, rows)
     return rows

@@ -103,7 +103,6 @@ def run_dagger_full_episode(
     same whichever way they were collected. A segment succeeded when its skill reported done.
     """
     from hmer_data.planner.fsm import FsmState
-    from hmer_data.planner.runner import skill_obs as _skill_obs
 
     env_cfg = env.unwrapped.cfg
     obs, info = env.reset(seed=seed)
@@ -128,7 +127,7 @@ def run_dagger_full_episode(
 
     while True:
         env.unwrapped.request_camera(planner.wants_camera)
-        proposed, expert = planner.act(_skill_obs(obs, info), info)
+        proposed, expert = planner.act(skill_obs(obs, info), info)
         if expert is None:
             break
         state = planner.state

@@ -25,7 +25,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -36,7 +36,7 @@ from hmer_data.keys import ACTION, ACTION_NAMES
 from hmer_data.policies.bins import kmeans
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
-from hmer_data.provenance import provenance, refuse_nonempty
+from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
 
 
@@ -217,9 +217,7 @@ def _check_resumable(out: Path, cfg: BCConfig) -> dict[str, Any]:
     if not state_file.is_file() or not cfg_file.is_file():
         raise BCDataError(f"--resume: {out} holds no {RESUME_FILE} and config.json of an hmer-train-bc run")
     before = json.loads(cfg_file.read_text())["config"]
-    now = json.loads(json.dumps(asdict(cfg), default=str))
-    defaults = {f.name: f.default for f in fields(BCConfig)}  # settings newer than the run: their defaults
-    diff = [k for k in now if k not in RESUMABLE_CHANGES and before.get(k, defaults.get(k)) != now[k]]
+    diff = changed_settings(before, cfg, RESUMABLE_CHANGES)
     if cfg.lr_schedule != "constant" and before.get("epochs") != cfg.epochs:
         diff.append("epochs (the --lr-schedule depends on them)")
     if diff:
