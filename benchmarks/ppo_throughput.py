@@ -19,11 +19,13 @@ import csv
 import functools
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import tyro
+
+from hmer_data.finetune.ppo import PPOConfig
 
 
 @dataclass
@@ -38,6 +40,12 @@ class Config:
     steps: int = 4096
     """Environment steps of each measurement (PPO: rounded to whole updates of --rollout-steps)."""
     rollout_steps: int = 2048
+    ppo: PPOConfig = field(default_factory=lambda: PPOConfig(critic_warmup_updates=0, actor_ramp_updates=0, init_std=0.01, bc_kl_coef=1.0))
+    """PPO settings of the measured runs. By default those of the anchored warm start
+    (docs/results.md), without the critic warm-up: its updates skip the actor's backward pass,
+    so a short run inside it would time cheaper updates than the run's steady state."""
+    encoders: tuple[str, ...] = ("trained", "frozen")
+    """Measure PPO with the encoders trained (``--ppo.train-encoder``) and/or frozen."""
 
 
 def random_steps_per_s(task: str, envs: int, steps: int) -> float:
@@ -66,7 +74,7 @@ def random_steps_per_s(task: str, envs: int, steps: int) -> float:
         v.close()
 
 
-def ppo_steps_per_s(cfg: Config) -> tuple[float, float, float, int]:
+def ppo_steps_per_s(cfg: Config, ppo: PPOConfig) -> tuple[float, float, float, int]:
     from hmer_data.finetune.run import FinetuneConfig, finetune
 
     experts = ("nav", "pick", "place") if cfg.task == "full" else ("nav" if cfg.task == "nav" else cfg.task,)
@@ -84,6 +92,7 @@ def ppo_steps_per_s(cfg: Config) -> tuple[float, float, float, int]:
                 eval_every=10**9,
                 eval_episodes=1,
                 eval_workers=1,
+                ppo=ppo,
                 progress=False,
             )
         )
@@ -97,14 +106,22 @@ def ppo_steps_per_s(cfg: Config) -> tuple[float, float, float, int]:
 
 def main(cfg: Config) -> None:
     rand = random_steps_per_s(cfg.task, cfg.envs, cfg.steps)
-    e2e, roll, upd, steps = ppo_steps_per_s(cfg)
-    print(f"PPO throughput, task {cfg.task}, {cfg.envs} envs, {steps} PPO steps, updates of {cfg.rollout_steps} steps ({os.cpu_count()} CPUs)\n")
-    print("| measurement | env steps/s |")
-    print("|---|---:|")
-    print(f"| vector env, random actions | {rand:.0f} |")
-    print(f"| PPO rollouts only (policy sampling, planner, pipelines) | {roll:.0f} |")
-    print(f"| PPO end to end (rollouts + updates; {upd:.2f} s per update) | {e2e:.0f} |")
-    print(f"\nend to end / random actions: {e2e / rand:.2f}x")
+    rows = []
+    for enc in cfg.encoders:
+        if enc not in ("trained", "frozen"):
+            raise SystemExit(f"--encoders: trained and/or frozen, got {enc!r}")
+        rows.append((enc, *ppo_steps_per_s(cfg, replace(cfg.ppo, train_encoder=enc == "trained"))))
+    print(f"PPO throughput, task {cfg.task}, {cfg.envs} envs, updates of {cfg.rollout_steps} steps ({os.cpu_count()} CPUs)\n")
+    print("| measurement | env steps/s | per update | end to end / random |")
+    print("|---|---:|---:|---:|")
+    print(f"| vector env, random actions | {rand:.0f} | | |")
+    for enc, e2e, roll, upd, steps in rows:
+        print(
+            f"| PPO, encoders {enc}: rollouts only (policy sampling, planner, pipelines) | {roll:.0f} | {cfg.rollout_steps / roll:.2f} s | |"
+        )
+        print(
+            f"| PPO, encoders {enc}: end to end ({steps} steps, rollouts + updates) | {e2e:.0f} | update {upd:.2f} s | **{e2e / rand:.2f}x** |"
+        )
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -112,6 +113,64 @@ def test_the_joint_log_prob_of_a_hybrid_action_is_the_sum_of_its_parts():
     torch.testing.assert_close(ent, dist.cont.entropy() + dist.cats[0].entropy() + dist.cats[1].entropy())
 
 
+def test_a_decision_samples_the_distribution_and_reports_its_log_prob():
+    # The rollout's fast path (sample_one) against the distribution objects PPO's loss uses.
+    policy = _place_policy()
+    torch.manual_seed(1)
+    with torch.no_grad():
+        out = policy.actor(torch.randn(1, policy.feature_dim)) * 3  # logits far from uniform
+        dist = policy.distribution_from_output(out)
+    actions, errors = [], []
+    for _ in range(3000):
+        a, logp = policy.sample_one(out)
+        actions.append(a)
+        errors.append(logp - float(dist.log_prob(torch.from_numpy(a)[None])[0].detach()))
+    assert max(abs(e) for e in errors) < 1e-4
+    mode, _ = policy.sample_one(out, sample=False)
+    np.testing.assert_allclose(mode, dist.mode()[0].numpy(), atol=1e-6)
+    acts = np.stack(actions)
+    cont = policy.cont_index.numpy()
+    np.testing.assert_allclose(
+        acts[:, cont].mean(0), dist.cont.mode()[0].numpy(), atol=4 * float(policy.log_std.exp().max().detach()) / np.sqrt(3000)
+    )
+    np.testing.assert_allclose(acts[:, cont].std(0), policy.log_std.exp().detach().numpy(), rtol=0.1)
+    for (col, vals), cat in zip(policy._disc, dist.cats, strict=True):  # each class as often as its probability
+        freq = np.array([(acts[:, col] == float(v)).mean() for v in vals])
+        np.testing.assert_allclose(freq, cat.probs[0].detach().numpy(), atol=0.04)
+
+
+def test_a_frozen_encoder_update_equals_the_update_on_the_observations_and_leaves_the_encoder():
+    import copy
+
+    from hmer_data.finetune.ppo import encoder_parameters
+
+    torch.manual_seed(0)
+    start = ExpertPolicy(policy_config("pick")).eval()  # image CNN and vector MLP in its encoder
+    batch = _batch(start, n=32)
+    with torch.no_grad():
+        feats = start.features(batch["obs"])
+    on_features = {**{k: v for k, v in batch.items() if k != "obs"}, "features": feats}
+    cfg = PPOConfig(
+        lr=1e-3, epochs=2, minibatch_size=16, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, train_encoder=False
+    )
+    for k, v in ppo_losses(start, batch, cfg).items():
+        torch.testing.assert_close(v, ppo_losses(start, on_features, cfg)[k])
+    a, b = copy.deepcopy(start), copy.deepcopy(start)
+    ppo_update(a, make_optimizer(a, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
+    ppo_update(b, make_optimizer(b, cfg), on_features, cfg, update=0, generator=torch.Generator().manual_seed(0))
+    enc = {id(p) for p in encoder_parameters(start)}
+    names = {n for n, p in start.named_parameters() if id(p) in enc}
+    assert names and any(n.startswith("camera.") for n in names)
+    for n, p in b.named_parameters():
+        p0 = dict(start.named_parameters())[n]
+        if n in names:
+            assert torch.equal(p, p0), n  # the encoder never moves
+            assert torch.equal(dict(a.named_parameters())[n], p0), n  # not even when the batch has the observations
+        else:  # the same steps up to float rounding, which Adam's normalised steps (lr 1e-3 each) amplify
+            torch.testing.assert_close(p, dict(a.named_parameters())[n], atol=2e-4, rtol=0)
+    assert not torch.equal(b.actor[0].weight, start.actor[0].weight)
+
+
 def _rows(path: Path) -> list[dict]:
     with path.open() as f:
         return list(csv.DictReader(f))
@@ -140,18 +199,34 @@ def test_a_short_warm_started_run_on_place_does_not_fall_below_its_bc_success(tr
     from hmer_data.policies.skill import load_policy
 
     out = tmp_path / "ft"
-    assert main(_args(trained, out)) == 0
+    # The default actor ramp (10 updates): its first steps are what a warm start must survive.
+    assert main(_args(trained, out, **{"steps": 1024, "ppo.actor-ramp-updates": 10})) == 0
     evals = _rows(out / "evals.csv")
-    assert [int(r["step"]) for r in evals] == [0, 256, 512, 768]
+    assert [int(r["step"]) for r in evals] == [0, 256, 512, 768, 1024]
     start, end = float(evals[0]["place"]), float(evals[-1]["place"])
     assert end >= start, evals
     # Not vacuous: after the warm-up the actor did change.
-    a, b = load_policy(out / "step-00000000", "place"), load_policy(out / "step-00000768", "place")
+    a, b = load_policy(out / "step-00000000", "place"), load_policy(out / "step-00001024", "place")
     assert not torch.equal(a.actor[0].weight, b.actor[0].weight)
     ups = _rows(out / "updates.csv")
     assert float(ups[0]["place_actor_lr"]) == 0.0 and float(ups[-1]["place_actor_lr"]) > 0.0
     # Every transition is a policy's step: at most the rollout's steps (a finished skill's stop is not one).
     assert all(0 < int(float(r["place_transitions"])) <= 256 for r in ups)
+
+
+def test_a_short_run_from_scratch_on_place_improves_on_its_first_evaluation(trained, tmp_path):
+    from hmer_data.finetune.cli import main
+
+    out = tmp_path / "hrl"
+    kw = {"steps": 8192, "rollout-steps": 512, "eval-every": 8192, "eval-episodes": 8, "eval-workers": 2}
+    assert main([*_args(trained, out, **kw), "--from-scratch"]) == 0
+    first, last = _rows(out / "evals.csv")[0], _rows(out / "evals.csv")[-1]
+    # Success needs far more steps than a test has (docs/results.md, HRL); the placer's own return
+    # (its reward summed over each tuning episode, by the mode) must rise.
+    assert int(last["step"]) == 8192
+    assert float(last["place_return"]) > float(first["place_return"]), (first, last)
+    cfg = json.loads((out / "config.json").read_text())["config"]["ppo"]
+    assert cfg["bc_kl_coef"] == 0.0 and cfg["critic_warmup_updates"] == 0 and cfg["train_encoder"]
 
 
 def test_resume_after_kill_equals_an_uninterrupted_run(trained, tmp_path):

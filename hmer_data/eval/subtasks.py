@@ -78,19 +78,21 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
     env, skill = _w["env"], _w["skills"][EXPERT_OF[task]]
     obs, info = start_subtask(env, task, seed, _w["handover"])
     if obs is None:
-        return {"task": task, "seed": seed, "success": False, "collision": False, "steps": 0,
+        return {"task": task, "seed": seed, "success": False, "collision": False, "steps": 0, "return": 0.0,
                 "skill_status": "no_handover", "failure_reason": info.get("failure_reason", "")}  # fmt: skip
     skill.reset(subtask_goal(task, info))
-    steps = 0
+    steps, ret = 0, 0.0
     for _ in range(MAX_STEPS[task]):
         a = skill.act(skill_obs(obs, info))
         if skill.status.done or skill.status.failed:
             break
         obs, _, term, trunc, info = env.step(a)
         steps += 1
+        ret += float(info["rewards"][EXPERT_OF[task]])
         if term or trunc:
             break
-    return {"task": task, "seed": seed, **subtask_outcome(task, skill.status, info), "steps": steps}
+    # ``return``: the expert's own reward summed over the episode (what PPO maximises, undiscounted).
+    return {"task": task, "seed": seed, **subtask_outcome(task, skill.status, info), "steps": steps, "return": ret}
 
 
 def subtask_goal(task: str, info: dict[str, Any]):

@@ -67,6 +67,7 @@ class RolloutActor(gym.Env):
         seeds: tuple[int, int],
         torch_seed: int,
         gamma: float,
+        keep_features: bool = False,
     ):
         import hmer_data.envs  # noqa: F401 - registers the env (in a spawned worker)
         from hmer_data.envs.forklift_env import EnvConfig
@@ -81,7 +82,7 @@ class RolloutActor(gym.Env):
             self.policies[e] = p.eval()
         self.env = make_env(task)
         self.seeds = SeedStream(seeds[0], seeds[1], offset=index, stride=num_envs)
-        self.runner = RolloutRunner(self.env, task, self.policies, trained, EnvConfig(), self.seeds, gamma)
+        self.runner = RolloutRunner(self.env, task, self.policies, trained, EnvConfig(), self.seeds, gamma, keep_features)
         g = torch.Generator().manual_seed(torch_seed + index)
         self.rng = g.get_state()
 
@@ -119,7 +120,11 @@ class RolloutActor(gym.Env):
     @property
     def resume_state(self) -> dict[str, Any]:
         """What ``--resume`` needs of this actor (read with ``get_attr``, set per actor with ``set_attr``)."""
-        return {"seed_position": self.seeds.position, "rng": self.rng, "scalers": {e: s.state_dict() for e, s in self.runner.scalers.items()}}
+        return {
+            "seed_position": self.seeds.position,
+            "rng": self.rng,
+            "scalers": {e: s.state_dict() for e, s in self.runner.scalers.items()},
+        }
 
     @resume_state.setter
     def resume_state(self, state: dict[str, Any]) -> None:

@@ -30,8 +30,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: interrupted; --resume continues from the last evaluation", file=sys.stderr)
         return 130
     last = s["evals"][-1] if s["evals"] else {}
-    shown = ", ".join(f"{k} {100 * v:.0f}%" for k, v in last.items() if k not in ("step", "update") and not k.endswith("_collision"))
-    print(f"{PROG}: {s['steps']} environment steps, {s['updates']} updates in {s['train_s']:.0f} s; last evaluation (tuning seeds): {shown} -> {s['out']}")
+    shown = ", ".join(
+        f"{k} {100 * v:.0f}%" for k, v in last.items() if k not in ("step", "update") and not k.endswith(("_collision", "_return"))
+    )
+    print(
+        f"{PROG}: {s['steps']} environment steps, {s['updates']} updates in {s['train_s']:.0f} s; last evaluation (tuning seeds): {shown} -> {s['out']}"
+    )
     return 0
 
 

@@ -57,17 +57,23 @@ class PPOConfig:
     value_grad_to_encoder: bool = False
     """Let the value loss train the shared encoder (from scratch yes; warm-started no, see the module doc)."""
     normalize_advantages: bool = True
-    init_std: float | None = 0.05
+    init_std: float | None = 0.01
     """Std of the continuous actions at a warm start (None: the checkpoint's own). BC's std sits at
     its floor (0.135), far above BC's error (RMS of the mode 0.0035-0.04); sampled at it, the BC
     placer succeeded in 6 of 16 episodes against 100% by its mode (0.05: 10 of 14; 0.02: 13 of 14).
-    0.01 keeps sampled episodes succeeding on the full task, but the modes still drift (and the
-    short place run of the tests falls below BC at 0.01): docs/results.md, "PPO fine-tuning"."""
+    At 0.01 sampled episodes on the full task succeed as often as BC's mode; without the KL anchor
+    the modes still drift (docs/results.md, "PPO fine-tuning")."""
+    train_encoder: bool = True
+    """Train the encoder (scan/image CNN, vector MLP) with the heads. False: only the actor and
+    critic heads and the std learn; the rollout keeps each decision's encoder features, so an
+    update never runs the encoder (the picker's image CNN is most of a CPU update). Forced True
+    from scratch."""
     min_std: float = 0.005
     """Floor of the std during PPO (the policy's ``log_std_min``)."""
-    bc_kl_coef: float = 0.0
+    bc_kl_coef: float = 1.0
     """Weight of the KL from the starting (BC) policy to the current one on each update's states, an
-    anchor against the drift measured without it (docs/results.md); 0: off. Warm starts only."""
+    anchor against the drift measured without it (docs/results.md: 89.5% on 200 scenarios without,
+    99.5% with 1.0); 0: off. Warm starts only (0 from scratch)."""
 
 
 def set_std(policy: ExpertPolicy, std: float | None, min_std: float) -> None:
@@ -85,9 +91,19 @@ def param_groups(policy: ExpertPolicy) -> tuple[list[nn.Parameter], list[nn.Para
     return [p for p in policy.parameters() if id(p) not in ids], critic
 
 
+def encoder_parameters(policy: ExpertPolicy) -> list[nn.Parameter]:
+    """What ``policy.features`` computes with: the scan and image CNNs and the vector MLP."""
+    return [p for m in (policy.lidar, policy.camera, policy.vector_encoder) if m is not None for p in m.parameters()]
+
+
 def make_optimizer(policy: ExpertPolicy, cfg: PPOConfig) -> torch.optim.Adam:
     actor, critic = param_groups(policy)
-    return torch.optim.Adam([{"params": actor, "lr": cfg.lr, "name": "actor"}, {"params": critic, "lr": cfg.lr, "name": "critic"}], eps=1e-5)
+    if not cfg.train_encoder:
+        frozen = {id(p) for p in encoder_parameters(policy)}
+        actor = [p for p in actor if id(p) not in frozen]
+    return torch.optim.Adam(
+        [{"params": actor, "lr": cfg.lr, "name": "actor"}, {"params": critic, "lr": cfg.lr, "name": "critic"}], eps=1e-5
+    )
 
 
 def actor_lr_scale(update: int, cfg: PPOConfig) -> float:
@@ -98,8 +114,13 @@ def actor_lr_scale(update: int, cfg: PPOConfig) -> float:
     return 1.0 if cfg.actor_ramp_updates <= 0 else min(1.0, (k + 1) / cfg.actor_ramp_updates)
 
 
-def _value(policy: ExpertPolicy, obs: dict[str, torch.Tensor], detach: bool) -> tuple[Any, torch.Tensor]:
-    f = policy.features(obs)
+def _value(policy: ExpertPolicy, batch: dict[str, Any], detach: bool) -> tuple[Any, torch.Tensor]:
+    """The distribution and value on a batch.
+
+    On its ``features`` (a frozen encoder's, kept by the rollout) where it carries them, else on its
+    ``obs`` through the encoder.
+    """
+    f = batch["features"] if "features" in batch else policy.features(batch["obs"])
     dist = policy.distribution_from_features(f)
     return dist, policy.critic(f.detach() if detach else f).squeeze(-1)
 
@@ -116,14 +137,16 @@ def kl_from(reference: Any, dist: Any) -> torch.Tensor:
     return kl
 
 
-def ppo_losses(policy: ExpertPolicy, batch: dict[str, Any], cfg: PPOConfig, reference: ExpertPolicy | None = None) -> dict[str, torch.Tensor]:
+def ppo_losses(
+    policy: ExpertPolicy, batch: dict[str, Any], cfg: PPOConfig, reference: ExpertPolicy | None = None
+) -> dict[str, torch.Tensor]:
     """The clipped surrogate, value and entropy losses on ``batch`` (and diagnostics).
 
     ``batch``: ``obs`` (feature key -> tensor), ``actions`` [B, 4] env actions as sampled,
     ``log_probs``, ``advantages``, ``returns`` [B]. With ``reference`` (the starting policy) and
     ``cfg.bc_kl_coef`` > 0, also ``bc_kl``, the mean KL from the reference.
     """
-    dist, value = _value(policy, batch["obs"], detach=not cfg.value_grad_to_encoder)
+    dist, value = _value(policy, batch, detach=not cfg.value_grad_to_encoder)
     logp = dist.log_prob(batch["actions"])
     log_ratio = logp - batch["log_probs"]
     ratio = log_ratio.exp()
@@ -145,14 +168,20 @@ def ppo_losses(policy: ExpertPolicy, batch: dict[str, Any], cfg: PPOConfig, refe
     }
     if reference is not None and cfg.bc_kl_coef > 0:
         with torch.no_grad():
-            ref, _ = reference.distribution(batch["obs"])
+            if "reference_out" in batch:  # computed once per update (``ppo_update``)
+                ref = reference.distribution_from_output(batch["reference_out"])
+            elif "features" in batch:  # the encoder is frozen: the reference's is the same
+                ref = reference.distribution_from_features(batch["features"])
+            else:
+                ref, _ = reference.distribution(batch["obs"])
         out["bc_kl"] = kl_from(ref, dist).mean()
     return out
 
 
 def _minibatch(batch: dict[str, Any], idx: torch.Tensor) -> dict[str, Any]:
     out = {k: v[idx] for k, v in batch.items() if k != "obs"}
-    out["obs"] = {k: v[idx] for k, v in batch["obs"].items()}
+    if "obs" in batch:
+        out["obs"] = {k: v[idx] for k, v in batch["obs"].items()}
     return out
 
 
@@ -174,6 +203,12 @@ def ppo_update(
     for g in opt.param_groups:
         g["lr"] = cfg.lr * (scale if g["name"] == "actor" else 1.0)
     n = len(batch["returns"])
+    if reference is not None and train_actor and cfg.bc_kl_coef > 0:
+        # The reference is frozen: its actor output on each transition is the same in every epoch.
+        with torch.no_grad():
+            chunks = [_minibatch(batch, torch.arange(i, min(i + 1024, n))) for i in range(0, n, 1024)]
+            feats = [c["features"] if "features" in c else reference.features(c["obs"]) for c in chunks]
+            batch = {**batch, "reference_out": torch.cat([reference.actor(f) for f in feats])}
     stats: dict[str, list[float]] = {"policy": [], "value": [], "entropy": [], "approx_kl": [], "clip_frac": [], "bc_kl": []}
     epochs_done = 0
     policy.train()
@@ -183,6 +218,9 @@ def ppo_update(
         for i in range(0, n, cfg.minibatch_size):
             mb = _minibatch(batch, perm[i : i + cfg.minibatch_size])
             losses = ppo_losses(policy, mb, cfg, reference if train_actor else None)  # no anchor while the actor is frozen
+            if train_actor and cfg.target_kl is not None and float(losses["approx_kl"]) > 1.5 * cfg.target_kl:
+                stop = True  # this minibatch already measures the policy past the target: no step on it
+                break
             loss = cfg.value_coef * losses["value"]
             if train_actor:
                 loss = loss + losses["policy"] - cfg.entropy_coef * losses["entropy"] + cfg.bc_kl_coef * losses["bc_kl"]
@@ -192,15 +230,12 @@ def ppo_update(
             opt.step()
             for k in stats:
                 stats[k].append(float(losses[k].detach()))
-            if train_actor and cfg.target_kl is not None and float(losses["approx_kl"]) > 1.5 * cfg.target_kl:
-                stop = True
-                break
-        epochs_done += 1
         if stop:
             break
+        epochs_done += 1  # whole epochs only
     policy.eval()
     with torch.no_grad():
-        v = torch.cat([_value(policy, _minibatch(batch, torch.arange(i, min(i + 1024, n)))["obs"], True)[1] for i in range(0, n, 1024)])
+        v = torch.cat([_value(policy, _minibatch(batch, torch.arange(i, min(i + 1024, n))), True)[1] for i in range(0, n, 1024)])
     ret = batch["returns"]
     var = float(ret.var()) if n > 1 else 0.0
     explained = float("nan") if var == 0 else 1.0 - float((ret - v).var()) / var

@@ -45,20 +45,33 @@ FULL_MAX_STEPS = 2400  # the env's own limit on the full task (truncation)
 
 @dataclass
 class Decision:
-    """One call of an expert's policy: the record it saw, the sampled action, its log-prob and value."""
+    """One call of an expert's policy: what it saw, the sampled action, its log-prob and value.
+
+    What it saw is the record, or (encoder frozen) its encoder's features of the record.
+    """
 
     expert: str
-    record: dict[str, np.ndarray]
+    record: dict[str, np.ndarray] | None
     action: np.ndarray
     log_prob: float
     value: float
+    features: np.ndarray | None = None
 
 
 class SampledSkill(LearnedSkill):
     """A learned skill that samples from its policy (or takes the mode) and keeps its last decision."""
 
-    def __init__(self, expert: Expert, policy: ExpertPolicy, env_cfg: EnvConfig, sample: bool, cfg: LearnedSkillConfig | None = None):
+    def __init__(
+        self,
+        expert: Expert,
+        policy: ExpertPolicy,
+        env_cfg: EnvConfig,
+        sample: bool,
+        cfg: LearnedSkillConfig | None = None,
+        keep_features: bool = False,
+    ):
         self.sample = sample
+        self.keep_features = keep_features  # the encoder is frozen: PPO needs its features, not the record
         self.decision: Decision | None = None
         self.decisions = 0
         super().__init__(expert, policy, env_cfg, cfg)
@@ -67,14 +80,21 @@ class SampledSkill(LearnedSkill):
     def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
         if self._finished(record):
             return np.zeros(4, np.float32), SkillStatus(done=True)
-        dist, value = self.policy.distribution(self.policy.batch_of_one(record))
-        a = dist.sample() if self.sample else dist.mode()
+        f = self.policy.features(self.policy.batch_of_one(record))
+        if self.policy.n_bins:
+            dist = self.policy.distribution_from_features(f)
+            a = dist.sample() if self.sample else dist.mode()
+            action, log_prob = a[0].numpy().astype(np.float32), float(dist.log_prob(a)[0])
+        else:
+            action, log_prob = self.policy.sample_one(self.policy.actor(f), self.sample)
+        keep = self.keep_features
         self.decision = Decision(
             self.expert.value,
-            {k: np.array(record[k], copy=True) for k in self.policy.inputs},
-            a[0].numpy().astype(np.float32),
-            float(dist.log_prob(a)[0]),
-            float(value[0]),
+            None if keep else {k: np.array(record[k], copy=True) for k in self.policy.inputs},
+            action,
+            log_prob,
+            float(self.policy.critic(f)[0, 0]),
+            f[0].numpy().copy() if keep else None,
         )
         self.decisions += 1
         return np.clip(self.decision.action, -1.0, 1.0).astype(np.float32), SkillStatus()
@@ -97,9 +117,11 @@ class SubtaskController:
         return self.skill.act(obs), self.skill.expert
 
 
-def make_controller(task: str, policies: dict[str, ExpertPolicy], trained: tuple[str, ...], env_cfg: EnvConfig):
+def make_controller(
+    task: str, policies: dict[str, ExpertPolicy], trained: tuple[str, ...], env_cfg: EnvConfig, keep_features: bool = False
+):
     """The controller of one sub-environment; the experts in ``trained`` sample, the others act by their mode."""
-    skills = {Expert(e): SampledSkill(Expert(e), p, env_cfg, sample=e in trained) for e, p in policies.items()}
+    skills = {Expert(e): SampledSkill(Expert(e), p, env_cfg, sample=e in trained, keep_features=keep_features) for e, p in policies.items()}
     if task == "full":
         return SemanticTaskPlanner(skills, env_cfg, PlannerConfig(mode="fsm"))  # type: ignore[arg-type]
     return SubtaskController(task, skills[Expert("nav" if task == "nav" else task)])
@@ -160,9 +182,12 @@ class Rollout:
                 lam,
             )
             adv[idx], ret[idx] = a, r
-        obs = {k: torch.from_numpy(np.stack([t.decision.record[k] for t in ts])).to(device) for k in policy.inputs}
+        if ts[0].decision.features is not None:  # a frozen encoder's features, kept by the rollout
+            inputs: dict[str, Any] = {"features": torch.from_numpy(np.stack([t.decision.features for t in ts])).to(device)}
+        else:
+            inputs = {"obs": {k: torch.from_numpy(np.stack([t.decision.record[k] for t in ts])).to(device) for k in policy.inputs}}
         return {
-            "obs": obs,
+            **inputs,
             "actions": torch.from_numpy(np.stack([t.decision.action for t in ts])).to(device),
             "log_probs": torch.tensor([t.decision.log_prob for t in ts], dtype=torch.float32, device=device),
             "advantages": torch.from_numpy(adv).to(device),
@@ -173,10 +198,20 @@ class Rollout:
 class RolloutRunner:
     """Steps one env (no autoreset: it resets the env itself) under its controller, collecting transitions."""
 
-    def __init__(self, env: gym.Env, task: str, policies: dict[str, ExpertPolicy], trained: tuple[str, ...], env_cfg: EnvConfig, seeds: Any, gamma: float):
+    def __init__(
+        self,
+        env: gym.Env,
+        task: str,
+        policies: dict[str, ExpertPolicy],
+        trained: tuple[str, ...],
+        env_cfg: EnvConfig,
+        seeds: Any,
+        gamma: float,
+        keep_features: bool = False,
+    ):
         self.env, self.task, self.trained = env, task, trained
         self.base = env.unwrapped
-        self.controller = make_controller(task, policies, trained, env_cfg)
+        self.controller = make_controller(task, policies, trained, env_cfg, keep_features)
         self.seeds = seeds  # an iterator of scenario seeds, drawn in the order episodes start
         self.scalers = {e: ReturnScaler(1, gamma) for e in trained}
         self.limit = MAX_STEPS.get(task, FULL_MAX_STEPS)
@@ -235,7 +270,11 @@ class RolloutRunner:
             self._close(e, terminal=terminated or self._skill_done(e))
         info = self.info
         if self.task == "full":
-            success, collision, why = bool(info.get("is_success", False)), bool(info.get("collision", False)), str(info.get("failure_reason", ""))
+            success, collision, why = (
+                bool(info.get("is_success", False)),
+                bool(info.get("collision", False)),
+                str(info.get("failure_reason", "")),
+            )
         else:
             o = subtask_outcome(self.task, self.controller.skill.status, info)
             success, collision, why = o["success"], o["collision"], str(o["failure_reason"] or o["skill_status"])

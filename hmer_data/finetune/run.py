@@ -37,7 +37,7 @@ from hmer_data.finetune.rollout import TASKS
 from hmer_data.keys import Expert
 from hmer_data.policies.policy import ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
-from hmer_data.provenance import provenance, refuse_nonempty
+from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
 from hmer_data.seeds import COLLECTION, tuning_seeds
 
 EXPERTS = tuple(e.value for e in Expert)
@@ -45,6 +45,9 @@ TRAINING_SEEDS_START = COLLECTION.start + 500_000
 """PPO's scenarios: the collection range's upper half (demonstrations use its first seeds), never a
 tuning or evaluation seed."""
 
+
+RESUMABLE_CHANGES = ("steps", "resume", "progress", "force", "threads", "update_threads", "device", "eval_workers")
+"""Settings a ``--resume`` may change: the length, and where and how fast it runs."""
 
 UPDATE_STATS = ("policy", "value", "entropy", "approx_kl", "clip_frac", "bc_kl", "epochs", "explained_variance", "actor_lr", "transitions")
 """The per-expert columns of ``updates.csv`` (``ppo.ppo_update``'s statistics)."""
@@ -75,7 +78,7 @@ class FinetuneConfig:
     rollout_steps: int = 2048
     """Environment steps per update, all sub-environments together (paper Table I: batch 2048)."""
     from_scratch: bool = False
-    """Fresh networks (the paper's HRL): no critic warm-up or actor ramp, value gradients train the encoder."""
+    """Fresh networks (the paper's HRL): no critic warm-up, actor ramp or KL anchor; value gradients train the encoder."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     eval_every: int = 20_480
     """Environment steps between evaluations (and checkpoints; rounded up to whole updates)."""
@@ -84,7 +87,11 @@ class FinetuneConfig:
     eval_workers: int = 2
     seed: int = 0
     threads: int = 1
-    """Torch CPU threads (as hmer-train-bc: one by default on a small shared machine)."""
+    """Torch CPU threads of the learner while it also steps sub-environment 0 (as hmer-train-bc:
+    one by default on a small shared machine)."""
+    update_threads: int = 0
+    """Torch CPU threads for the PPO updates; 0: one per sub-environment (at most the machine's
+    cores), the cores the rollout workers hold and leave idle while the learner updates."""
     device: str = "auto"
     """Where the PPO updates run: auto (cuda if available), cpu or cuda. Rollouts run on the CPU."""
     force: bool = False
@@ -105,14 +112,17 @@ class FinetuneConfig:
         idle = set(self.experts) - set().union(*(acting[t] for t in self.tasks))
         if idle:
             raise FinetuneError(f"--experts {sorted(idle)} never act in --tasks {list(self.tasks)}")
+        if self.update_threads < 0:
+            raise FinetuneError("--update-threads must be 0 (one per sub-environment) or positive")
         if min(self.steps, self.envs, self.rollout_steps, self.eval_every, self.eval_episodes) <= 0:
             raise FinetuneError("--steps, --envs, --rollout-steps, --eval-every and --eval-episodes must be positive")
         if self.rollout_steps % self.envs:
             raise FinetuneError(f"--rollout-steps ({self.rollout_steps}) must be a multiple of --envs ({self.envs})")
-        if self.from_scratch and self.ppo.bc_kl_coef > 0:
-            raise FinetuneError("--ppo.bc-kl-coef anchors a warm start to its BC policy; there is none --from-scratch")
         if self.from_scratch:
-            self.ppo = replace(self.ppo, critic_warmup_updates=0, actor_ramp_updates=0, value_grad_to_encoder=True)
+            # No BC policy to protect or anchor to (the resolved config records these).
+            self.ppo = replace(
+                self.ppo, critic_warmup_updates=0, actor_ramp_updates=0, value_grad_to_encoder=True, train_encoder=True, bc_kl_coef=0.0
+            )
 
     @property
     def updates_per_eval(self) -> int:
@@ -167,6 +177,7 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
             rs = [r for r in res if r["task"] == t]
             out[t] = float(np.mean([r["success"] for r in rs]))
             out[f"{t}_collision"] = float(np.mean([r["collision"] for r in rs]))
+            out[f"{t}_return"] = float(np.mean([r["return"] for r in rs]))  # a signal before any success
     return out
 
 
@@ -280,9 +291,11 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
     resolved = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "provenance": provenance()}
     if cfg.resume:
         state = torch.load(resume_path, weights_only=False)
-        free = dict.fromkeys(("steps", "resume", "progress", "force"))
-        if state["config"]["config"] | free != resolved["config"] | free:
-            raise FinetuneError(f"--resume: the settings differ from the run in {out} (only --steps may change)")
+        diff = changed_settings(state["config"]["config"], cfg, RESUMABLE_CHANGES)
+        if diff:
+            raise FinetuneError(
+                f"--resume: the settings differ from the run in {out}: {', '.join(diff)} (only --steps and where it runs may change)"
+            )
         for e in cfg.experts:
             learners[e].load_state_dict(state["policies"][e])
             policies[e].load_state_dict(state["policies"][e])
@@ -293,11 +306,14 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
     else:
         (out / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
 
+    update_threads = cfg.update_threads or min(cfg.envs, os.cpu_count() or 1)
     tasks = [cfg.tasks[i % len(cfg.tasks)] for i in range(cfg.envs)]
     spec = policy_spec(policies)
     seed_range = (TRAINING_SEEDS_START + 100_000 * cfg.seed, COLLECTION.stop)
     actors = [
-        functools.partial(RolloutActor, i, cfg.envs, t, spec, cfg.experts, seed_range, 1000 * cfg.seed, cfg.ppo.gamma)
+        functools.partial(
+            RolloutActor, i, cfg.envs, t, spec, cfg.experts, seed_range, 1000 * cfg.seed, cfg.ppo.gamma, not cfg.ppo.train_encoder
+        )
         for i, t in enumerate(tasks)
     ]
     envs = SharedMemoryVectorEnv(actors, autoreset_mode=AutoresetMode.DISABLED)
@@ -337,7 +353,10 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
             t_upd = time.perf_counter()
             step += r.env_steps
             row: dict[str, Any] = {"update": update, "step": step, "rollout_s": t_upd - t_roll}
+            rollout_threads = torch.get_num_threads()
+            torch.set_num_threads(update_threads)  # the workers wait for the new weights meanwhile
             row |= _update_experts(r, cfg, policies, learners, optims, update, gen, device, references)
+            torch.set_num_threads(rollout_threads)
             envs.call("load_policies", {e: {k: v.detach().cpu() for k, v in policies[e].state_dict().items()} for e in cfg.experts})
             row["update_s"] = time.perf_counter() - t_upd
             row["episodes"] = len(r.episodes)

@@ -22,12 +22,16 @@ import numpy as np
 import torch
 from torch.distributions import Categorical, Normal
 
+# The distributions here are built on every decision of a rollout (batches of one) and on every
+# minibatch; torch's argument validation would cost about a quarter of a rollout decision, and the
+# networks' outputs are in their supports by construction.
+
 
 class DiagGaussian:
     """A diagonal Gaussian over the continuous actions ``[B, d]``."""
 
     def __init__(self, mean: torch.Tensor, std: torch.Tensor):
-        self.normal = Normal(mean, std.expand_as(mean))
+        self.normal = Normal(mean, std.expand_as(mean), validate_args=False)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         return self.normal.log_prob(x).sum(-1)
@@ -52,7 +56,7 @@ class BinnedGaussian:
     """
 
     def __init__(self, logits: torch.Tensor, means: torch.Tensor, std: torch.Tensor, centers: torch.Tensor):
-        self.cat = Categorical(logits=logits)
+        self.cat = Categorical(logits=logits, validate_args=False)
         self.means, self.std, self.centers = means, std, centers
 
     def bin_of(self, x: torch.Tensor) -> torch.Tensor:
@@ -60,7 +64,7 @@ class BinnedGaussian:
         return ((x[..., None, :] - self.centers) ** 2).sum(-1).argmin(-1)
 
     def _component_log_prob(self, x: torch.Tensor) -> torch.Tensor:  # [B, K]
-        return Normal(self.means, self.std.expand_as(self.means)).log_prob(x[..., None, :]).sum(-1)
+        return Normal(self.means, self.std.expand_as(self.means), validate_args=False).log_prob(x[..., None, :]).sum(-1)
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """The mixture's log-density ``[B]``."""

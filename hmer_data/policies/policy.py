@@ -336,7 +336,10 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
 
     def distribution_from_features(self, f: torch.Tensor) -> HybridDistribution:
         """The actor's distribution on encoder features ``f`` (PPO detaches them for the critic)."""
-        out = self.actor(f)
+        return self.distribution_from_output(self.actor(f))
+
+    def distribution_from_output(self, out: torch.Tensor) -> HybridDistribution:
+        """The distribution of the actor head's raw output ``out`` (PPO's KL anchor keeps the reference's)."""
         nc, k = len(self.continuous), self.n_bins
         std = self.log_std.exp()
         if k:
@@ -346,9 +349,42 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
             cont = DiagGaussian(out[..., :nc], std)
         cats, i = [], self.n_continuous_out
         for n in self.n_logits:
-            cats.append(Categorical(logits=out[..., i : i + n]))
+            cats.append(Categorical(logits=out[..., i : i + n], validate_args=False))
             i += n
         return HybridDistribution(cont, cats, self.cont_index, self._disc)
+
+    def sample_one(self, out: torch.Tensor, sample: bool = True) -> tuple[np.ndarray, float]:
+        """One decision from the actor head's output ``out`` ``[1, D]``: env action and log-prob.
+
+        The env action ``[4]`` (sampled, or the mode) and its joint log-prob, as
+        ``distribution_from_output(out)`` gives them.
+
+        The same distribution without building it: a rollout makes one decision per env step, and
+        torch's distribution objects cost more than the network at a batch of one (``BENCHMARKS.md``).
+        The noise comes from torch's global generator, as ``sample()``'s does. Single-Gaussian
+        policies only (``action_bins`` 0).
+        """
+        if self.n_bins:
+            raise ValueError("sample_one needs a single-Gaussian policy (action_bins 0)")
+        o = out.detach().reshape(-1).cpu().numpy().astype(np.float64)
+        nc = len(self.continuous)
+        log_std = self.log_std.detach().cpu().numpy().astype(np.float64)
+        eps = torch.randn(nc).numpy().astype(np.float64) if sample else np.zeros(nc)
+        action = np.full(len(ACTION_NAMES), HOLD_ACTION, np.float64)
+        action[self.cont_index.cpu().numpy()] = o[:nc] + np.exp(log_std) * eps
+        log_prob = float(np.sum(-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)))
+        i = self.n_continuous_out
+        u = torch.rand(len(self._disc)).numpy() if sample else None
+        for j, ((col, vals), n) in enumerate(zip(self._disc, self.n_logits, strict=True)):
+            logits = o[i : i + n]
+            i += n
+            m = logits.max()
+            log_p = logits - m - np.log(np.exp(logits - m).sum())
+            k = int(np.searchsorted(np.cumsum(np.exp(log_p)), u[j] * np.exp(log_p).sum())) if u is not None else int(logits.argmax())
+            k = min(k, n - 1)
+            action[col] = float(vals[k])
+            log_prob += float(log_p[k])
+        return action.astype(np.float32), log_prob
 
     def act(self, obs: dict[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
         """Env actions ``[B, 4]``: the mode (deterministic) or a sample; unowned columns at ``HOLD_ACTION``.
