@@ -37,13 +37,14 @@ class Config:
     task: str = "place"
     """nav, pick, place (sub-task resets) or full (under the planner; fine-tunes all three experts)."""
     envs: int = 2
-    steps: int = 4096
-    """Environment steps of each measurement (PPO: rounded to whole updates of --rollout-steps)."""
+    steps: int = 49_152
+    """Environment steps of each measurement (PPO: rounded to whole updates of --rollout-steps).
+    The default passes the critic warm-up (5 updates: no actor backward pass) and the actor's
+    learning-rate ramp (10: small steps, so the target KL rarely stops an update's epochs) and
+    leaves 9 updates of the steady state that makes up a long run."""
     rollout_steps: int = 2048
-    ppo: PPOConfig = field(default_factory=lambda: PPOConfig(critic_warmup_updates=0, actor_ramp_updates=0, init_std=0.01, bc_kl_coef=1.0))
-    """PPO settings of the measured runs. By default those of the anchored warm start
-    (docs/results.md), without the critic warm-up: its updates skip the actor's backward pass,
-    so a short run inside it would time cheaper updates than the run's steady state."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO settings of the measured runs: hmer-finetune's defaults (the anchored warm start)."""
     encoders: tuple[str, ...] = ("trained", "frozen")
     """Measure PPO with the encoders trained (``--ppo.train-encoder``) and/or frozen."""
 
@@ -74,7 +75,9 @@ def random_steps_per_s(task: str, envs: int, steps: int) -> float:
         v.close()
 
 
-def ppo_steps_per_s(cfg: Config, ppo: PPOConfig) -> tuple[float, float, float, int]:
+def ppo_steps_per_s(cfg: Config, ppo: PPOConfig) -> dict[str, float]:
+    """Rollout-only and end-to-end steps/s of a real ``hmer-finetune`` run, over all its updates and
+    over those after the warm-up and the ramp (the steady state)."""
     from hmer_data.finetune.run import FinetuneConfig, finetune
 
     experts = ("nav", "pick", "place") if cfg.task == "full" else ("nav" if cfg.task == "nav" else cfg.task,)
@@ -98,30 +101,33 @@ def ppo_steps_per_s(cfg: Config, ppo: PPOConfig) -> tuple[float, float, float, i
         )
         with (out / "updates.csv").open() as f:
             rows = list(csv.DictReader(f))
-    steps = int(rows[-1]["step"])
-    roll = sum(float(r["rollout_s"]) for r in rows)
-    upd = sum(float(r["update_s"]) for r in rows)
-    return steps / (roll + upd), steps / roll, upd / len(rows), steps
+    steady = [r for r in rows if int(r["update"]) >= ppo.critic_warmup_updates + ppo.actor_ramp_updates] or rows
+
+    def rate(rs: list[dict]) -> tuple[float, float, float]:
+        roll, upd = sum(float(r["rollout_s"]) for r in rs), sum(float(r["update_s"]) for r in rs)
+        steps = len(rs) * cfg.rollout_steps
+        return steps / (roll + upd), steps / roll, upd / len(rs)
+
+    (e2e_all, _, _), (e2e, roll, upd) = rate(rows), rate(steady)
+    return {"e2e": e2e, "rollouts": roll, "update_s": upd, "e2e_all": e2e_all, "updates": len(rows), "steady": len(steady)}
 
 
 def main(cfg: Config) -> None:
-    rand = random_steps_per_s(cfg.task, cfg.envs, cfg.steps)
+    rand = random_steps_per_s(cfg.task, cfg.envs, min(cfg.steps, 8192))
     rows = []
     for enc in cfg.encoders:
         if enc not in ("trained", "frozen"):
             raise SystemExit(f"--encoders: trained and/or frozen, got {enc!r}")
-        rows.append((enc, *ppo_steps_per_s(cfg, replace(cfg.ppo, train_encoder=enc == "trained"))))
+        rows.append((enc, ppo_steps_per_s(cfg, replace(cfg.ppo, train_encoder=enc == "trained"))))
     print(f"PPO throughput, task {cfg.task}, {cfg.envs} envs, updates of {cfg.rollout_steps} steps ({os.cpu_count()} CPUs)\n")
-    print("| measurement | env steps/s | per update | end to end / random |")
-    print("|---|---:|---:|---:|")
-    print(f"| vector env, random actions | {rand:.0f} | | |")
-    for enc, e2e, roll, upd, steps in rows:
-        print(
-            f"| PPO, encoders {enc}: rollouts only (policy sampling, planner, pipelines) | {roll:.0f} | {cfg.rollout_steps / roll:.2f} s | |"
-        )
-        print(
-            f"| PPO, encoders {enc}: end to end ({steps} steps, rollouts + updates) | {e2e:.0f} | update {upd:.2f} s | **{e2e / rand:.2f}x** |"
-        )
+    print("| measurement | env steps/s | end to end / random |")
+    print("|---|---:|---:|")
+    print(f"| vector env, random actions | {rand:.0f} | |")
+    for enc, m in rows:
+        n = f"{m['steady']:.0f} of {m['updates']:.0f} updates"
+        print(f"| encoders {enc}: rollouts only (sampling, planner, pipelines), steady state ({n}) | {m['rollouts']:.0f} | |")
+        print(f"| encoders {enc}: end to end, steady state ({m['update_s']:.2f} s per update) | {m['e2e']:.0f} | **{m['e2e'] / rand:.2f}x** |")
+        print(f"| encoders {enc}: end to end, whole run (warm-up and ramp included) | {m['e2e_all']:.0f} | {m['e2e_all'] / rand:.2f}x |")
 
 
 if __name__ == "__main__":

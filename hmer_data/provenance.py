@@ -62,11 +62,26 @@ def changed_settings(before: dict[str, Any], cfg: Any, free: tuple[str, ...]) ->
     ``free`` names the settings a resumed run may change. A setting the saved run predates counts
     at its default, so adding an option does not make older runs unresumable.
     """
-    from dataclasses import MISSING, asdict, fields
+    from dataclasses import MISSING, asdict, fields, is_dataclass
+
+    def default(f: Any) -> Any:
+        if f.default is not MISSING:
+            return f.default
+        if f.default_factory is not MISSING:
+            v = f.default_factory()
+            return asdict(v) if is_dataclass(v) else v
+        return MISSING
 
     now = json.loads(json.dumps(asdict(cfg), default=str))
-    defaults = json.loads(json.dumps({f.name: f.default for f in fields(cfg) if f.default is not MISSING}, default=str))
-    return [k for k in now if k not in free and before.get(k, defaults.get(k)) != now[k]]
+    defaults = json.loads(json.dumps({f.name: d for f in fields(cfg) if (d := default(f)) is not MISSING}, default=str))
+
+    def saved(k: str) -> Any:
+        v = before.get(k, defaults.get(k))
+        if isinstance(v, dict) and isinstance(defaults.get(k), dict):  # a nested config: its newer settings too
+            return {**defaults[k], **v}
+        return v
+
+    return [k for k in now if k not in free and saved(k) != now[k]]
 
 
 def provenance(extra: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -324,3 +324,20 @@ def test_compare_draws_runs_on_one_figure_and_finds_each_first_peak(tmp_path):
     assert out.stat().st_size > 0
     with pytest.raises(ValueError, match="labels"):
         compare(CompareConfig(runs=(tmp_path / "a",), labels=("x", "y"), out=out))
+
+
+def test_a_run_saved_before_newer_settings_resumes_at_their_defaults_and_refuses_other_changes():
+    from dataclasses import asdict
+
+    from hmer_data.finetune.run import RESUMABLE_CHANGES, FinetuneConfig
+    from hmer_data.provenance import changed_settings
+
+    cfg = FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"))
+    before = json.loads(json.dumps(asdict(cfg), default=str))
+    del before["ppo"]["train_encoder"], before["update_threads"]  # as a run saved before these options
+    assert changed_settings(before, cfg, RESUMABLE_CHANGES) == []
+    longer = FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"), steps=10**6, update_threads=1, eval_workers=1)
+    assert changed_settings(before, longer, RESUMABLE_CHANGES) == []
+    frozen = FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"), ppo=PPOConfig(train_encoder=False))
+    assert changed_settings(before, frozen, RESUMABLE_CHANGES) == ["ppo"]
+    assert changed_settings(before, FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"), envs=4), RESUMABLE_CHANGES) == ["envs"]
