@@ -115,13 +115,17 @@ def actor_lr_scale(update: int, cfg: PPOConfig) -> float:
     return 1.0 if cfg.actor_ramp_updates <= 0 else min(1.0, (k + 1) / cfg.actor_ramp_updates)
 
 
-def _value(policy: ExpertPolicy, batch: dict[str, Any], detach: bool) -> tuple[Any, torch.Tensor]:
-    """The distribution and value on a batch.
+def _features(policy: ExpertPolicy, batch: dict[str, Any]) -> torch.Tensor:
+    """A batch's encoder features: its ``features`` where it carries them, else ``obs`` encoded.
 
-    On its ``features`` (a frozen encoder's, kept by the rollout) where it carries them, else on its
-    ``obs`` through the encoder.
+    ``features`` are a frozen encoder's, kept by the rollout (``PPOConfig.train_encoder``).
     """
-    f = batch["features"] if "features" in batch else policy.features(batch["obs"])
+    return batch["features"] if "features" in batch else policy.features(batch["obs"])
+
+
+def _value(policy: ExpertPolicy, batch: dict[str, Any], detach: bool) -> tuple[Any, torch.Tensor]:
+    """The distribution and value on a batch (``_features``)."""
+    f = _features(policy, batch)
     dist = policy.distribution_from_features(f)
     return dist, policy.critic(f.detach() if detach else f).squeeze(-1)
 
@@ -168,14 +172,9 @@ def ppo_losses(
         "bc_kl": torch.zeros(()),
     }
     if reference is not None and cfg.bc_kl_coef > 0:
-        with torch.no_grad():
-            if "reference_out" in batch:  # computed once per update (``ppo_update``)
-                ref = reference.distribution_from_output(batch["reference_out"])
-            elif "features" in batch:  # the encoder is frozen: the reference's is the same
-                ref = reference.distribution_from_features(batch["features"])
-            else:
-                ref, _ = reference.distribution(batch["obs"])
-        out["bc_kl"] = kl_from(ref, dist).mean()
+        with torch.no_grad():  # ``ppo_update`` computes the reference's output once per update
+            ref_out = batch["reference_out"] if "reference_out" in batch else reference.actor(_features(reference, batch))
+        out["bc_kl"] = kl_from(reference.distribution_from_output(ref_out), dist).mean()
     return out
 
 
@@ -184,6 +183,12 @@ def _minibatch(batch: dict[str, Any], idx: torch.Tensor) -> dict[str, Any]:
     if "obs" in batch:
         out["obs"] = {k: v[idx] for k, v in batch["obs"].items()}
     return out
+
+
+def _in_order(batch: dict[str, Any], size: int = 1024) -> list[dict[str, Any]]:
+    """The batch in consecutive pieces of ``size`` (forward passes without gradients)."""
+    n = len(batch["returns"])
+    return [_minibatch(batch, torch.arange(i, min(i + size, n))) for i in range(0, n, size)]
 
 
 def ppo_update(
@@ -207,9 +212,7 @@ def ppo_update(
     if reference is not None and train_actor and cfg.bc_kl_coef > 0:
         # The reference is frozen: its actor output on each transition is the same in every epoch.
         with torch.no_grad():
-            chunks = [_minibatch(batch, torch.arange(i, min(i + 1024, n))) for i in range(0, n, 1024)]
-            feats = [c["features"] if "features" in c else reference.features(c["obs"]) for c in chunks]
-            batch = {**batch, "reference_out": torch.cat([reference.actor(f) for f in feats])}
+            batch = {**batch, "reference_out": torch.cat([reference.actor(_features(reference, c)) for c in _in_order(batch)])}
     stats: dict[str, list[float]] = {"policy": [], "value": [], "entropy": [], "approx_kl": [], "clip_frac": [], "bc_kl": []}
     epochs_done = 0
     policy.train()
@@ -236,7 +239,7 @@ def ppo_update(
         epochs_done += 1  # whole epochs only
     policy.eval()
     with torch.no_grad():
-        v = torch.cat([_value(policy, _minibatch(batch, torch.arange(i, min(i + 1024, n))), True)[1] for i in range(0, n, 1024)])
+        v = torch.cat([_value(policy, c, True)[1] for c in _in_order(batch)])
     ret = batch["returns"]
     var = float(ret.var()) if n > 1 else 0.0
     explained = float("nan") if var == 0 else 1.0 - float((ret - v).var()) / var

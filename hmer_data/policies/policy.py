@@ -374,14 +374,14 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         action[self.cont_index.cpu().numpy()] = o[:nc] + np.exp(log_std) * eps
         log_prob = float(np.sum(-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)))
         i = self.n_continuous_out
-        u = torch.rand(len(self._disc)).numpy() if sample else None
+        u = torch.rand(len(self._disc)).numpy() if sample and self._disc else None
         for j, ((col, vals), n) in enumerate(zip(self._disc, self.n_logits, strict=True)):
             logits = o[i : i + n]
             i += n
-            m = logits.max()
-            log_p = logits - m - np.log(np.exp(logits - m).sum())
-            k = int(np.searchsorted(np.cumsum(np.exp(log_p)), u[j] * np.exp(log_p).sum())) if u is not None else int(logits.argmax())
-            k = min(k, n - 1)
+            e = np.exp(logits - logits.max())
+            log_p = np.log(e / e.sum())
+            # Inverse CDF of the categorical (clipped: rounding can leave the last sum below u).
+            k = min(int(np.searchsorted(np.cumsum(e), u[j] * e.sum())), n - 1) if u is not None else int(logits.argmax())
             action[col] = float(vals[k])
             log_prob += float(log_p[k])
         return action.astype(np.float32), log_prob
