@@ -56,11 +56,14 @@ def refuse_nonempty(out: Path, force: bool) -> None:
         raise FileExistsError(f"{out} exists and is not empty; choose another --out or pass --force")
 
 
-def changed_settings(before: dict[str, Any], cfg: Any, free: tuple[str, ...]) -> list[str]:
+def changed_settings(before: dict[str, Any], cfg: Any, free: tuple[str, ...], predates: dict[str, Any] | None = None) -> list[str]:
     """The settings of dataclass ``cfg`` that differ from a run's saved ``before`` (its ``asdict``).
 
     ``free`` names the settings a resumed run may change. A setting the saved run predates counts
-    at its default, so adding an option does not make older runs unresumable.
+    at its default, so adding an option does not make older runs unresumable, unless ``predates``
+    gives the value such runs ran with (dotted for a nested config: ``{"ppo.actor_lr": None}``),
+    as it must where a new option's default changes what older runs did. A nested config's
+    differences are named as ``ppo.name``.
     """
     from dataclasses import MISSING, asdict, fields, is_dataclass
 
@@ -74,14 +77,25 @@ def changed_settings(before: dict[str, Any], cfg: Any, free: tuple[str, ...]) ->
 
     now = json.loads(json.dumps(asdict(cfg), default=str))
     defaults = json.loads(json.dumps({f.name: d for f in fields(cfg) if (d := default(f)) is not MISSING}, default=str))
+    old = json.loads(json.dumps(predates or {}, default=str))
 
     def saved(k: str) -> Any:
-        v = before.get(k, defaults.get(k))
+        v = before.get(k, old.get(k, defaults.get(k)))
         if isinstance(v, dict) and isinstance(defaults.get(k), dict):  # a nested config: its newer settings too
-            return {**defaults[k], **v}
+            older = {n.split(".", 1)[1]: x for n, x in old.items() if n.startswith(k + ".")}
+            return {**defaults[k], **older, **v}
         return v
 
-    return [k for k in now if k not in free and saved(k) != now[k]]
+    out = []
+    for k in now:
+        if k in free or saved(k) == now[k]:
+            continue
+        was = saved(k)
+        if isinstance(was, dict) and isinstance(now[k], dict):
+            out += [f"{k}.{n}" for n in now[k] if was.get(n) != now[k][n]]
+        else:
+            out.append(k)
+    return out
 
 
 def provenance(extra: dict[str, Any] | None = None) -> dict[str, Any]:

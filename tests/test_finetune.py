@@ -74,7 +74,7 @@ def _total(policy, batch, cfg):
 def test_a_ppo_update_on_a_fixed_batch_lowers_the_clipped_loss():
     policy = _place_policy()
     batch = _batch(policy)
-    cfg = PPOConfig(lr=1e-3, epochs=1, minibatch_size=64, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None)
+    cfg = PPOConfig(lr=1e-3, actor_lr=None, epochs=1, minibatch_size=64, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None)
     before = _total(policy, batch, cfg)
     ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
     assert _total(policy, batch, cfg) < before
@@ -83,7 +83,7 @@ def test_a_ppo_update_on_a_fixed_batch_lowers_the_clipped_loss():
 def test_with_lr_zero_the_policy_is_unchanged():
     policy = _place_policy()
     batch = _batch(policy)
-    cfg = PPOConfig(lr=0.0, epochs=2, minibatch_size=16, critic_warmup_updates=0, actor_ramp_updates=0)
+    cfg = PPOConfig(lr=0.0, actor_lr=None, epochs=2, minibatch_size=16, critic_warmup_updates=0, actor_ramp_updates=0)
     before = {k: v.clone() for k, v in policy.state_dict().items()}
     ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
     for k, v in policy.state_dict().items():
@@ -99,6 +99,28 @@ def test_during_critic_warm_up_only_the_critic_learns():
     after = policy.state_dict()
     changed = {k for k in after if not torch.equal(after[k], before[k])}
     assert changed and all(k.startswith("critic.") for k in changed), changed
+
+
+def test_the_actor_learns_at_its_own_rate_and_the_critic_at_lr():
+    batch = _batch(_place_policy())
+
+    def moved(actor_lr):
+        policy = _place_policy()
+        cfg = PPOConfig(lr=1e-3, actor_lr=actor_lr, epochs=1, minibatch_size=64, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None)
+        before = {k: v.clone() for k, v in policy.state_dict().items()}
+        stats = ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
+        after = policy.state_dict()
+        delta = {k: float((after[k] - before[k]).abs().max()) for k in after if after[k].is_floating_point()}
+        actor = max(v for k, v in delta.items() if k.startswith("actor."))
+        critic = max(v for k, v in delta.items() if k.startswith("critic."))
+        return actor, critic, stats["actor_lr"]
+
+    frozen, critic0, lr0 = moved(0.0)
+    small, critic1, lr1 = moved(1e-5)
+    same, critic2, lr2 = moved(None)
+    assert frozen == 0.0 and 0.0 < small < same, (frozen, small, same)
+    assert critic0 == critic1 == critic2 > 0.0  # the critic's step does not depend on the actor's rate
+    assert (lr0, lr1, lr2) == (0.0, 1e-5, 1e-3)
 
 
 def test_the_joint_log_prob_of_a_hybrid_action_is_the_sum_of_its_parts():
@@ -151,7 +173,7 @@ def test_a_frozen_encoder_update_equals_the_update_on_the_observations_and_leave
         feats = start.features(batch["obs"])
     on_features = {**{k: v for k, v in batch.items() if k != "obs"}, "features": feats}
     cfg = PPOConfig(
-        lr=1e-3, epochs=2, minibatch_size=16, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, train_encoder=False
+        lr=1e-3, actor_lr=None, epochs=2, minibatch_size=16, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, train_encoder=False
     )
     for k, v in ppo_losses(start, batch, cfg).items():
         torch.testing.assert_close(v, ppo_losses(start, on_features, cfg)[k])
@@ -205,6 +227,8 @@ def test_a_short_warm_started_run_on_place_does_not_fall_below_its_bc_success(tr
     assert [int(r["step"]) for r in evals] == [0, 256, 512, 768, 1024]
     start, end = float(evals[0]["place"]), float(evals[-1]["place"])
     assert end >= start, evals
+    # A successful evaluation set the load down: its placement error is reported.
+    assert all(float(r["place_placement_cm"]) >= 0.0 for r in evals if float(r["place"]) > 0), evals
     # Not vacuous: after the warm-up the actor did change.
     a, b = load_policy(out / "step-00000000", "place"), load_policy(out / "step-00001024", "place")
     assert not torch.equal(a.actor[0].weight, b.actor[0].weight)
@@ -302,7 +326,7 @@ def test_the_kl_anchor_keeps_an_update_closer_to_the_starting_policy():
     for coef in (0.0, 50.0):
         policy = copy.deepcopy(start)
         cfg = PPOConfig(
-            lr=1e-3, epochs=3, minibatch_size=32, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, bc_kl_coef=coef
+            lr=1e-3, actor_lr=None, epochs=3, minibatch_size=32, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, bc_kl_coef=coef
         )
         ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0), reference=start)
         with torch.no_grad():
@@ -329,7 +353,7 @@ def test_compare_draws_runs_on_one_figure_and_finds_each_first_peak(tmp_path):
 def test_a_run_saved_before_newer_settings_resumes_at_their_defaults_and_refuses_other_changes():
     from dataclasses import asdict
 
-    from hmer_data.finetune.run import RESUMABLE_CHANGES, FinetuneConfig
+    from hmer_data.finetune.run import PREDATES, RESUMABLE_CHANGES, FinetuneConfig
     from hmer_data.provenance import changed_settings
 
     cfg = FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"))
@@ -339,5 +363,11 @@ def test_a_run_saved_before_newer_settings_resumes_at_their_defaults_and_refuses
     longer = FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"), steps=10**6, update_threads=1, eval_workers=1)
     assert changed_settings(before, longer, RESUMABLE_CHANGES) == []
     frozen = FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"), ppo=PPOConfig(train_encoder=False))
-    assert changed_settings(before, frozen, RESUMABLE_CHANGES) == ["ppo"]
+    assert changed_settings(before, frozen, RESUMABLE_CHANGES) == ["ppo.train_encoder"]
     assert changed_settings(before, FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"), envs=4), RESUMABLE_CHANGES) == ["envs"]
+    # A run saved before ppo.actor_lr trained its actor at lr: resumed, it must keep doing so.
+    del before["ppo"]["actor_lr"]
+    at_lr = FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"), ppo=PPOConfig(actor_lr=None))
+    assert changed_settings(before, at_lr, RESUMABLE_CHANGES, PREDATES) == []
+    own = FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"), ppo=PPOConfig(actor_lr=1e-5))
+    assert changed_settings(before, own, RESUMABLE_CHANGES, PREDATES) == ["ppo.actor_lr"]

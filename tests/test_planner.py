@@ -325,6 +325,24 @@ def test_transport_subtask_starts_loaded_and_the_rule_based_navigator_delivers()
     assert result["success"] and result["skill_status"] == "done" and result["steps"] > 0
 
 
+def test_a_place_subtask_episode_reports_its_set_downs_as_the_env_measured_them():
+    """The rule-based placer's episode: a success has a set-down in the slot, within the env's
+    tolerance, and the episode's releases are the env's own placement errors."""
+    from hmer_data.eval import subtasks
+
+    subtasks._init("rule-based", None)
+    try:
+        result = subtasks._episode(("place", TUNING.start + 1))
+        env_releases = subtasks._w["env"].unwrapped.placement_errors
+        tol_cm = 100 * subtasks._w["env"].unwrapped.task.tol.slot_pos_m
+    finally:
+        subtasks._w.pop("env").close()
+    assert result["success"], result
+    assert result["releases"] == env_releases and len(env_releases) >= 1
+    cm, deg = result["releases"][-1]
+    assert 0.0 <= cm <= tol_cm and deg >= 0.0
+
+
 def test_subtasks_cli_writes_its_outputs_and_refuses_bad_input(tmp_path):
     """``python -m hmer_data.eval.subtasks`` in a subprocess: outputs beside the resolved config,
     a one-line error for a missing checkpoint folder and for an output folder already used."""

@@ -78,7 +78,7 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
     env, skill = _w["env"], _w["skills"][EXPERT_OF[task]]
     obs, info = start_subtask(env, task, seed, _w["handover"])
     if obs is None:
-        return {"task": task, "seed": seed, "success": False, "collision": False, "steps": 0, "return": 0.0,
+        return {"task": task, "seed": seed, "success": False, "collision": False, "steps": 0, "return": 0.0, "releases": [],
                 "skill_status": "no_handover", "failure_reason": info.get("failure_reason", "")}  # fmt: skip
     skill.reset(subtask_goal(task, info))
     steps, ret = 0, 0.0
@@ -91,8 +91,10 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
         ret += float(info["rewards"][EXPERT_OF[task]])
         if term or trunc:
             break
-    # ``return``: the expert's own reward summed over the episode (what PPO maximises, undiscounted).
-    return {"task": task, "seed": seed, **subtask_outcome(task, skill.status, info), "steps": steps, "return": ret}
+    # ``return``: the expert's own reward summed over the episode (what PPO maximises, undiscounted);
+    # ``releases``: [cm, deg] of each set-down in the slot (the env's ``placement_errors``).
+    out = {"task": task, "seed": seed, **subtask_outcome(task, skill.status, info), "steps": steps, "return": ret}
+    return {**out, "releases": env.unwrapped.placement_errors}
 
 
 def subtask_goal(task: str, info: dict[str, Any]):

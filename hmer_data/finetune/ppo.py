@@ -44,6 +44,16 @@ class PPOConfig:
     entropy_coef: float = 0.01
     value_coef: float = 0.5
     lr: float = 1e-4
+    actor_lr: float | None = 1e-5
+    """The actor's learning rate (None: ``lr``; the critic always learns at ``lr``). A tenth of
+    Table I's for a warm start, because its std is small (``init_std``): the KL of a shift d of a
+    Gaussian's mean is d^2 / (2 std^2), so at std 0.01 a shift of 0.002 is already the target KL.
+    At ``lr`` the first minibatch steps of an update passed it and the target-KL stop ended most
+    updates inside their first epoch (the navigator's in 13 of 15 steady-state updates of a
+    full-task run, the placer's in all 65 of a place sub-task run): PPO took one or two noisy Adam
+    steps per update, and the placer's precision wandered (1.1 then 2.0 cm on the place sub-task,
+    1.2-2.6 cm over four full-task runs). At 1e-5 every update runs its 10 epochs (docs/results.md,
+    "The actor's learning rate"). From scratch: ``lr``."""
     epochs: int = 10
     """Passes over each update's transitions."""
     minibatch_size: int = 256
@@ -103,8 +113,12 @@ def make_optimizer(policy: ExpertPolicy, cfg: PPOConfig) -> torch.optim.Adam:
         frozen = {id(p) for p in encoder_parameters(policy)}
         actor = [p for p in actor if id(p) not in frozen]
     return torch.optim.Adam(
-        [{"params": actor, "lr": cfg.lr, "name": "actor"}, {"params": critic, "lr": cfg.lr, "name": "critic"}], eps=1e-5
+        [{"params": actor, "lr": actor_lr(cfg), "name": "actor"}, {"params": critic, "lr": cfg.lr, "name": "critic"}], eps=1e-5
     )
+
+
+def actor_lr(cfg: PPOConfig) -> float:
+    return cfg.lr if cfg.actor_lr is None else cfg.actor_lr
 
 
 def actor_lr_scale(update: int, cfg: PPOConfig) -> float:
@@ -207,7 +221,7 @@ def ppo_update(
     scale = actor_lr_scale(update, cfg)
     train_actor = scale > 0
     for g in opt.param_groups:
-        g["lr"] = cfg.lr * (scale if g["name"] == "actor" else 1.0)
+        g["lr"] = actor_lr(cfg) * scale if g["name"] == "actor" else cfg.lr
     n = len(batch["returns"])
     if reference is not None and train_actor and cfg.bc_kl_coef > 0:
         # The reference is frozen: its actor output on each transition is the same in every epoch.
@@ -244,7 +258,7 @@ def ppo_update(
     var = float(ret.var()) if n > 1 else 0.0
     explained = float("nan") if var == 0 else 1.0 - float((ret - v).var()) / var
     out = {k: float(np.mean(s)) if s else float("nan") for k, s in stats.items()}
-    out.update(epochs=float(epochs_done), explained_variance=explained, actor_lr=cfg.lr * scale, transitions=float(n))
+    out.update(epochs=float(epochs_done), explained_variance=explained, actor_lr=actor_lr(cfg) * scale, transitions=float(n))
     return out
 
 

@@ -49,6 +49,10 @@ tuning or evaluation seed."""
 RESUMABLE_CHANGES = ("steps", "resume", "progress", "force", "threads", "update_threads", "device", "eval_workers")
 """Settings a ``--resume`` may change: the length, and where and how fast it runs."""
 
+PREDATES = {"ppo.actor_lr": None}
+"""What a run saved before an option ran with, where that is not the option's default: the actor
+learned at ``lr`` before ``ppo.actor_lr`` existed."""
+
 UPDATE_STATS = ("policy", "value", "entropy", "approx_kl", "clip_frac", "bc_kl", "epochs", "explained_variance", "actor_lr", "transitions")
 """The per-expert columns of ``updates.csv`` (``ppo.ppo_update``'s statistics)."""
 
@@ -120,9 +124,18 @@ class FinetuneConfig:
             raise FinetuneError(f"--rollout-steps ({self.rollout_steps}) must be a multiple of --envs ({self.envs})")
         if self.from_scratch:
             # No BC policy to protect or anchor to (the resolved config records these).
+            # The actor at lr: its std starts at the fresh policy's, not at a warm start's 0.01.
             self.ppo = replace(
-                self.ppo, critic_warmup_updates=0, actor_ramp_updates=0, value_grad_to_encoder=True, train_encoder=True, bc_kl_coef=0.0
+                self.ppo,
+                critic_warmup_updates=0,
+                actor_ramp_updates=0,
+                value_grad_to_encoder=True,
+                train_encoder=True,
+                bc_kl_coef=0.0,
+                actor_lr=None,
             )
+        if self.ppo.actor_lr is not None and self.ppo.actor_lr < 0:
+            raise FinetuneError(f"--ppo.actor-lr must be >= 0 (or None: --ppo.lr), got {self.ppo.actor_lr}")
 
     @property
     def updates_per_eval(self) -> int:
@@ -170,6 +183,7 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
         res = run_method("hbc", seeds, cfg.eval_workers, progress=False, checkpoints=str(step_dir))
         out["full"] = float(np.mean([r.success for r in res]))
         out["full_collision"] = float(np.mean([r.collision for r in res]))
+        out["full_placement_cm"] = _mean_cm([rel for r in res for rel in r.releases])
     sub = tuple(t for t in cfg.tasks if t != "full")
     if sub:
         res = subtasks.run("bc", seeds, str(step_dir), cfg.eval_workers, sub, show_progress=False)
@@ -178,7 +192,14 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
             out[t] = float(np.mean([r["success"] for r in rs]))
             out[f"{t}_collision"] = float(np.mean([r["collision"] for r in rs]))
             out[f"{t}_return"] = float(np.mean([r["return"] for r in rs]))  # a signal before any success
+            if t == "place":
+                out["place_placement_cm"] = _mean_cm([rel for r in rs for rel in r["releases"]])
     return out
+
+
+def _mean_cm(releases: list) -> float:
+    """Mean placement error [cm] of set-downs in the slot (NaN without any)."""
+    return float(np.mean([rel[0] for rel in releases])) if releases else float("nan")
 
 
 def _save_step(step_dir: Path, policies: dict[str, ExpertPolicy], cfg: FinetuneConfig, step: int) -> None:
@@ -215,7 +236,8 @@ def _plot(evals: list[dict[str, Any]], path: Path, title: str) -> None:
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     tmp = path.with_suffix(".tmp")
     with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        # Every row's columns, in order of appearance: a run resumed from an older version gains columns.
+        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)), restval="")
         w.writeheader()
         w.writerows(rows)
     tmp.replace(path)
@@ -291,7 +313,7 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
     resolved = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "provenance": provenance()}
     if cfg.resume:
         state = torch.load(resume_path, weights_only=False)
-        diff = changed_settings(state["config"]["config"], cfg, RESUMABLE_CHANGES)
+        diff = changed_settings(state["config"]["config"], cfg, RESUMABLE_CHANGES, PREDATES)
         if diff:
             raise FinetuneError(
                 f"--resume: the settings differ from the run in {out}: {', '.join(diff)} (only --steps and where it runs may change)"
