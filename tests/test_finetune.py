@@ -106,7 +106,9 @@ def test_the_actor_learns_at_its_own_rate_and_the_critic_at_lr():
 
     def moved(actor_lr):
         policy = _place_policy()
-        cfg = PPOConfig(lr=1e-3, actor_lr=actor_lr, epochs=1, minibatch_size=64, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None)
+        cfg = PPOConfig(
+            lr=1e-3, actor_lr=actor_lr, epochs=1, minibatch_size=64, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None
+        )
         before = {k: v.clone() for k, v in policy.state_dict().items()}
         stats = ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
         after = policy.state_dict()
@@ -173,7 +175,14 @@ def test_a_frozen_encoder_update_equals_the_update_on_the_observations_and_leave
         feats = start.features(batch["obs"])
     on_features = {**{k: v for k, v in batch.items() if k != "obs"}, "features": feats}
     cfg = PPOConfig(
-        lr=1e-3, actor_lr=None, epochs=2, minibatch_size=16, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, train_encoder=False
+        lr=1e-3,
+        actor_lr=None,
+        epochs=2,
+        minibatch_size=16,
+        critic_warmup_updates=0,
+        actor_ramp_updates=0,
+        target_kl=None,
+        train_encoder=False,
     )
     for k, v in ppo_losses(start, batch, cfg).items():
         torch.testing.assert_close(v, ppo_losses(start, on_features, cfg)[k])
@@ -326,7 +335,14 @@ def test_the_kl_anchor_keeps_an_update_closer_to_the_starting_policy():
     for coef in (0.0, 50.0):
         policy = copy.deepcopy(start)
         cfg = PPOConfig(
-            lr=1e-3, actor_lr=None, epochs=3, minibatch_size=32, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None, bc_kl_coef=coef
+            lr=1e-3,
+            actor_lr=None,
+            epochs=3,
+            minibatch_size=32,
+            critic_warmup_updates=0,
+            actor_ramp_updates=0,
+            target_kl=None,
+            bc_kl_coef=coef,
         )
         ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0), reference=start)
         with torch.no_grad():

@@ -31,7 +31,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     last = s["evals"][-1] if s["evals"] else {}
     shown = ", ".join(
-        f"{k} {100 * v:.0f}%" for k, v in last.items() if k not in ("step", "update") and not k.endswith(("_collision", "_return", "_placement_cm"))
+        f"{k} {100 * v:.0f}%"
+        for k, v in last.items()
+        if k not in ("step", "update") and not k.endswith(("_collision", "_return", "_placement_cm"))
     )
     print(
         f"{PROG}: {s['steps']} environment steps, {s['updates']} updates in {s['train_s']:.0f} s; last evaluation (tuning seeds): {shown} -> {s['out']}"
