@@ -52,8 +52,8 @@ class PPOConfig:
     updates inside their first epoch (the navigator's in 13 of 15 steady-state updates of a
     full-task run, the placer's in all 65 of a place sub-task run): PPO took one or two noisy Adam
     steps per update, and the placer's precision wandered (1.1 then 2.0 cm on the place sub-task,
-    1.2-2.6 cm over four full-task runs). At 1e-5 every update runs its 10 epochs (docs/results.md,
-    "The actor's learning rate"). From scratch: ``lr``."""
+    1.2-2.6 cm over four full-task runs). At 1e-5 no update stopped inside its first epoch and most ran
+    all 10 (docs/results.md, "Why it moves at random"). From scratch: ``lr``."""
     epochs: int = 10
     """Passes over each update's transitions."""
     minibatch_size: int = 256
