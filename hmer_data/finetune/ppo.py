@@ -83,8 +83,9 @@ class PPOConfig:
     bc_kl_coef: float = 1.0
     """Weight of the KL from the starting (BC) policy to the current one on each update's states, an
     anchor against the drift measured without it (docs/results.md: 89.5% on 200 scenarios without,
-    98.0-99.5% in four runs with 1.0, whose placement still spread over 1.2-2.6 cm); 0: off. Warm
-    starts only (0 from scratch)."""
+    98.0-99.5% in four runs with 1.0 at actor lr 1e-4, whose placement spread over 1.2-2.6 cm, and
+    99.0-99.5% with 1.1-1.7 cm in five at ``actor_lr`` 1e-5); 0: off. Warm starts only (0 from
+    scratch)."""
 
 
 def set_std(policy: ExpertPolicy, std: float | None, min_std: float) -> None:
