@@ -88,9 +88,9 @@ def changed_settings(before: dict[str, Any], cfg: Any, free: tuple[str, ...], pr
 
     out = []
     for k in now:
-        if k in free or saved(k) == now[k]:
-            continue
         was = saved(k)
+        if k in free or was == now[k]:
+            continue
         if isinstance(was, dict) and isinstance(now[k], dict):
             out += [f"{k}.{n}" for n in now[k] if was.get(n) != now[k][n]]
         else:

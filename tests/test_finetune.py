@@ -66,6 +66,12 @@ def _place_policy() -> ExpertPolicy:
     return ExpertPolicy(policy_config("place")).eval()
 
 
+def _exact_cfg(**kw) -> PPOConfig:
+    """PPO settings for a unit test of one update: the actor at ``lr``, no warm-up, no ramp, no KL stop."""
+    base = {"lr": 1e-3, "actor_lr": None, "critic_warmup_updates": 0, "actor_ramp_updates": 0, "target_kl": None}
+    return PPOConfig(**{**base, **kw})
+
+
 def _total(policy, batch, cfg):
     losses = ppo_losses(policy, batch, cfg)
     return float((losses["policy"] + cfg.value_coef * losses["value"] - cfg.entropy_coef * losses["entropy"]).detach())
@@ -74,7 +80,7 @@ def _total(policy, batch, cfg):
 def test_a_ppo_update_on_a_fixed_batch_lowers_the_clipped_loss():
     policy = _place_policy()
     batch = _batch(policy)
-    cfg = PPOConfig(lr=1e-3, actor_lr=None, epochs=1, minibatch_size=64, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None)
+    cfg = _exact_cfg(epochs=1, minibatch_size=64)
     before = _total(policy, batch, cfg)
     ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
     assert _total(policy, batch, cfg) < before
@@ -106,9 +112,7 @@ def test_the_actor_learns_at_its_own_rate_and_the_critic_at_lr():
 
     def moved(actor_lr):
         policy = _place_policy()
-        cfg = PPOConfig(
-            lr=1e-3, actor_lr=actor_lr, epochs=1, minibatch_size=64, critic_warmup_updates=0, actor_ramp_updates=0, target_kl=None
-        )
+        cfg = _exact_cfg(actor_lr=actor_lr, epochs=1, minibatch_size=64)
         before = {k: v.clone() for k, v in policy.state_dict().items()}
         stats = ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
         after = policy.state_dict()
@@ -174,16 +178,7 @@ def test_a_frozen_encoder_update_equals_the_update_on_the_observations_and_leave
     with torch.no_grad():
         feats = start.features(batch["obs"])
     on_features = {**{k: v for k, v in batch.items() if k != "obs"}, "features": feats}
-    cfg = PPOConfig(
-        lr=1e-3,
-        actor_lr=None,
-        epochs=2,
-        minibatch_size=16,
-        critic_warmup_updates=0,
-        actor_ramp_updates=0,
-        target_kl=None,
-        train_encoder=False,
-    )
+    cfg = _exact_cfg(epochs=2, minibatch_size=16, train_encoder=False)
     for k, v in ppo_losses(start, batch, cfg).items():
         torch.testing.assert_close(v, ppo_losses(start, on_features, cfg)[k])
     a, b = copy.deepcopy(start), copy.deepcopy(start)
@@ -334,16 +329,7 @@ def test_the_kl_anchor_keeps_an_update_closer_to_the_starting_policy():
     kls = {}
     for coef in (0.0, 50.0):
         policy = copy.deepcopy(start)
-        cfg = PPOConfig(
-            lr=1e-3,
-            actor_lr=None,
-            epochs=3,
-            minibatch_size=32,
-            critic_warmup_updates=0,
-            actor_ramp_updates=0,
-            target_kl=None,
-            bc_kl_coef=coef,
-        )
+        cfg = _exact_cfg(epochs=3, minibatch_size=32, bc_kl_coef=coef)
         ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0), reference=start)
         with torch.no_grad():
             kls[coef] = float(kl_from(start.distribution(batch["obs"])[0], policy.distribution(batch["obs"])[0]).mean())

@@ -93,8 +93,8 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
             break
     # ``return``: the expert's own reward summed over the episode (what PPO maximises, undiscounted);
     # ``releases``: [cm, deg] of each set-down in the slot (the env's ``placement_errors``).
-    out = {"task": task, "seed": seed, **subtask_outcome(task, skill.status, info), "steps": steps, "return": ret}
-    return {**out, "releases": env.unwrapped.placement_errors}
+    outcome = subtask_outcome(task, skill.status, info)
+    return {"task": task, "seed": seed, **outcome, "steps": steps, "return": ret, "releases": env.unwrapped.placement_errors}
 
 
 def subtask_goal(task: str, info: dict[str, Any]):
