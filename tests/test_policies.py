@@ -196,6 +196,58 @@ def test_a_batch_of_one_matches_its_row_of_a_batch(kind):
 
 
 @pytest.mark.parametrize("kind", POLICY_KINDS)
+def test_the_networks_compute_what_their_layers_compute_as_modules_bit_for_bit(kind):
+    # Chain applies each layer's function without a module call per layer; an nn.Sequential of the
+    # same layer objects is the reference, forward and backward. The low-dimensional inputs are
+    # normalised at once; each key through its own Normaliser is the reference.
+    torch.set_num_threads(1)
+    p = _policy(kind, seed=3)
+    obs = _batch(kind, 4, seed=3)
+
+    def reference(obs):
+        def seq(chain, x):
+            return torch.nn.Sequential(*chain)(x)
+
+        parts = []
+        if p.lidar is not None:
+            scans = torch.stack([p.norm[k.replace(".", "__")](obs[k]) for k in p.scan_keys], dim=1)
+            parts.append(seq(p.lidar.proj, seq(p.lidar.conv, scans)))
+        if p.camera is not None:
+            x = obs[OBS_IMAGE_FRONT].permute(0, 3, 1, 2).float() / 255.0
+            parts.append(seq(p.camera.proj, seq(p.camera.conv, x)))
+        vec = torch.cat([p.norm[k.replace(".", "__")](obs[k]) for k in p.vector_keys], dim=-1)
+        parts.append(seq(p.vector_encoder, vec) if p.vector_encoder is not None else vec)
+        f = torch.cat(parts, dim=-1)
+        return seq(p.actor, f), seq(p.critic, f)
+
+    outs = []
+    for fn in (p.forward, reference):
+        p.zero_grad()
+        a, v = fn(obs)
+        (a.square().sum() + v.square().sum()).backward()
+        outs.append((a.detach(), v.detach().reshape(-1), {n: q.grad.clone() for n, q in p.named_parameters() if q.grad is not None}))
+    (a0, v0, g0), (a1, v1, g1) = outs
+    assert torch.equal(a0, a1) and torch.equal(v0, v1)
+    assert g0.keys() == g1.keys() and len(g0) > 0
+    assert all(torch.equal(g0[n], g1[n]) for n in g0), [n for n in g0 if not torch.equal(g0[n], g1[n])]
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
+@pytest.mark.parametrize("bins", [0, 8])
+def test_the_mode_of_one_input_is_the_mode_act_gives(kind, bins):
+    torch.set_num_threads(1)
+    p = _policy(kind, seed=5, bins=bins)
+    obs = _batch(kind, 16, seed=5)
+    for i in range(16):
+        inputs = {k: v[i].numpy() for k, v in obs.items()}
+        with torch.no_grad():
+            mode = p.act(p.batch_of_one(inputs), deterministic=True)[0].numpy()
+        one = p.mode_one(inputs)
+        assert one.shape == (len(ACTION_NAMES),) and one.dtype == np.float32
+        np.testing.assert_array_equal(one, mode)
+
+
+@pytest.mark.parametrize("kind", POLICY_KINDS)
 def test_env_actions_hold_what_the_expert_does_not_own(kind):
     torch.set_num_threads(1)
     p = _policy(kind, seed=4)

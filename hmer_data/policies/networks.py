@@ -7,11 +7,41 @@ store them) and are scaled to [0, 1] here; low-dimensional inputs are normalised
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+# The functional form of each layer type a Chain holds: what the layer's own forward computes.
+_LAYER_FUNCTIONS: dict[type[nn.Module], Callable[[nn.Module, torch.Tensor], torch.Tensor]] = {
+    nn.Linear: lambda m, x: F.linear(x, m.weight, m.bias),
+    nn.Conv1d: lambda m, x: m._conv_forward(x, m.weight, m.bias),
+    nn.Conv2d: lambda m, x: m._conv_forward(x, m.weight, m.bias),
+    nn.Tanh: lambda m, x: torch.tanh(x),
+    nn.ReLU: lambda m, x: torch.relu(x),
+    nn.Flatten: lambda m, x: x.flatten(m.start_dim, m.end_dim),
+}
 
-def mlp(in_dim: int, hidden: list[int], out_dim: int | None = None, act: type[nn.Module] = nn.Tanh) -> nn.Sequential:
+
+class Chain(nn.Sequential):
+    """An ``nn.Sequential`` that applies its layers' functions without calling each layer as a module.
+
+    The rollouts and the evaluations run these networks at a batch of one, where a module call per
+    layer is a fifth of a small layer's time (``benchmarks/decision_cost.py``). The same kernels
+    run on the same tensors, so the outputs and gradients are those of ``nn.Sequential`` bit for
+    bit, and the parameter names are the same (checkpoints load either way). Layers of another type
+    are called as modules.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for m in self:
+            f = _LAYER_FUNCTIONS.get(type(m))
+            x = f(m, x) if f is not None else m(x)
+        return x
+
+
+def mlp(in_dim: int, hidden: list[int], out_dim: int | None = None, act: type[nn.Module] = nn.Tanh) -> Chain:
     """Linear layers with ``act`` between them; a final linear layer to ``out_dim`` if given."""
     layers: list[nn.Module] = []
     d = in_dim
@@ -20,7 +50,7 @@ def mlp(in_dim: int, hidden: list[int], out_dim: int | None = None, act: type[nn
         d = h
     if out_dim is not None:
         layers.append(nn.Linear(d, out_dim))
-    return nn.Sequential(*layers)
+    return Chain(*layers)
 
 
 def out_features(module: nn.Module, *shape: int, dtype: torch.dtype = torch.float32) -> int:
@@ -39,7 +69,7 @@ class LidarCNN(nn.Module):
     def __init__(self, beams: int = 360, channels: tuple[int, int, int] = (32, 64, 64), embed: int = 256, in_channels: int = 1):
         super().__init__()
         c1, c2, c3 = channels
-        self.conv = nn.Sequential(
+        self.conv = Chain(
             nn.Conv1d(in_channels, c1, kernel_size=8, stride=4),
             nn.Tanh(),
             nn.Conv1d(c1, c2, kernel_size=4, stride=2),
@@ -48,7 +78,7 @@ class LidarCNN(nn.Module):
             nn.Tanh(),
             nn.Flatten(),
         )
-        self.proj = nn.Sequential(nn.Linear(out_features(self.conv, in_channels, beams), embed), nn.Tanh())
+        self.proj = Chain(nn.Linear(out_features(self.conv, in_channels, beams), embed), nn.Tanh())
         self.out_dim = embed
 
     def forward(self, scan: torch.Tensor) -> torch.Tensor:  # [B, beams] or [B, channels, beams], normalised
@@ -61,7 +91,7 @@ class NatureCNN(nn.Module):
     def __init__(self, image_shape: tuple[int, int, int] = (84, 84, 3), embed: int = 512):
         super().__init__()
         h, w, c = image_shape
-        self.conv = nn.Sequential(
+        self.conv = Chain(
             nn.Conv2d(c, 32, kernel_size=8, stride=4),
             nn.ReLU(),
             nn.Conv2d(32, 64, kernel_size=4, stride=2),
@@ -70,7 +100,7 @@ class NatureCNN(nn.Module):
             nn.ReLU(),
             nn.Flatten(),
         )
-        self.proj = nn.Sequential(nn.Linear(out_features(self.conv, c, h, w), embed), nn.ReLU())
+        self.proj = Chain(nn.Linear(out_features(self.conv, c, h, w), embed), nn.ReLU())
         self.out_dim = embed
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:  # uint8 [B, H, W, C]

@@ -307,10 +307,14 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
             parts.append(self.lidar(torch.stack(scans, dim=1)))  # [B, channels, beams]
         if self.camera is not None:
             parts.append(self.camera(obs[OBS_IMAGE_FRONT]))
-        vectors = [self.norm[_slot(k)](obs[k].float()) for k in self.vector_keys]
-        if self.vector_encoder is not None:
-            vectors = [self.vector_encoder(torch.cat(vectors, dim=-1))]
-        return torch.cat(parts + vectors, dim=-1)
+        if self.vector_keys:
+            # One normalisation of the concatenated vectors: the per-key Normaliser's arithmetic,
+            # element for element, in two operations instead of two per key (a rollout's batch of one).
+            norms = [self.norm[_slot(k)] for k in self.vector_keys]
+            x = torch.cat([obs[k].float() for k in self.vector_keys], dim=-1)
+            x = (x - torch.cat([n.mean for n in norms])) / torch.cat([n.std for n in norms])
+            parts.append(self.vector_encoder(x) if self.vector_encoder is not None else x)
+        return torch.cat(parts, dim=-1)
 
     @property
     def log_std(self) -> torch.Tensor:
@@ -385,6 +389,18 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
             action[col] = float(vals[k])
             log_prob += float(log_p[k])
         return action.astype(np.float32), log_prob
+
+    @torch.inference_mode()
+    def mode_one(self, inputs: dict[str, np.ndarray]) -> np.ndarray:
+        """The mode env action ``[4]`` of one env-side input, as ``act(batch_of_one(inputs))[0]`` gives it.
+
+        The learned skills' per-step call: no critic and no distribution objects (``sample_one``), the
+        same numbers. Binned policies go through ``act``.
+        """
+        obs = self.batch_of_one(inputs)
+        if self.n_bins:
+            return self.act(obs, deterministic=True)[0].numpy()
+        return self.sample_one(self.actor(self.features(obs)), sample=False)[0]
 
     def act(self, obs: dict[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
         """Env actions ``[B, 4]``: the mode (deterministic) or a sample; unowned columns at ``HOLD_ACTION``.

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.keys import (
@@ -97,12 +96,10 @@ class LearnedSkill(PipelineSkill):
             return bool(s[_CLAMP] > 0.5 and s[_H] >= c.pick_lift_height and s[_LOAD] > c.pick_min_load_kg)
         return bool(s[_CLAMP] < 0.5 and rec[OBS_PLACE_MEMORY][_RETREAT] >= c.place_retreat_m)
 
-    @torch.no_grad()
     def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
         if self._finished(record):
             return np.zeros(4, np.float32), SkillStatus(done=True)
-        a = self.policy.act(self.policy.batch_of_one(record), deterministic=True)[0]
-        return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32), SkillStatus()
+        return np.clip(self.policy.mode_one(record), -1.0, 1.0).astype(np.float32), SkillStatus()
 
 
 def learned_skills(checkpoints: str | Path, env_cfg: EnvConfig, cfg: LearnedSkillConfig | None = None) -> dict[Expert, LearnedSkill]:
@@ -131,9 +128,8 @@ class FlatController:
     def reset(self, info: dict) -> None:
         self.log = PlannerLog()
 
-    @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray], info: dict) -> tuple[np.ndarray, Expert]:
         self.log.last_state = str(info["stage"])
-        a = self.policy.act(self.policy.batch_of_one({k: obs[k] for k in self.keys}), deterministic=True)[0]
+        a = self.policy.mode_one({k: obs[k] for k in self.keys})
         label = Expert.PLACE if info["stage"] in (Stage.PLACED.value, Stage.RELEASED.value) else Expert.NAV
-        return np.clip(a.numpy(), -1.0, 1.0).astype(np.float32), label
+        return np.clip(a, -1.0, 1.0).astype(np.float32), label
