@@ -30,8 +30,14 @@ OBS_POSE_ERROR_FILTERED = "observation.pose_error_filtered"  # low-pass filtered
 OBS_PLACE_MEMORY = "observation.place_memory"
 OBS_TARGET = "observation.target"  # the perceived pallet relative to the seated pose (picking)
 OBS_OBSTACLES = "observation.obstacles"  # gaps to the moving obstacles where the navigator would meet them
-OBS_PICK_MODE = "observation.pick_mode"  # the picker's manoeuvre, chosen by the pipeline with hysteresis (one-hot)
-OBS_NAV_MODE = "observation.nav_mode"  # the navigator's manoeuvre, chosen by the planner with hysteresis (one-hot)
+# The manoeuvre the acting controller chose at the previous step (one-hot over the expert's
+# MANOEUVRES; the expert's first manoeuvre after each hand-over). Fed back from the controller, never
+# computed from the current record: it lets a learner keep hysteresis without being handed the decision.
+OBS_PREV_MANOEUVRE = "observation.previous_manoeuvre"
+# The nav and pick experts' own discrete decision of the step (class index into MANOEUVRES[expert]),
+# stored beside ``action`` in their phase datasets; NO_MANOEUVRE where no expert chose one (recovery).
+MANOEUVRE = "manoeuvre"
+NO_MANOEUVRE = -1
 
 # Named indices of the vectors above. Units in brackets.
 ACTION_NAMES = ("v", "omega", "h_dot", "clamp")  # all in [-1, 1], scaled by the env
@@ -88,7 +94,7 @@ OBSTACLE_NAMES = (  # from the moving-obstacle scan (lidar_dynamic); lidar_max_r
     "sweep_m",  # the nearest one from the drive axle, in any direction (room to turn on the spot) [m]
     "behind_m",  # the nearest one in the corridor behind, from the drive axle [m]
 )
-NAV_MODE_NAMES = (
+NAV_MANOEUVRES = (
     "drive",  # pure pursuit along the path
     "turn_left",  # on the spot towards the path point, counter-clockwise
     "turn_right",  # clockwise
@@ -97,7 +103,7 @@ NAV_MODE_NAMES = (
     "align_left",  # at the goal position: turn to the goal heading, counter-clockwise, creeping onto the goal
     "align_right",  # clockwise
 )
-PICK_MODE_NAMES = (
+PICK_MANOEUVRES = (
     "search",  # the pallet not measured yet: turn on the spot
     "approach",  # drive the drive axle onto the pallet's axis, short of the standoff
     "back_up",  # too close to the pallet to converge: back to the standoff
@@ -138,6 +144,9 @@ class Expert(StrEnum):
 
 
 EXPERTS: tuple[str, ...] = tuple(e.value for e in Expert)
+
+# Each expert's manoeuvres (its categorical decision); the placer has none.
+MANOEUVRES: dict[Expert, tuple[str, ...]] = {Expert.NAV: NAV_MANOEUVRES, Expert.PICK: PICK_MANOEUVRES, Expert.PLACE: ()}
 
 
 class Stage(StrEnum):

@@ -126,7 +126,8 @@ def test_max_trajectories_limits_the_demonstrations_not_the_rounds(bc_run, dagge
 def test_a_full_task_round_labels_each_expert_while_it_acts_under_the_planner(bc_run, trained, tmp_path):
     from hmer_data.dagger.loop import rollouts
     from hmer_data.dagger.rollout import TASK_OF_STATE
-    from hmer_data.planner.demonstrator import demonstrator_action
+    from hmer_data.keys import MANOEUVRES, NO_MANOEUVRE, OBS_PREV_MANOEUVRE
+    from hmer_data.planner.demonstrator import demonstrator_decision
 
     cfg = _cfg(bc_run, trained, tmp_path / "full", experts=("nav", "pick", "place"), tasks="full", episodes_per_round=1, beta=0.5)
     segments = rollouts(cfg, trained, 1)
@@ -134,11 +135,18 @@ def test_a_full_task_round_labels_each_expert_while_it_acts_under_the_planner(bc
     assert {s.seed for s in segments} == set(cfg.rollout_seeds(1))
     for seg in segments:
         assert seg.task in TASK_OF_STATE.values() and seg.steps > 0
-        assert len(seg.records) == len(seg.labels) == len(seg.executed) == len(seg.rewards) == seg.steps
-        for rec, label, executed, by_demo in zip(seg.records, seg.labels, seg.executed, seg.by_demonstrator, strict=True):
-            assert np.array_equal(label, demonstrator_action(seg.expert, rec))
+        assert len(seg.records) == len(seg.labels) == len(seg.label_manoeuvres) == len(seg.executed) == len(seg.rewards) == seg.steps
+        steps = zip(seg.records, seg.labels, seg.label_manoeuvres, seg.executed, seg.by_demonstrator, strict=True)
+        for t, (rec, label, manoeuvre, executed, by_demo) in enumerate(steps):
+            # the label is the demonstrator's decision given the previous manoeuvre the record carries
+            want, want_manoeuvre = demonstrator_decision(seg.expert, rec)
+            assert np.array_equal(label, want) and manoeuvre == want_manoeuvre
+            assert (manoeuvre == NO_MANOEUVRE) == (not MANOEUVRES[Expert(seg.expert)])
             if by_demo:
                 assert np.array_equal(executed, label)
+                # whichever controller acted feeds its manoeuvre back: here the demonstrator's
+                if manoeuvre != NO_MANOEUVRE and t + 1 < seg.steps:
+                    assert int(np.argmax(seg.records[t + 1][OBS_PREV_MANOEUVRE])) == manoeuvre
     by = [b for seg in segments for b in seg.by_demonstrator]
     assert 0 < sum(by) < len(by)  # beta 0.5 mixes both controllers
     # only the last segment can have ended the episode; every earlier one was ended by its skill

@@ -1,8 +1,8 @@
 """The imitation contract: the demonstrator is a function of the record its phase dataset stores.
 
 Every rule-based decision reads the expert's record (``planner.pipeline``), so a frame's recorded
-action can be recomputed from its recorded observation alone, and the live demonstrator does
-exactly that.
+action and manoeuvre can be recomputed from its recorded observation alone, and the live
+demonstrator does exactly that.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ import pytest
 import torch
 
 from hmer_data.collect.features import RECOVERY
-from hmer_data.keys import ACTION, ACTION_NAMES, OBS_IMAGE_FRONT, OBS_STATE, STATE_NAMES, Expert
-from hmer_data.planner import demonstrator_action
+from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_IMAGE_FRONT, OBS_STATE, STATE_NAMES, Expert
+from hmer_data.planner import demonstrator_action, demonstrator_decision
 from hmer_data.planner.pipeline import RECORD_KEYS
 from hmer_data.planner.rule_based import rule_based_planner
 from hmer_data.planner.runner import run_episode
@@ -30,7 +30,7 @@ _CLAMP_STATE = STATE_NAMES.index("clamp")
 
 
 def _frames(run, expert: Expert) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """A phase dataset's records, actions and recovery tags, as stored."""
+    """A phase dataset's records, actions and recovery tags, as stored (``_manoeuvres``: its manoeuvre column)."""
     tab = pa.concat_tables([pq.read_table(f) for f in sorted(glob.glob(f"{run}/{expert.value}/data/*/*.parquet"))])
     obs = {}
     for k, shape in RECORD_KEYS[expert].items():
@@ -42,14 +42,29 @@ def _frames(run, expert: Expert) -> tuple[dict[str, np.ndarray], np.ndarray, np.
     return obs, np.asarray(tab[ACTION].to_pylist(), dtype=np.float32), np.asarray(tab[RECOVERY].to_pylist(), dtype=bool)
 
 
+def _manoeuvres(run, expert: Expert) -> np.ndarray:
+    if not MANOEUVRES[expert]:
+        return np.full(0, NO_MANOEUVRE)
+    tab = pa.concat_tables([pq.read_table(f, columns=[MANOEUVRE]) for f in sorted(glob.glob(f"{run}/{expert.value}/data/*/*.parquet"))])
+    return np.asarray(tab[MANOEUVRE].to_pylist(), dtype=np.int64).reshape(-1)
+
+
 @pytest.mark.parametrize("expert", list(Expert))
-def test_the_demonstrator_reproduces_every_recorded_action_from_its_record(bc_run, expert):
+def test_the_demonstrator_reproduces_every_recorded_action_and_manoeuvre_from_its_record(bc_run, expert):
     obs, actions, recovery = _frames(bc_run, expert)
     rows = np.flatnonzero(~recovery)
     assert len(rows) > 50
-    replayed = np.stack([demonstrator_action(expert, {k: v[i] for k, v in obs.items()}) for i in rows])
+    decisions = [demonstrator_decision(expert, {k: v[i] for k, v in obs.items()}) for i in rows]
+    replayed = np.stack([a for a, _ in decisions])
     mismatch = np.flatnonzero(~(replayed == actions[rows]).all(axis=1))
     assert len(mismatch) == 0, f"{len(mismatch)} of {len(rows)} frames differ, first at row {rows[mismatch[0]]}"
+    manoeuvres = np.array([k for _, k in decisions])
+    if MANOEUVRES[expert]:
+        recorded = _manoeuvres(bc_run, expert)[rows]
+        assert (manoeuvres == recorded).all(), f"{int((manoeuvres != recorded).sum())} of {len(rows)} manoeuvres differ"
+        assert len(np.unique(manoeuvres)) >= 3
+    else:
+        assert (manoeuvres == NO_MANOEUVRE).all()
 
 
 def test_the_live_demonstrator_acts_on_its_record_and_a_rerun_repeats_it():
@@ -59,11 +74,14 @@ def test_the_live_demonstrator_acts_on_its_record_and_a_rerun_repeats_it():
         for _ in range(2):
             planner = rule_based_planner(env.unwrapped.cfg)
             steps: list[tuple[np.ndarray, np.ndarray]] = []
+            manoeuvres: list[tuple[int, int]] = []
 
-            def hook(obs, action, expert, info, planner=planner, steps=steps):
+            def hook(obs, action, expert, info, planner=planner, steps=steps, manoeuvres=manoeuvres):
                 if not info.get("predicates") or planner.state.value == "backoff":
                     return
-                steps.append((np.asarray(action).copy(), demonstrator_action(expert, planner.record)))
+                replayed, manoeuvre = demonstrator_decision(expert, planner.record)
+                steps.append((np.asarray(action).copy(), replayed))
+                manoeuvres.append((planner.manoeuvre, manoeuvre))
 
             result = run_episode(env, planner, TUNING.start + 3, on_step=hook)
             runs.append((result, steps))
@@ -72,6 +90,7 @@ def test_the_live_demonstrator_acts_on_its_record_and_a_rerun_repeats_it():
     (r1, s1), (r2, s2) = runs
     assert r1.success and len(s1) > 100
     assert all(np.array_equal(a, b) for a, b in s1), "an action was not the demonstrator's on the record it acted on"
+    assert all(live == replayed for live, replayed in manoeuvres), "a manoeuvre was not the demonstrator's on its record"
     assert (r1.success, r1.steps, r1.cycle_time_s) == (r2.success, r2.steps, r2.cycle_time_s)
     assert all(np.array_equal(a1, a2) for (a1, _), (a2, _) in zip(s1, s2, strict=True))
 

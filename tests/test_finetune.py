@@ -50,11 +50,12 @@ def _batch(policy: ExpertPolicy, n: int = 64, seed: int = 0) -> dict:
     obs = {k: torch.randn((n, *s), generator=g) for k, s in INPUTS[policy.kind].items()}
     with torch.no_grad():
         dist, _ = policy.distribution(obs)
-        actions = dist.sample()
-        logp = dist.log_prob(actions)
+        actions, manoeuvres = dist.sample_decision()
+        logp = dist.log_prob(actions, manoeuvres)
     return {
         "obs": obs,
         "actions": actions,
+        "manoeuvres": manoeuvres,
         "log_probs": logp,
         "advantages": torch.randn(n, generator=g),
         "returns": torch.randn(n, generator=g),
@@ -134,37 +135,53 @@ def test_the_joint_log_prob_of_a_hybrid_action_is_the_sum_of_its_parts():
     batch = _batch(policy, n=32)
     logp, _, _ = policy.evaluate_actions(batch["obs"], batch["actions"])
     dist, _ = policy.distribution(batch["obs"])
-    g, parts = dist.log_prob_parts(batch["actions"])
-    assert len(parts) == 2
+    g, parts, manoeuvre = dist.log_prob_parts(batch["actions"])
+    assert len(parts) == 2 and manoeuvre is None
     torch.testing.assert_close(logp, g + parts[0] + parts[1])
     ent = dist.entropy()
     torch.testing.assert_close(ent, dist.cont.entropy() + dist.cats[0].entropy() + dist.cats[1].entropy())
 
 
-def test_a_decision_samples_the_distribution_and_reports_its_log_prob():
-    # The rollout's fast path (sample_one) against the distribution objects PPO's loss uses.
-    policy = _place_policy()
+@pytest.mark.parametrize("kind", ["place", "pick"])
+def test_a_decision_samples_the_distribution_and_reports_its_log_prob(kind):
+    # The rollout's fast path (sample_one) against the distribution objects PPO's loss uses; for the
+    # picker (a manoeuvre head) the manoeuvre too, and each action under the manoeuvre drawn.
+    torch.manual_seed(0)
+    policy = ExpertPolicy(policy_config(kind)).eval()
     torch.manual_seed(1)
     with torch.no_grad():
         out = policy.actor(torch.randn(1, policy.feature_dim)) * 3  # logits far from uniform
         dist = policy.distribution_from_output(out)
-    actions, errors = [], []
+    actions, manoeuvres, errors = [], [], []
     for _ in range(3000):
-        a, logp = policy.sample_one(out)
+        a, k, logp = policy.sample_one(out)
         actions.append(a)
-        errors.append(logp - float(dist.log_prob(torch.from_numpy(a)[None])[0].detach()))
+        manoeuvres.append(k)
+        errors.append(logp - float(dist.log_prob(torch.from_numpy(a)[None], torch.tensor([k]))[0].detach()))
     assert max(abs(e) for e in errors) < 1e-4
-    mode, _ = policy.sample_one(out, sample=False)
-    np.testing.assert_allclose(mode, dist.mode()[0].numpy(), atol=1e-6)
-    acts = np.stack(actions)
+    mode, k_mode, _ = policy.sample_one(out, sample=False)
+    want_mode, want_k = dist.mode_decision()
+    np.testing.assert_allclose(mode, want_mode[0].numpy(), atol=1e-6)
+    assert k_mode == int(want_k[0])
+    acts, ks = np.stack(actions), np.array(manoeuvres)
+    if policy.manoeuvres:  # each manoeuvre as often as its probability; the checks below under the commonest
+        freq = np.bincount(ks, minlength=len(policy.manoeuvres)) / len(ks)
+        np.testing.assert_allclose(freq, dist.manoeuvre.probs[0].numpy(), atol=0.03)
+        common = int(np.bincount(ks).argmax())
+        acts = acts[ks == common]
+        cont_mode = dist.cont_mode(torch.tensor([common]))[0].numpy()
+        probs = [torch.softmax(lg, -1)[0].numpy() for lg in dist.discrete_logits(torch.tensor([common]))]
+    else:
+        assert (ks == -1).all()
+        cont_mode = dist.cont_mode()[0].numpy()
+        probs = [cat.probs[0].detach().numpy() for cat in dist.cats]
+    n = len(acts)
     cont = policy.cont_index.numpy()
-    np.testing.assert_allclose(
-        acts[:, cont].mean(0), dist.cont.mode()[0].numpy(), atol=4 * float(policy.log_std.exp().max().detach()) / np.sqrt(3000)
-    )
-    np.testing.assert_allclose(acts[:, cont].std(0), policy.log_std.exp().detach().numpy(), rtol=0.1)
-    for (col, vals), cat in zip(policy._disc, dist.cats, strict=True):  # each class as often as its probability
+    np.testing.assert_allclose(acts[:, cont].mean(0), cont_mode, atol=4 * float(policy.log_std.exp().max().detach()) / np.sqrt(n))
+    np.testing.assert_allclose(acts[:, cont].std(0), policy.log_std.exp().detach().numpy(), rtol=0.15)
+    for (col, vals), p in zip(policy._disc, probs, strict=True):  # each class as often as its probability
         freq = np.array([(acts[:, col] == float(v)).mean() for v in vals])
-        np.testing.assert_allclose(freq, cat.probs[0].detach().numpy(), atol=0.04)
+        np.testing.assert_allclose(freq, p, atol=4 / np.sqrt(n) + 0.01)
 
 
 def test_a_frozen_encoder_update_equals_the_update_on_the_observations_and_leaves_the_encoder():

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from hmer_data.keys import OBS_ENV_STATE, OBS_IMAGE_FRONT, OBS_STATE, Expert
+from hmer_data.keys import OBS_ENV_STATE, OBS_IMAGE_FRONT, OBS_PREV_MANOEUVRE, OBS_STATE, Expert
 from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS
 
 BIN = Path(sys.executable).parent
@@ -44,7 +44,9 @@ def test_environment_state_is_the_rest_of_the_record(bc_run, expert):
 @pytest.mark.parametrize("policy_type", ["act", "diffusion"])
 @pytest.mark.parametrize("expert", ["nav", "pick", "place"])
 def test_lerobot_policies_read_every_input_of_the_expert(bc_run, expert, policy_type):
-    """The inputs ACT and Diffusion actually use (state, images, environment state) cover the expert's whole record."""
+    """The inputs ACT and Diffusion actually use (state, images, environment state) cover the expert's whole
+    record but the previous manoeuvre: a controller's own output fed back, which a LeRobot policy never
+    predicts (in our LeRobot env it would stay at its reset value)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy_config
     from lerobot.utils.feature_utils import dataset_to_policy_features
@@ -58,7 +60,7 @@ def test_lerobot_policies_read_every_input_of_the_expert(bc_run, expert, policy_
     if cfg.env_state_feature is not None:
         used |= set(ENV_STATE_KEYS[Expert(expert)])
         assert cfg.env_state_feature.shape[0] == sum(int(np.prod(s)) for k, s in RECORD_KEYS[Expert(expert)].items() if k in ENV_STATE_KEYS[Expert(expert)])
-    assert used == set(RECORD_KEYS[Expert(expert)])
+    assert used == set(RECORD_KEYS[Expert(expert)]) - {OBS_PREV_MANOEUVRE}
 
 
 def test_env_state_copy_of_an_older_dataset_equals_the_export(bc_run, tmp_path):

@@ -383,15 +383,15 @@ def _nav_record(point_deg: float, mode: int, dist: float = 5.0, room: float = 3.
         CLEARANCE_NAMES,
         GOAL_NAMES,
         LIDAR_BEAMS,
-        NAV_MODE_NAMES,
+        NAV_MANOEUVRES,
         OBS_CLEARANCE,
         OBS_GOAL,
         OBS_LIDAR,
         OBS_LIDAR_DYNAMIC,
         OBS_NAV_GOAL,
-        OBS_NAV_MODE,
         OBS_OBSTACLES,
         OBS_PATH,
+        OBS_PREV_MANOEUVRE,
         OBS_STATE,
         OBSTACLE_NAMES,
         STATE_NAMES,
@@ -407,7 +407,7 @@ def _nav_record(point_deg: float, mode: int, dist: float = 5.0, room: float = 3.
         OBS_CLEARANCE: np.full(len(CLEARANCE_NAMES), room, dtype=np.float32),
         OBS_GOAL: np.zeros(len(GOAL_NAMES), dtype=np.float32),
         OBS_STATE: np.zeros(len(STATE_NAMES), dtype=np.float32),
-        OBS_NAV_MODE: np.eye(len(NAV_MODE_NAMES), dtype=np.float32)[mode],
+        OBS_PREV_MANOEUVRE: np.eye(len(NAV_MANOEUVRES), dtype=np.float32)[mode],
         OBS_OBSTACLES: np.full(len(OBSTACLE_NAMES), EnvConfig().lidar_max_range, dtype=np.float32),
     }
 
@@ -422,7 +422,7 @@ def test_the_navigators_turn_keeps_its_direction_while_the_point_is_behind():
         for deg in (150.0, 179.0, -179.0, -150.0, -100.0 * sign):
             rec = _nav_record(deg, mode)
             assert nav.next_mode(mode, rec) == mode, (mode, deg)
-            omega = float(nav.nav_action(rec, cfg)[1])
+            omega = float(nav.nav_decision(rec, cfg)[0][1])
             assert omega * sign > 0.5, (mode, deg, omega)
         # Ahead of abeam on the other side the turn does change direction, and near the point it drives.
         assert nav.next_mode(mode, _nav_record(-60.0 * sign, mode)) == (nav.TURN_RIGHT if sign > 0 else nav.TURN_LEFT)
@@ -441,15 +441,15 @@ def test_the_navigators_turn_keeps_its_direction_while_the_point_is_behind():
             rec = _nav_record(0.0, mode, dist=0.05)
             rec[OBS_NAV_GOAL_KEY][2:] = (math.sin(math.radians(dyaw)), math.cos(math.radians(dyaw)))
             assert nav.next_mode(mode, rec) == mode
-            assert float(nav.nav_action(rec, cfg)[1]) * sign > 0.5
+            assert float(nav.nav_decision(rec, cfg)[0][1]) * sign > 0.5
     # A moving obstacle within the sweep radius stops the turn; one in the corridor ahead stops the drive.
     rec = _nav_record(150.0, nav.TURN_LEFT)
     rec[OBS_OBSTACLES_KEY][1] = nav.NAV.sweep_radius - 0.1
-    assert not nav.nav_action(rec, cfg).any()
+    assert not nav.nav_decision(rec, cfg)[0].any()
     rec = _nav_record(0.0, nav.DRIVE)
-    assert nav.nav_action(rec, cfg)[0] > 0.3
+    assert nav.nav_decision(rec, cfg)[0][0] > 0.3
     rec[OBS_OBSTACLES_KEY][0] = nav.NAV.stop_margin - 0.1
-    assert not nav.nav_action(rec, cfg).any()
+    assert not nav.nav_decision(rec, cfg)[0].any()
 
 
 def test_the_obstacle_gaps_are_measured_from_the_forks_the_axle_and_behind():
@@ -475,53 +475,62 @@ def test_the_obstacle_gaps_are_measured_from_the_forks_the_axle_and_behind():
     assert gaps[2] == pytest.approx(DRIVE_AXLE_X - (LIDAR_POS[0] - 2.0), abs=1e-3)
 
 
-def test_the_recorded_manoeuvre_follows_the_planners_rule(bc_run):
-    """Each nav frame's manoeuvre is ``next_mode`` of its record and the previous frame's manoeuvre."""
+def _manoeuvre_frames(run, expert: Expert, keys: list[str]):
     import glob
 
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from hmer_data.keys import OBS_NAV_MODE
-    from hmer_data.planner import nav
+    from hmer_data.collect.features import RECOVERY
+    from hmer_data.keys import MANOEUVRE
+
+    cols = [*keys, MANOEUVRE, RECOVERY, "episode_index"]
+    tab = pa.concat_tables([pq.read_table(f, columns=cols) for f in sorted(glob.glob(f"{run}/{expert.value}/data/*/*.parquet"))])
+    data = {k: np.asarray(tab[k].to_pylist(), dtype=np.float32) for k in keys}
+    return (
+        data,
+        np.asarray(tab[MANOEUVRE].to_pylist(), dtype=np.int64).reshape(-1),
+        np.asarray(tab[RECOVERY].to_pylist(), dtype=bool),
+        np.asarray(tab["episode_index"].to_pylist()),
+    )
+
+
+@pytest.mark.parametrize("expert", [Expert.NAV, Expert.PICK])
+def test_the_recorded_manoeuvre_is_the_demonstrators_decision_and_the_next_frames_input(bc_run, expert):
+    """Each frame's ``manoeuvre`` is ``next_mode`` of its record given the previous manoeuvre the record
+    carries; that input is the frame before's manoeuvre (fed back), the first manoeuvre at an episode's
+    start, and never the frame's own decision computed ahead of it."""
+    from hmer_data.keys import NO_MANOEUVRE, OBS_PREV_MANOEUVRE
+    from hmer_data.planner import nav, pick
     from hmer_data.planner.pipeline import RECORD_KEYS
 
-    tab = pa.concat_tables([pq.read_table(f) for f in sorted(glob.glob(f"{bc_run}/nav/data/*/*.parquet"))])
-    cols = {k: np.asarray(tab[k].to_pylist(), dtype=np.float32) for k in RECORD_KEYS[Expert.NAV]}
-    episodes = np.asarray(tab["episode_index"].to_pylist())
-    modes = cols[OBS_NAV_MODE].argmax(axis=1)
-    assert (cols[OBS_NAV_MODE].sum(axis=1) == 1.0).all()
-    seen = set()
-    for i in range(len(modes)):
-        prev = nav.DRIVE if i == 0 or episodes[i] != episodes[i - 1] else int(modes[i - 1])
-        assert nav.next_mode(prev, {k: v[i] for k, v in cols.items()}) == modes[i], i
-        seen.add(int(modes[i]))
+    keys = [k for k in RECORD_KEYS[expert] if k != "observation.images.front"]
+    data, man, recovery, episodes = _manoeuvre_frames(bc_run, expert, keys)
+    prev = data[OBS_PREV_MANOEUVRE].argmax(axis=1)
+    assert (data[OBS_PREV_MANOEUVRE].sum(axis=1) == 1.0).all()
+    assert (man[recovery] == NO_MANOEUVRE).all() and (man[~recovery] >= 0).all()
+    first, rule = (nav.DRIVE, nav.next_mode) if expert == Expert.NAV else (pick.SEARCH, lambda p, r: pick.next_mode(p, r, EnvConfig()))
+    changes = 0
+    for i in np.flatnonzero(~recovery):
+        assert rule(int(prev[i]), {k: v[i] for k, v in data.items()}) == man[i], i
+        if i == 0 or episodes[i] != episodes[i - 1]:
+            assert prev[i] == first, i
+        elif not recovery[i - 1]:
+            assert prev[i] == man[i - 1], i
+            changes += int(man[i] != man[i - 1])
+    assert changes > 3  # the decisions do change: the input is not the label
+
+
+def test_the_recorded_manoeuvres_cover_the_navigators_and_the_pickers_sequences(bc_run):
+    from hmer_data.planner import nav, pick
+
+    _, man, recovery, _ = _manoeuvre_frames(bc_run, Expert.NAV, [])
+    seen = set(man[~recovery].tolist())
     assert nav.DRIVE in seen and seen & set(nav.ALIGNS) and seen & set(nav.TURNS), seen
-
-
-def test_the_recorded_pick_manoeuvre_follows_the_pipelines_rule(bc_run):
-    """Each pick frame's manoeuvre is ``pick.next_mode`` of its record and the previous frame's."""
-    import glob
-
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from hmer_data.keys import OBS_PICK_MODE, OBS_STATE, OBS_TARGET
-    from hmer_data.planner import pick
-
-    cols = [OBS_PICK_MODE, OBS_STATE, OBS_TARGET]
-    tab = pa.concat_tables(
-        [pq.read_table(f, columns=[*cols, "episode_index"]) for f in sorted(glob.glob(f"{bc_run}/pick/data/*/*.parquet"))]
-    )
-    data = {k: np.asarray(tab[k].to_pylist(), dtype=np.float32) for k in cols}
-    episodes = np.asarray(tab["episode_index"].to_pylist())
-    modes = data[OBS_PICK_MODE].argmax(axis=1)
-    env_cfg = EnvConfig()
-    for i in range(len(modes)):
-        prev = pick.SEARCH if i == 0 or episodes[i] != episodes[i - 1] else int(modes[i - 1])
-        assert pick.next_mode(prev, {k: v[i] for k, v in data.items()}, env_cfg) == modes[i], i
+    _, modes, recovery, episodes = _manoeuvre_frames(bc_run, Expert.PICK, [])
     # Every picking demonstration goes through the whole sequence, in order.
     for e in np.unique(episodes):
-        seq = [int(m) for j, m in enumerate(modes[episodes == e]) if j == 0 or m != modes[episodes == e][j - 1]]
+        m_e = modes[(episodes == e) & ~recovery]
+        seq = [int(m) for j, m in enumerate(m_e) if j == 0 or m != m_e[j - 1]]
         assert {pick.INSERT, pick.SEAT, pick.LIFT} <= set(seq) and seq[-1] == pick.LIFT, seq
         assert seq.index(pick.INSERT) < seq.index(pick.SEAT) < seq.index(pick.LIFT), seq

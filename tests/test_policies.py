@@ -56,20 +56,32 @@ def _policy(kind: str, seed: int = 0, bins: int = 0) -> ExpertPolicy:
 
 # -- the policy classes ----------------------------------------------------------------------------------
 
+# Action bins and a manoeuvre head do not combine (policy_config refuses it): bins only where there is no manoeuvre.
+KIND_BINS = [(k, b) for k in POLICY_KINDS for b in (0, 8) if not (b and policy_config(k)["manoeuvres"])]
 
-@pytest.mark.parametrize("kind", POLICY_KINDS)
+
+def _manoeuvres(p: ExpertPolicy, n: int, seed: int = 0) -> torch.Tensor | None:
+    """Random manoeuvres for a policy with a manoeuvre head (None for one without)."""
+    if not p.manoeuvres:
+        return None
+    return torch.randint(0, len(p.manoeuvres), (n,), generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize(("kind", "bins"), KIND_BINS)
 @pytest.mark.parametrize("n", [1, 32])
-@pytest.mark.parametrize("bins", [0, 8])
 def test_save_load_gives_identical_outputs(kind, n, bins, tmp_path):
     torch.set_num_threads(1)
     p = _policy(kind, bins=bins)
     obs = _batch(kind, n)
     act = torch.randn(n, 4)
+    man = _manoeuvres(p, n)
     with torch.no_grad():
         out, value = p(obs)
-        logp, ent, v2 = p.evaluate_actions(obs, act)
+        logp, ent, v2 = p.evaluate_actions(obs, act, man)
         mode = p.act(obs)
-    assert out.shape == (n, p.n_continuous_out + sum(p.n_logits)) and value.shape == (n,) and logp.shape == (n,) and ent.shape == (n,)
+    m = len(p.manoeuvres)
+    width = m * (1 + p.n_continuous_out + sum(p.n_logits)) if m else p.n_continuous_out + sum(p.n_logits)
+    assert out.shape == (n, width) and value.shape == (n,) and logp.shape == (n,) and ent.shape == (n,)
     p.save(tmp_path / "policy", provenance={"test": True})
     assert {"config.json", "model.safetensors", "normalization.json", "provenance.json"} <= {
         f.name for f in (tmp_path / "policy").iterdir()
@@ -77,7 +89,7 @@ def test_save_load_gives_identical_outputs(kind, n, bins, tmp_path):
     q = ExpertPolicy.load(tmp_path / "policy")
     with torch.no_grad():
         out_q, value_q = q(obs)
-        logp_q, ent_q, v2_q = q.evaluate_actions(obs, act)
+        logp_q, ent_q, v2_q = q.evaluate_actions(obs, act, man)
         mode_q = q.act(obs)
     for a, b in ((out, out_q), (value, value_q), (logp, logp_q), (ent, ent_q), (v2, v2_q), (mode, mode_q)):
         assert torch.equal(a, b)
@@ -93,36 +105,54 @@ def test_log_prob_is_largest_at_the_mode(kind):
     obs = _batch(kind, 8, seed=2)
     cont = [ACTION_NAMES.index(n) for n in p.continuous]
     with torch.no_grad():
-        mode = p.act(obs, deterministic=True)
-        best = p.log_prob(obs, mode)
+        # Under the mode's manoeuvre (if any), any other action is less likely than the mode's.
+        mode, k = p.decide(obs, deterministic=True)
+        best = p.log_prob(obs, mode, k)
         g = torch.Generator().manual_seed(3)
         for _ in range(20):
             other = mode.clone()
             other[:, cont] += 0.05 * torch.randn(len(mode), len(cont), generator=g)
-            assert bool((p.log_prob(obs, other) < best).all())
+            assert bool((p.log_prob(obs, other, k) < best).all())
         for name, values in p.discrete:  # any other class of a discrete action is less likely
             col = ACTION_NAMES.index(name)
             for v in values:
                 other = mode.clone()
                 other[:, col] = v
                 changed = other[:, col] != mode[:, col]
-                assert bool((p.log_prob(obs, other)[changed] < best[changed]).all())
+                assert bool((p.log_prob(obs, other, k)[changed] < best[changed]).all())
+        if p.manoeuvres:  # the mode's manoeuvre is the likeliest one
+            dist, _ = p.distribution(obs)
+            assert torch.equal(k, dist.manoeuvre.probs.argmax(-1))
         samples = p.act(obs, deterministic=False)
     assert samples.shape == mode.shape and not torch.equal(samples, mode)
 
 
-@pytest.mark.parametrize("kind", POLICY_KINDS)
-@pytest.mark.parametrize("bins", [0, 8])
+@pytest.mark.parametrize(("kind", "bins"), KIND_BINS)
 def test_the_joint_log_prob_and_entropy_are_the_sums_of_their_parts(kind, bins):
+    """By hand from the actor's raw output: the parts' log-probs and entropies summed; with a manoeuvre
+    head, the manoeuvre's plus the chosen manoeuvre's head's (entropy: H(K) + sum_k p_k H_k)."""
     from torch.distributions import Categorical, Normal
 
     torch.set_num_threads(1)
     p = _policy(kind, seed=6, bins=bins)
     obs = _batch(kind, 16, seed=7)
     with torch.no_grad():
-        act = p.act(obs, deterministic=False)
-        logp, ent, _ = p.evaluate_actions(obs, act)
+        act, man = p.decide(obs, deterministic=False)
+        logp, ent, _ = p.evaluate_actions(obs, act, man)
         out, _ = p(obs)
+    m = len(p.manoeuvres)
+    if m:
+        assert bool((man >= 0).all())
+        heads = out[:, m:].reshape(len(out), m, -1)
+        want_logp = (
+            _head_log_prob(p, heads[torch.arange(len(out)), man], act) + torch.log_softmax(out[:, :m], -1)[torch.arange(len(out)), man]
+        )
+        h = torch.stack([_head_entropy(p, heads[:, j]) for j in range(m)], dim=1)
+        cat = Categorical(logits=out[:, :m])
+        torch.testing.assert_close(logp, want_logp, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(ent, cat.entropy() + (cat.probs * h).sum(-1), rtol=1e-5, atol=1e-5)
+        return
+    assert bool((man == -1).all())
     nc, k = len(p.continuous), p.n_bins
     std = p.log_std.exp()
     cont = act[:, [ACTION_NAMES.index(n) for n in p.continuous]]
@@ -145,6 +175,33 @@ def test_the_joint_log_prob_and_entropy_are_the_sums_of_their_parts(kind, bins):
         want_ent = want_ent + cat.entropy()
     torch.testing.assert_close(logp, want_logp, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(ent, want_ent, rtol=1e-5, atol=1e-5)
+
+
+def _head_log_prob(p: ExpertPolicy, head: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+    """Log-prob of env actions under one action head's raw output (single Gaussian + categoricals), by hand."""
+    from torch.distributions import Categorical, Normal
+
+    nc = len(p.continuous)
+    cont = act[:, [ACTION_NAMES.index(n) for n in p.continuous]]
+    out = Normal(head[:, :nc], p.log_std.exp()).log_prob(cont).sum(-1)
+    i = nc
+    for name, values in p.discrete:
+        kk = torch.tensor([values.index(float(v)) for v in act[:, ACTION_NAMES.index(name)]])
+        out = out + Categorical(logits=head[:, i : i + len(values)]).log_prob(kk)
+        i += len(values)
+    return out
+
+
+def _head_entropy(p: ExpertPolicy, head: torch.Tensor) -> torch.Tensor:
+    from torch.distributions import Categorical, Normal
+
+    nc = len(p.continuous)
+    out = Normal(head[:, :nc], p.log_std.exp()).entropy().sum(-1)
+    i = nc
+    for _, values in p.discrete:
+        out = out + Categorical(logits=head[:, i : i + len(values)]).entropy()
+        i += len(values)
+    return out
 
 
 def test_binned_mode_is_the_likeliest_bins_mean_and_the_density_integrates_to_one():
@@ -232,19 +289,22 @@ def test_the_networks_compute_what_their_layers_compute_as_modules_bit_for_bit(k
     assert all(torch.equal(g0[n], g1[n]) for n in g0), [n for n in g0 if not torch.equal(g0[n], g1[n])]
 
 
-@pytest.mark.parametrize("kind", POLICY_KINDS)
-@pytest.mark.parametrize("bins", [0, 8])
-def test_the_mode_of_one_input_is_the_mode_act_gives(kind, bins):
+@pytest.mark.parametrize(("kind", "bins"), KIND_BINS)
+def test_the_mode_of_one_input_is_the_mode_decide_gives(kind, bins):
     torch.set_num_threads(1)
     p = _policy(kind, seed=5, bins=bins)
     obs = _batch(kind, 16, seed=5)
+    seen = set()
     for i in range(16):
         inputs = {k: v[i].numpy() for k, v in obs.items()}
         with torch.no_grad():
-            mode = p.act(p.batch_of_one(inputs), deterministic=True)[0].numpy()
-        one = p.mode_one(inputs)
+            mode, k = p.decide(p.batch_of_one(inputs), deterministic=True)
+        one, k_one = p.mode_one(inputs)
         assert one.shape == (len(ACTION_NAMES),) and one.dtype == np.float32
-        np.testing.assert_array_equal(one, mode)
+        np.testing.assert_array_equal(one, mode[0].numpy())
+        assert k_one == int(k[0]) and (k_one >= 0) == bool(p.manoeuvres)
+        seen.add(k_one)
+    assert len(seen) > 1 or not p.manoeuvres  # the inputs decide the manoeuvre
 
 
 @pytest.mark.parametrize("kind", POLICY_KINDS)
@@ -262,15 +322,17 @@ def test_env_actions_hold_what_the_expert_does_not_own(kind):
                 assert set(env_a[:, ACTION_NAMES.index(name)].tolist()) <= set(values)
             assert torch.equal(p.env_action(p.owned(env_a)), env_a)
         # log-prob of an env action ignores the held columns: the policy has no density there
+        env_a, k = p.decide(obs, deterministic=False)
         noisy = env_a.clone()
         noisy[:, held] += 0.7
-        torch.testing.assert_close(p.log_prob(obs, noisy), p.log_prob(obs, env_a), rtol=0, atol=0)
+        torch.testing.assert_close(p.log_prob(obs, noisy, k), p.log_prob(obs, env_a, k), rtol=0, atol=0)
 
 
 def test_the_navigation_expert_leaves_lift_and_clamp_alone():
     assert OWNED_ACTIONS["nav"] == ("v", "omega")
     p = ExpertPolicy(policy_config("nav"))
-    assert p.continuous == ("v", "omega") and p.discrete == [] and p.actor[-1].out_features == p.n_continuous_out
+    m = len(p.manoeuvres)
+    assert p.continuous == ("v", "omega") and p.discrete == [] and p.actor[-1].out_features == m * (1 + p.n_continuous_out)
 
 
 def test_lift_and_clamp_are_discrete_for_the_experts_that_own_them():
@@ -401,16 +463,21 @@ def test_streamed_images_equal_decoded_images(bc_run):
 @pytest.mark.parametrize("kind", POLICY_KINDS)
 def test_bc_beats_a_constant_predictor_on_held_out_trajectories(trained, kind):
     """On the validation score (MSE of the mode plus the discrete heads' mean miss rate), against a
-    constant: the training mean and, for each discrete head, one class (balanced accuracy 1/K).
+    constant: the training mean and, for each discrete head (the manoeuvre's too), one class
+    (balanced accuracy 1/K).
 
     The score rather than the MSE alone: on the small run the held-out picking episode's speeds
     barely vary (a constant's MSE 0.004), while the lift and clamp are what a picker must learn.
     """
     s = json.loads((trained / kind / "summary.json").read_text())
     assert s["val_frames"] > 0
-    heads = ExpertPolicy.load(trained / kind / "best").discrete
-    const_score = s["best"]["val_mse_const"] + (np.mean([1.0 - 1.0 / len(v) for _, v in heads]) if heads else 0.0)
+    policy = ExpertPolicy.load(trained / kind / "best")
+    sizes = [len(v) for _, v in policy.discrete] + ([len(policy.manoeuvres)] if policy.manoeuvres else [])
+    const_score = s["best"]["val_mse_const"] + (np.mean([1.0 - 1.0 / k for k in sizes]) if sizes else 0.0)
     assert s["best"]["val_score"] < const_score, s["best"]
+    if policy.manoeuvres:  # the manoeuvre head is scored overall and where the demonstrator's manoeuvre changes
+        assert 1.0 / len(policy.manoeuvres) < s["best"]["val_bacc_manoeuvre"] <= 1.0
+        assert s["best"]["val_change_frames"] > 0 and 0.0 <= s["best"]["val_bacc_manoeuvre_change"] <= 1.0
     rows = (trained / kind / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + s["epochs"]
     for sub in ("best", "last"):

@@ -91,6 +91,11 @@ def test_pick_episode_to_rrd(tiny_run, tmp_path):
     rendered = int(np.count_nonzero(ep.columns["camera_rendered"]))
     assert 0 < len(frames["/camera/front"]) <= ep.length and rendered > 0
     assert "/world/lidar" not in paths  # the pick expert does not see the LiDAR
+    # the manoeuvre of every frame that has one (not the planner's recovery motions), by name
+    decided = int(np.count_nonzero(ep.columns["manoeuvre"] >= 0))
+    assert 0 < decided == len(frames["/manoeuvre"]) == len(frames["/plots/manoeuvre/pick"])
+    names = {t for _, v in _rows(rrd, "/manoeuvre", "TextLog:text") for t in v}
+    assert {"pick: insert", "pick: seat", "pick: lift"} <= names, names
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -175,6 +180,9 @@ def test_eval_rerun_logs_the_live_episode(live_eval):
     texts = [t for _, v in _rows(rrd, prefix + "/events", "TextLog:text") for t in v]
     for expert in ("nav", "pick", "place"):
         assert f"expert {expert}" in texts
+    manoeuvres = {t for _, v in _rows(rrd, prefix + "/manoeuvre", "TextLog:text") for t in v}
+    assert {"nav: drive", "pick: insert", "pick: lift"} <= manoeuvres, manoeuvres
+    assert not any(t.startswith("place") for t in manoeuvres)  # the placer has none
     assert texts[-1].startswith("episode ends: success" if episode["success"] else "episode ends:")
 
 

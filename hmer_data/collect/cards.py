@@ -39,8 +39,9 @@ from hmer_data.keys import (
     CLEARANCE_NAMES,
     EXPERTS,
     GOAL_NAMES,
+    MANOEUVRE,
     NAV_GOAL_NAMES,
-    NAV_MODE_NAMES,
+    NAV_MANOEUVRES,
     OBS_CLEARANCE,
     OBS_ENV_STATE,
     OBS_GOAL,
@@ -48,19 +49,18 @@ from hmer_data.keys import (
     OBS_LIDAR,
     OBS_LIDAR_DYNAMIC,
     OBS_NAV_GOAL,
-    OBS_NAV_MODE,
     OBS_OBSTACLES,
     OBS_PATH,
-    OBS_PICK_MODE,
     OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
     OBS_POSE_ERROR_FILTERED,
+    OBS_PREV_MANOEUVRE,
     OBS_STATE,
     OBS_TARGET,
     OBSTACLE_NAMES,
     PATH_AHEAD_M,
     PATH_NAMES,
-    PICK_MODE_NAMES,
+    PICK_MANOEUVRES,
     PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
@@ -116,25 +116,6 @@ NAME_UNITS: dict[str, dict[str, str]] = {
         "ahead": "the same 0.6 m ahead of the axle [m]",
         "behind": "the same 0.6 m behind the axle [m]",
     },
-    OBS_NAV_MODE: {
-        "drive": "1.0 while the navigator follows the path (pure pursuit), else 0.0",
-        "turn_left": "1.0 while it turns on the spot towards the path point, counter-clockwise",
-        "turn_right": "as turn_left, clockwise",
-        "creep_forward": "1.0 while, with too little room to turn, it drives straight ahead until there is",
-        "creep_back": "as creep_forward, straight back",
-        "align_left": "1.0 at the goal position while it turns to the goal heading, counter-clockwise, creeping onto "
-        "the goal along its heading",
-        "align_right": "as align_left, clockwise",
-    },
-    OBS_PICK_MODE: {
-        "search": "1.0 while the pallet is not measured yet and the picker turns on the spot",
-        "approach": "1.0 while it drives the drive axle onto the pallet's axis, short of the standoff",
-        "back_up": "1.0 while, too close to the pallet to converge, it backs to the standoff",
-        "turn": "1.0 while, the axle on the axis, it turns onto the axis on the spot",
-        "insert": "1.0 while it drives the tines in, steering onto the axis",
-        "seat": "1.0 while at the face it creeps until the load is seated, the clamp closed",
-        "lift": "1.0 once latched: lift to the carry height, then hold",
-    },
     OBS_OBSTACLES: {
         "ahead_m": "the nearest moving obstacle in the 2 m corridor ahead, from the front of the forks or load (12 m if none) [m]",
         "sweep_m": "the nearest moving obstacle from the drive axle, in any direction (12 m if none) [m]",
@@ -167,11 +148,29 @@ NAME_UNITS: dict[str, dict[str, str]] = {
     },
 }
 NAME_UNITS[OBS_POSE_ERROR_FILTERED] = NAME_UNITS[OBS_POSE_ERROR]
+# The manoeuvres' classes (nav's and pick's names differ, so one table serves both experts).
+NAME_UNITS[MANOEUVRE] = {
+    "drive": "nav: follow the path (pure pursuit)",
+    "turn_left": "nav: turn on the spot towards the path point, counter-clockwise",
+    "turn_right": "nav: as turn_left, clockwise",
+    "creep_forward": "nav: with too little room to turn, drive straight ahead until there is",
+    "creep_back": "nav: as creep_forward, straight back",
+    "align_left": "nav: at the goal position, turn to the goal heading counter-clockwise, creeping onto the goal",
+    "align_right": "nav: as align_left, clockwise",
+    "search": "pick: the pallet not measured yet, turn on the spot",
+    "approach": "pick: drive the drive axle onto the pallet's axis, short of the standoff",
+    "back_up": "pick: too close to the pallet to converge, back to the standoff",
+    "turn": "pick: the axle on the axis, turn onto the axis on the spot",
+    "insert": "pick: drive the tines in, steering onto the axis",
+    "seat": "pick: at the face, creep until the load is seated, the clamp closed",
+    "lift": "pick: latched, lift to the carry height, then hold",
+}
+NAME_UNITS[OBS_PREV_MANOEUVRE] = NAME_UNITS[MANOEUVRE]
 assert tuple(NAME_UNITS[OBS_STATE]) == STATE_NAMES and tuple(NAME_UNITS[OBS_GOAL]) == GOAL_NAMES
 assert tuple(NAME_UNITS[OBS_PATH]) == PATH_NAMES and tuple(NAME_UNITS[OBS_NAV_GOAL]) == NAV_GOAL_NAMES
 assert tuple(NAME_UNITS[OBS_CLEARANCE]) == CLEARANCE_NAMES and tuple(NAME_UNITS[OBS_TARGET]) == TARGET_NAMES
-assert tuple(NAME_UNITS[OBS_PLACE_MEMORY]) == PLACE_MEMORY_NAMES and tuple(NAME_UNITS[OBS_NAV_MODE]) == NAV_MODE_NAMES
-assert tuple(NAME_UNITS[OBS_OBSTACLES]) == OBSTACLE_NAMES and tuple(NAME_UNITS[OBS_PICK_MODE]) == PICK_MODE_NAMES
+assert tuple(NAME_UNITS[OBS_PLACE_MEMORY]) == PLACE_MEMORY_NAMES and tuple(NAME_UNITS[OBS_OBSTACLES]) == OBSTACLE_NAMES
+assert tuple(NAME_UNITS[MANOEUVRE]) == NAV_MANOEUVRES + PICK_MANOEUVRES
 assert tuple(NAME_UNITS[OBS_POSE_ERROR]) == POSE_ERROR_NAMES and tuple(NAME_UNITS[ACTION]) == ACTION_NAMES
 assert tuple(NAME_UNITS[PRIV_BASE_POSE]) == BASE_POSE_NAMES and tuple(NAME_UNITS[PRIV_CARGO_POSE]) == CARGO_POSE_NAMES
 
@@ -187,9 +186,12 @@ FEATURE_DOCS = {
     OBS_NAV_GOAL: "the planner's navigation goal in the truck's frame at the drive axle",
     OBS_CLEARANCE: "the static map's free space around the drive axle",
     OBS_OBSTACLES: "gaps to the moving obstacles (from lidar_dynamic) where the navigator would meet them: ahead, around it, behind",
-    OBS_PICK_MODE: "the picker's manoeuvre (one-hot), chosen by the pipeline from the record with hysteresis",
-    OBS_NAV_MODE: "the navigator's manoeuvre (one-hot), chosen by the planner from the record with hysteresis so that "
-    "the choice does not flip at a threshold",
+    OBS_PREV_MANOEUVRE: "the manoeuvre the acting controller chose at the previous step (one-hot; the expert's first "
+    "manoeuvre after each hand-over): the demonstrator's own here, a learner's own output when it acts. Never the "
+    "current step's decision",
+    MANOEUVRE: "the expert's manoeuvre of this step (class index into `names`): its discrete decision, chosen by the "
+    "demonstrator from the record with hysteresis on previous_manoeuvre; a learned expert predicts it beside `action`. "
+    "-1 on the planner's recovery motions",
     OBS_POSE_ERROR_FILTERED: "the pose error low-pass filtered while the load is on the forks (zeros otherwise)",
     OBS_PLACE_MEMORY: "what the placer remembers: distance backed out since the release",
     OBS_TARGET: "the perceived pallet (camera bearing + LiDAR face fit, averaged on the map) relative to the seated pose",
@@ -219,9 +221,11 @@ FEATURE_DOCS = {
 WHAT = {
     "nav": "Navigation-expert demonstrations. One episode per navigation segment (to the pick zone, or to the "
     "slot while carrying); the record: LiDAR scan, the moving-obstacle scan, the planner's path ahead and goal, the "
-    "map's clearance, the goal in the body frame, ego state.",
+    "map's clearance, the goal in the body frame, ego state, the previous step's manoeuvre; beside the action, the "
+    "manoeuvre the demonstrator chose.",
     "pick": "Picking-expert demonstrations. One episode per picking segment; the record: the 84x84 fork-camera image, "
-    "the perceived pallet relative to the seated pose, ego state.",
+    "the perceived pallet relative to the seated pose, ego state, the previous step's manoeuvre; beside the action, "
+    "the manoeuvre the demonstrator chose.",
     "place": "Placing-expert demonstrations. One episode per placing segment; the record: the perceived pose error of "
     "the load to the slot (raw and filtered), ego state, distance backed out since the release.",
     "full": "Whole task trajectories, one episode per trajectory: every step with all low-dimensional observations, "
@@ -270,8 +274,9 @@ def card_body(name: str, repo_id: str, features: dict[str, dict[str, Any]], prov
         "A phase dataset's `observation.*` features are its expert's *record*: the sensors plus what the observation "
         "pipeline (`hmer_data.planner.pipeline`) perceives and remembers, computed the same way whichever controller "
         "acts. The demonstrator is a function of the record alone: on every frame that is not a recovery motion, "
-        "`hmer_data.planner.demonstrator_action(expert, observation)` returns the recorded `action`, so a learner can "
-        "imitate it and the demonstrator can label any state a learner reaches.",
+        "`hmer_data.planner.demonstrator_decision(expert, observation)` returns the recorded `action` and (nav, pick) "
+        "the recorded `manoeuvre`, so a learner can imitate both and the demonstrator can label any state a learner "
+        "reaches. No observation holds the current step's manoeuvre: the record carries only the previous one.",
         "",
         "## How it was made",
         "",

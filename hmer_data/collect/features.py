@@ -17,8 +17,9 @@ from hmer_data.keys import (
     GOAL_NAMES,
     IMAGE_SHAPE,
     LIDAR_BEAMS,
+    MANOEUVRE,
+    MANOEUVRES,
     NAV_GOAL_NAMES,
-    NAV_MODE_NAMES,
     OBS_CLEARANCE,
     OBS_ENV_STATE,
     OBS_GOAL,
@@ -26,18 +27,16 @@ from hmer_data.keys import (
     OBS_LIDAR,
     OBS_LIDAR_DYNAMIC,
     OBS_NAV_GOAL,
-    OBS_NAV_MODE,
     OBS_OBSTACLES,
     OBS_PATH,
-    OBS_PICK_MODE,
     OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
     OBS_POSE_ERROR_FILTERED,
+    OBS_PREV_MANOEUVRE,
     OBS_STATE,
     OBS_TARGET,
     OBSTACLE_NAMES,
     PATH_NAMES,
-    PICK_MODE_NAMES,
     PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
@@ -118,8 +117,6 @@ RECORD_FEATURES = {
     OBS_PATH: _vec(PATH_NAMES),
     OBS_NAV_GOAL: _vec(NAV_GOAL_NAMES),
     OBS_CLEARANCE: _vec(CLEARANCE_NAMES),
-    OBS_NAV_MODE: _vec(NAV_MODE_NAMES),
-    OBS_PICK_MODE: _vec(PICK_MODE_NAMES),
     OBS_OBSTACLES: _vec(OBSTACLE_NAMES),
     OBS_POSE_ERROR_FILTERED: _vec(POSE_ERROR_NAMES),
     OBS_PLACE_MEMORY: _vec(PLACE_MEMORY_NAMES),
@@ -141,9 +138,22 @@ TAG_FEATURES = {
 NEXT_FEATURES = {NEXT_REWARD: _scalar("float32"), NEXT_DONE: _scalar("bool"), NEXT_SUCCESS: _scalar("bool")}
 
 
+def record_feature(expert: str, key: str) -> dict[str, Any]:
+    """The feature of one record field of ``expert`` (the previous manoeuvre is named by the expert's own manoeuvres)."""
+    if key == OBS_PREV_MANOEUVRE:
+        return _vec(MANOEUVRES[Expert(expert)])
+    return RECORD_FEATURES[key]
+
+
+def manoeuvre_feature(expert: str) -> dict[str, Any]:
+    """The ``manoeuvre`` column of the nav and pick datasets: a class index, its classes' names in ``names``."""
+    names = list(MANOEUVRES[Expert(expert)])
+    return {"dtype": "int64", "shape": (1,), "names": names}
+
+
 def env_state_feature(expert: str) -> dict[str, Any]:
     """``observation.environment_state`` of a phase dataset: its parts' names prefixed by their key, e.g. ``pose_error.dx``."""
-    names = [f"{k.removeprefix('observation.')}.{n}" for k in ENV_STATE_KEYS[Expert(expert)] for n in RECORD_FEATURES[k]["names"]]
+    names = [f"{k.removeprefix('observation.')}.{n}" for k in ENV_STATE_KEYS[Expert(expert)] for n in record_feature(expert, k)["names"]]
     return {"dtype": "float32", "shape": (len(names),), "names": names}
 
 
@@ -151,13 +161,15 @@ def phase_features(expert: str, video: bool = False) -> dict[str, dict[str, Any]
     """Features of one phase dataset: the expert's record (``planner.pipeline``), action, next.*, tags."""
     if expert not in PHASES:
         raise KeyError(f"{expert!r} is not one of {PHASES}")
-    inputs = {k: image_feature(video=video) if k == OBS_IMAGE_FRONT else RECORD_FEATURES[k] for k in RECORD_KEYS[Expert(expert)]}
+    inputs = {k: image_feature(video=video) if k == OBS_IMAGE_FRONT else record_feature(expert, k) for k in RECORD_KEYS[Expert(expert)]}
     inputs[OBS_ENV_STATE] = env_state_feature(expert)
     if expert == Expert.PICK:
         inputs[IMAGE_RENDERED] = _scalar("bool")
+    decision = {MANOEUVRE: manoeuvre_feature(expert)} if MANOEUVRES[Expert(expert)] else {}
     return {
         **inputs,
         ACTION: _vec(ACTION_NAMES),
+        **decision,
         **NEXT_FEATURES,
         **TAG_FEATURES,
         FULL_INDEX: _scalar("int64"),

@@ -54,6 +54,7 @@ class Trajectory:
     releases: list[list[float]]
     obs: dict[str, np.ndarray]  # LOW_DIM_OBS stacked, float32
     action: np.ndarray  # (T, 4) float32, exactly what the env executed
+    manoeuvre: np.ndarray  # (T,) int64: the acting expert's manoeuvre (keys.MANOEUVRES), NO_MANOEUVRE if none
     reward: np.ndarray  # (T,) float32: the env's task reward of the step's result
     expert_rewards: np.ndarray  # (T, 3) float32: info["rewards"][e] for e in EXPERTS
     next_success: np.ndarray  # (T,) bool: info["is_success"] of the step's result
@@ -150,6 +151,7 @@ class TrajectoryRecorder:
                 (
                     low,
                     np.asarray(action, dtype=np.float32).copy(),
+                    planner.manoeuvre,
                     expert_index[expert],
                     fsm_index[planner.state.value],
                     planner.state == FsmState.BACKOFF,
@@ -176,17 +178,18 @@ class TrajectoryRecorder:
             releases=res.releases,
             obs={k: np.stack([r[0][k] for r in rows]) if T else np.zeros((0,), np.float32) for k in LOW_DIM_OBS},
             action=np.stack([r[1] for r in rows]) if T else np.zeros((0, 4), np.float32),
+            manoeuvre=np.array([r[2] for r in rows], dtype=np.int64),
             reward=np.array([r[0] for r in results], dtype=np.float32),
             expert_rewards=np.array([[r[1][e] for e in EXPERTS] for r in results], dtype=np.float32).reshape(T, len(EXPERTS)),
             next_success=np.array([r[2] for r in results], dtype=bool),
-            expert=np.array([r[2] for r in rows], dtype=np.int64),
-            fsm_state=np.array([r[3] for r in rows], dtype=np.int64),
-            recovery=np.array([r[4] for r in rows], dtype=bool),
-            image_rendered=np.array([r[5] for r in rows], dtype=bool),
-            base_pose=np.stack([r[6] for r in rows]) if T else np.zeros((0, 3), np.float32),
-            cargo_pose=np.stack([r[7] for r in rows]) if T else np.zeros((0, 7), np.float32),
-            inputs=[r[8] for r in rows],
-            full_images=np.stack([r[9] for r in rows]) if (self.full_images and T) else None,
+            expert=np.array([r[3] for r in rows], dtype=np.int64),
+            fsm_state=np.array([r[4] for r in rows], dtype=np.int64),
+            recovery=np.array([r[5] for r in rows], dtype=bool),
+            image_rendered=np.array([r[6] for r in rows], dtype=bool),
+            base_pose=np.stack([r[7] for r in rows]) if T else np.zeros((0, 3), np.float32),
+            cargo_pose=np.stack([r[8] for r in rows]) if T else np.zeros((0, 7), np.float32),
+            inputs=[r[9] for r in rows],
+            full_images=np.stack([r[10] for r in rows]) if (self.full_images and T) else None,
         )
         traj.segments = split_segments(traj.expert, traj.recovery, traj.success)
         return traj

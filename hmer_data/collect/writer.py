@@ -38,7 +38,7 @@ from hmer_data.collect.features import (
 )
 from hmer_data.collect.recorder import Trajectory
 from hmer_data.collect.upstream import fast_embed
-from hmer_data.keys import ACTION, EXPERTS, OBS_ENV_STATE, OBS_IMAGE_FRONT, Expert
+from hmer_data.keys import ACTION, EXPERTS, MANOEUVRE, MANOEUVRES, OBS_ENV_STATE, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.pipeline import environment_state
 from hmer_data.progress import quiet_library_bars
 
@@ -127,6 +127,8 @@ def phase_episodes(traj: Trajectory, trajectory_index: int, frame_offset: int):
             frame[OBS_ENV_STATE] = environment_state(seg.expert, frame)
             if seg.expert == Expert.PICK:
                 frame[IMAGE_RENDERED] = _b(traj.image_rendered[t])
+            if MANOEUVRES[Expert(seg.expert)]:
+                frame[MANOEUVRE] = _i(int(traj.manoeuvre[t]))
             frame.update(
                 {
                     ACTION: traj.action[t],

@@ -1,9 +1,11 @@
 """One DAgger episode: a learned expert acts on its sub-task, the demonstrator labels every state it reaches.
 
-At each step the learned skill runs its pipeline and proposes an action; the demonstrator's action
-on the same record (``planner.demonstrator_action``) is the label. With probability ``beta`` the
-label is executed instead of the learner's action (Ross et al. 2011's mixture policy), and which of
-the two acted is recorded. The episode ends as a sub-task evaluation does (``eval.subtasks``): the
+At each step the learned skill runs its pipeline and proposes an action (and, for nav and pick, a
+manoeuvre); the demonstrator's decision on the same record (``planner.demonstrator_decision``: its
+action and its manoeuvre, given the previous manoeuvre the record carries, which is the learner's
+own) is the label. With probability ``beta`` the label is executed instead of the learner's
+decision (Ross et al. 2011's mixture policy), its manoeuvre then fed back as the previous one, and
+which of the two acted is recorded. The episode ends as a sub-task evaluation does (``eval.subtasks``): the
 learned skill says it is done or gives up, the env ends the episode, or the step budget runs out.
 """
 
@@ -15,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from hmer_data.eval.subtasks import EXPERT_OF, MAX_STEPS, start_subtask, subtask_goal, subtask_outcome
-from hmer_data.keys import Expert
-from hmer_data.planner.demonstrator import demonstrator_action
+from hmer_data.keys import NO_MANOEUVRE, Expert
+from hmer_data.planner.demonstrator import demonstrator_decision
 from hmer_data.planner.pipeline import stored
 from hmer_data.planner.runner import skill_obs
 
@@ -31,6 +33,7 @@ class DaggerEpisode:
     seed: int
     records: list[dict[str, np.ndarray]] = field(default_factory=list)
     labels: list[np.ndarray] = field(default_factory=list)
+    label_manoeuvres: list[int] = field(default_factory=list)  # the demonstrator's manoeuvre (NO_MANOEUVRE for place)
     executed: list[np.ndarray] = field(default_factory=list)
     by_demonstrator: list[bool] = field(default_factory=list)
     rewards: list[float] = field(default_factory=list)
@@ -55,6 +58,16 @@ class DaggerEpisode:
         }
 
 
+def _execute(skill, proposed: np.ndarray, label: np.ndarray, label_manoeuvre: int, use_label: bool) -> np.ndarray:
+    """The action to execute; when it is the demonstrator's, its manoeuvre becomes the previous one the record carries."""
+    if not use_label:
+        return proposed
+    if label_manoeuvre != NO_MANOEUVRE:
+        skill.pipeline.decided(label_manoeuvre)
+        skill.manoeuvre = label_manoeuvre
+    return label
+
+
 def run_dagger_episode(env, skill, task: str, seed: int, beta: float, handover_planner, rng: np.random.Generator) -> DaggerEpisode | None:
     """Roll out ``skill`` (a :class:`~hmer_data.policies.skill.LearnedSkill`) on ``task`` from ``seed``.
 
@@ -71,13 +84,14 @@ def run_dagger_episode(env, skill, task: str, seed: int, beta: float, handover_p
         proposed = skill.act(skill_obs(obs, info))
         if skill.status.done or skill.status.failed:
             break
-        label = demonstrator_action(expert, skill.record, env_cfg)
+        label, label_manoeuvre = demonstrator_decision(expert, skill.record, env_cfg)
         use_label = bool(rng.random() < beta)
-        action = label if use_label else proposed
+        action = _execute(skill, proposed, label, label_manoeuvre, use_label)
         ep.records.append(stored(expert, skill.record))
         ep.image_rendered.append(bool(info["image_rendered"]))
         obs, _, term, trunc, info = env.step(action)
         ep.labels.append(np.asarray(label, np.float32).copy())
+        ep.label_manoeuvres.append(label_manoeuvre)
         ep.executed.append(np.asarray(action, np.float32).copy())
         ep.by_demonstrator.append(use_label)
         ep.rewards.append(float(info["rewards"][expert.value]))
@@ -137,12 +151,13 @@ def run_dagger_full_episode(
             cur, cur_state = (DaggerEpisode(TASK_OF_STATE[state.value], seed) if learning else None), state
         action = proposed
         if cur is not None:
-            label = demonstrator_action(expert, planner.record, env_cfg)
+            label, label_manoeuvre = demonstrator_decision(expert, planner.record, env_cfg)
             use_label = bool(rng.random() < beta)
-            action = label if use_label else proposed
+            action = _execute(planner.skills[expert], proposed, label, label_manoeuvre, use_label)
             cur.records.append(stored(expert, planner.record))
             cur.image_rendered.append(bool(info["image_rendered"]))
             cur.labels.append(np.asarray(label, np.float32).copy())
+            cur.label_manoeuvres.append(label_manoeuvre)
             cur.executed.append(np.asarray(action, np.float32).copy())
             cur.by_demonstrator.append(use_label)
         obs, _, term, trunc, info = env.step(action)

@@ -42,7 +42,7 @@ from hmer_data.collect.features import (
 )
 from hmer_data.collect.upstream import fast_embed
 from hmer_data.dagger.rollout import DaggerEpisode
-from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, OBS_ENV_STATE, Expert
+from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, MANOEUVRE, MANOEUVRES, OBS_ENV_STATE, Expert
 from hmer_data.planner.pipeline import environment_state
 
 DAGGER_ROUND = "dagger_round"
@@ -76,6 +76,8 @@ def episode_frames(ep: DaggerEpisode, round_index: int, trajectory_index: int):
         frame[OBS_ENV_STATE] = environment_state(expert, frame)
         if expert == Expert.PICK:
             frame[IMAGE_RENDERED] = np.array([ep.image_rendered[t]])
+        if MANOEUVRES[Expert(expert)]:
+            frame[MANOEUVRE] = _i(ep.label_manoeuvres[t])
         frame.update(
             {
                 ACTION: ep.labels[t],

@@ -146,9 +146,19 @@ def _value(policy: ExpertPolicy, batch: dict[str, Any], detach: bool) -> tuple[A
 
 
 def kl_from(reference: Any, dist: Any) -> torch.Tensor:
-    """KL(reference || dist) ``[B]`` of two hybrid distributions: the Gaussians' plus each categorical's."""
+    """KL(reference || dist) ``[B]`` of two policy distributions.
+
+    Of two hybrid ones: the Gaussians' plus each categorical's. With a manoeuvre head (the chain
+    rule of the parameterised action): the manoeuvre's KL plus each manoeuvre's action KL weighted
+    by the reference's probability of that manoeuvre.
+    """
     from torch.distributions import kl_divergence
 
+    if reference.has_manoeuvre != dist.has_manoeuvre:
+        raise ValueError("the KL anchor needs two policies of the same kind (both with a manoeuvre head or neither)")
+    if dist.has_manoeuvre:
+        heads = kl_from(reference.heads, dist.heads)  # [B, M]
+        return kl_divergence(reference.manoeuvre, dist.manoeuvre) + (reference.manoeuvre.probs * heads).sum(-1)
     if not (isinstance(reference.cont, DiagGaussian) and isinstance(dist.cont, DiagGaussian)):
         raise ValueError("the KL anchor needs single-Gaussian policies (action_bins 0)")
     kl = kl_divergence(reference.cont.normal, dist.cont.normal).sum(-1)
@@ -162,12 +172,13 @@ def ppo_losses(
 ) -> dict[str, torch.Tensor]:
     """The clipped surrogate, value and entropy losses on ``batch`` (and diagnostics).
 
-    ``batch``: ``obs`` (feature key -> tensor), ``actions`` [B, 4] env actions as sampled,
+    ``batch``: ``obs`` (feature key -> tensor), ``actions`` [B, 4] env actions as sampled, their
+    ``manoeuvres`` [B] (``NO_MANOEUVRE`` for a policy without a manoeuvre head; optional there),
     ``log_probs``, ``advantages``, ``returns`` [B]. With ``reference`` (the starting policy) and
     ``cfg.bc_kl_coef`` > 0, also ``bc_kl``, the mean KL from the reference.
     """
     dist, value = _value(policy, batch, detach=not cfg.value_grad_to_encoder)
-    logp = dist.log_prob(batch["actions"])
+    logp = dist.log_prob(batch["actions"], batch.get("manoeuvres"))
     log_ratio = logp - batch["log_probs"]
     ratio = log_ratio.exp()
     adv = batch["advantages"]

@@ -31,7 +31,7 @@ from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.eval.subtasks import MAX_STEPS, subtask_goal, subtask_outcome
 from hmer_data.finetune.gae import gae
 from hmer_data.finetune.ppo import ReturnScaler
-from hmer_data.keys import Expert
+from hmer_data.keys import NO_MANOEUVRE, Expert
 from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.runner import skill_obs
 from hmer_data.planner.skill import SkillStatus
@@ -56,6 +56,7 @@ class Decision:
     log_prob: float
     value: float
     features: np.ndarray | None = None
+    manoeuvre: int = NO_MANOEUVRE  # the sampled manoeuvre (nav, pick), part of the decision and its log-prob
 
 
 class SampledSkill(LearnedSkill):
@@ -77,16 +78,16 @@ class SampledSkill(LearnedSkill):
         super().__init__(expert, policy, env_cfg, cfg)
 
     @torch.inference_mode()
-    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
+    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, int, SkillStatus]:
         if self._finished(record):
-            return np.zeros(4, np.float32), SkillStatus(done=True)
+            return np.zeros(4, np.float32), NO_MANOEUVRE, SkillStatus(done=True)
         f = self.policy.features(self.policy.batch_of_one(record))
         if self.policy.n_bins:
             dist = self.policy.distribution_from_features(f)
-            a = dist.sample() if self.sample else dist.mode()
-            action, log_prob = a[0].numpy().astype(np.float32), float(dist.log_prob(a)[0])
+            a, k = dist.sample_decision() if self.sample else dist.mode_decision()
+            action, manoeuvre, log_prob = a[0].numpy().astype(np.float32), int(k[0]), float(dist.log_prob(a, k)[0])
         else:
-            action, log_prob = self.policy.sample_one(self.policy.actor(f), self.sample)
+            action, manoeuvre, log_prob = self.policy.sample_one(self.policy.actor(f), self.sample)
         keep = self.keep_features
         self.decision = Decision(
             self.expert.value,
@@ -95,9 +96,10 @@ class SampledSkill(LearnedSkill):
             log_prob,
             float(self.policy.critic(f)[0, 0]),
             f[0].numpy().copy() if keep else None,
+            manoeuvre,
         )
         self.decisions += 1
-        return np.clip(self.decision.action, -1.0, 1.0).astype(np.float32), SkillStatus()
+        return np.clip(self.decision.action, -1.0, 1.0).astype(np.float32), manoeuvre, SkillStatus()
 
 
 class SubtaskController:
@@ -189,6 +191,7 @@ class Rollout:
         return {
             **inputs,
             "actions": torch.from_numpy(np.stack([t.decision.action for t in ts])).to(device),
+            "manoeuvres": torch.tensor([t.decision.manoeuvre for t in ts], dtype=torch.long, device=device),
             "log_probs": torch.tensor([t.decision.log_prob for t in ts], dtype=torch.float32, device=device),
             "advantages": torch.from_numpy(adv).to(device),
             "returns": torch.from_numpy(ret).to(device),

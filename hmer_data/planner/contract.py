@@ -1,10 +1,12 @@
-"""Check the imitation contract on a collected run: the demonstrator gives back every recorded action.
+"""Check the imitation contract on a collected run: the demonstrator gives back every recorded decision.
 
     python -m hmer_data.planner.contract --run RUN [--out FILE.json]
 
 For every frame of the ``nav``, ``pick`` and ``place`` datasets of ``RUN`` that is not a recovery
-motion of the planner, ``demonstrator_action(expert, record)`` on the stored record is compared with
-the stored action, bit for bit. Prints and writes, per expert, how many frames it reproduces.
+motion of the planner, ``demonstrator_decision(expert, record)`` on the stored record is compared
+with the stored action, bit for bit, and (nav, pick) with the stored manoeuvre. Prints and writes,
+per expert, how many frames it reproduces (both halves: ``reproduced``; each: ``action_reproduced``,
+``manoeuvre_reproduced``).
 """
 
 from __future__ import annotations
@@ -20,14 +22,14 @@ import pyarrow.parquet as pq
 import tyro
 
 from hmer_data.collect.features import RECOVERY
-from hmer_data.keys import ACTION, OBS_IMAGE_FRONT, Expert
-from hmer_data.planner.demonstrator import demonstrator_action
+from hmer_data.keys import ACTION, MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_IMAGE_FRONT, Expert
+from hmer_data.planner.demonstrator import demonstrator_decision
 from hmer_data.planner.pipeline import RECORD_KEYS
 from hmer_data.progress import progress
 
 
 def check_expert(dataset: Path, expert: Expert) -> dict[str, float]:
-    """Frames, non-recovery frames and how many of those ``demonstrator_action`` reproduces."""
+    """Frames, non-recovery frames and how many of those ``demonstrator_decision`` reproduces (action and manoeuvre)."""
     from hmer_data.train.data import decode_png
 
     files = sorted(dataset.glob("data/*/*.parquet"))
@@ -36,6 +38,11 @@ def check_expert(dataset: Path, expert: Expert) -> dict[str, float]:
     tab = pa.concat_tables([pq.read_table(f) for f in files])
     recovery = np.asarray(tab[RECOVERY].to_pylist(), dtype=bool)
     actions = np.asarray(tab[ACTION].to_pylist(), dtype=np.float32)
+    if MANOEUVRES[expert] and MANOEUVRE not in tab.column_names:
+        raise KeyError(f"{dataset} has no {MANOEUVRE!r} column: it was collected before the manoeuvre was the expert's action")
+    manoeuvres = (
+        np.asarray(tab[MANOEUVRE].to_pylist(), dtype=np.int64).reshape(-1) if MANOEUVRES[expert] else np.full(len(tab), NO_MANOEUVRE)
+    )
     cols = {}
     for k, shape in RECORD_KEYS[expert].items():
         if k == OBS_IMAGE_FRONT:  # decoded frame by frame: a run's images need not fit in memory
@@ -43,18 +50,30 @@ def check_expert(dataset: Path, expert: Expert) -> dict[str, float]:
         else:  # a feature of shape (1,) is stored as a plain column
             cols[k] = np.asarray(tab[k].to_pylist(), dtype=np.float32).reshape(len(tab), *shape)
     rows = np.flatnonzero(~recovery)
-    same = 0
+    same = same_action = same_manoeuvre = 0
     with progress(len(rows), desc=f"contract {expert.value}", unit="frame") as bar:
         for i in rows:
             record = {k: decode_png(v[i]) if k == OBS_IMAGE_FRONT else v[i] for k, v in cols.items()}
-            same += bool(np.array_equal(demonstrator_action(expert, record), actions[i]))
+            action, manoeuvre = demonstrator_decision(expert, record)
+            a_ok, m_ok = bool(np.array_equal(action, actions[i])), manoeuvre == int(manoeuvres[i])
+            same_action += a_ok
+            same_manoeuvre += m_ok
+            same += a_ok and m_ok
             bar.update(1)
-    return {"frames": len(recovery), "non_recovery": len(rows), "reproduced": same, "share": same / max(1, len(rows))}
+    n = max(1, len(rows))
+    return {
+        "frames": len(recovery),
+        "non_recovery": len(rows),
+        "reproduced": same,
+        "share": same / n,
+        "action_reproduced": same_action,
+        "manoeuvre_reproduced": same_manoeuvre,
+    }
 
 
 @dataclass
 class ContractConfig:
-    """Replay every non-recovery frame of a run's phase datasets through demonstrator_action."""
+    """Replay every non-recovery frame of a run's phase datasets through demonstrator_decision."""
 
     run: Path
     """Run folder of hmer-collect (holding nav/, pick/, place/)."""
@@ -70,7 +89,10 @@ def main() -> None:
         print(f"hmer_data.planner.contract: error: {err}", file=sys.stderr)
         sys.exit(2)
     for name, r in result.items():
-        print(f"{name}: {r['reproduced']} of {r['non_recovery']} non-recovery frames reproduced ({r['share']:.4%}); {r['frames']} frames")
+        print(
+            f"{name}: {r['reproduced']} of {r['non_recovery']} non-recovery frames reproduced ({r['share']:.4%}; action "
+            f"{r['action_reproduced']}, manoeuvre {r['manoeuvre_reproduced']}); {r['frames']} frames"
+        )
     if cfg.out is not None:
         cfg.out.write_text(json.dumps({"run": str(cfg.run), "experts": result}, indent=2))
 

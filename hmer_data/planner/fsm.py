@@ -34,7 +34,7 @@ import numpy as np
 
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.envs.layout import Pose2D
-from hmer_data.keys import OBS_STATE, STATE_NAMES, Expert, Stage, index
+from hmer_data.keys import NO_MANOEUVRE, OBS_STATE, STATE_NAMES, Expert, Stage, index
 from hmer_data.planner import motion
 from hmer_data.planner.skill import Skill, SkillStatus
 
@@ -210,6 +210,14 @@ class SemanticTaskPlanner:
         """The acting expert's record of the last step (what its phase dataset stores)."""
         expert = self.active_expert
         return {} if expert is None else self.skills[expert].record
+
+    @property
+    def manoeuvre(self) -> int:
+        """The acting expert's manoeuvre of the last step; ``NO_MANOEUVRE`` during the planner's own recovery motions."""
+        expert = self.active_expert
+        if expert is None or self.state == FsmState.BACKOFF:
+            return NO_MANOEUVRE
+        return self.skills[expert].manoeuvre
 
     def _status(self) -> SkillStatus:
         if self.state == FsmState.BACKOFF:

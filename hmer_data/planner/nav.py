@@ -3,10 +3,12 @@
 A function of the navigation record (``planner.pipeline.NavPipeline``) and nothing else: the path
 ahead and the goal in the truck's frame, the gaps to the moving obstacles (``obstacles``, from the
 scan without the static map's returns), the map's clearance around the truck, the ego state and
-the manoeuvre (``nav_mode``). Planning,
-re-planning, the moving-obstacle view and the choice of manoeuvre (``next_mode``, with hysteresis)
-belong to the pipeline; the action is a continuous law within each manoeuvre, so that neighbouring
-records carry neighbouring labels and a learner that sees the manoeuvre can follow it.
+the previous step's manoeuvre (``previous_manoeuvre``, fed back from whichever controller acted).
+Planning, re-planning and the moving-obstacle view belong to the pipeline. The decision is the
+navigator's own: ``nav_decision`` chooses the manoeuvre (``next_mode``, with hysteresis on the
+previous one) and applies that manoeuvre's continuous law (``nav_law``), so neighbouring records
+carry neighbouring labels within a manoeuvre, and a learner predicts both (its manoeuvre head and
+its action).
 """
 
 from __future__ import annotations
@@ -21,12 +23,12 @@ from hmer_data.envs.layout import DRIVE_AXLE_X
 from hmer_data.keys import (
     CLEARANCE_NAMES,
     NAV_GOAL_NAMES,
-    NAV_MODE_NAMES,
+    NAV_MANOEUVRES,
     OBS_CLEARANCE,
     OBS_NAV_GOAL,
-    OBS_NAV_MODE,
     OBS_OBSTACLES,
     OBS_PATH,
+    OBS_PREV_MANOEUVRE,
     OBS_STATE,
     OBSTACLE_NAMES,
     PATH_NAMES,
@@ -90,7 +92,7 @@ def nav_status(rec: dict[str, np.ndarray], c: NavConfig = NAV) -> SkillStatus:
     return SkillStatus()
 
 
-DRIVE, TURN_LEFT, TURN_RIGHT, CREEP_FORWARD, CREEP_BACK, ALIGN_LEFT, ALIGN_RIGHT = range(len(NAV_MODE_NAMES))
+DRIVE, TURN_LEFT, TURN_RIGHT, CREEP_FORWARD, CREEP_BACK, ALIGN_LEFT, ALIGN_RIGHT = range(len(NAV_MANOEUVRES))
 TURNS = (TURN_LEFT, TURN_RIGHT)
 ALIGNS = (ALIGN_LEFT, ALIGN_RIGHT)
 _AHEAD_GAP, _SWEEP_GAP, _BEHIND_GAP = (index(OBSTACLE_NAMES, n) for n in OBSTACLE_NAMES)
@@ -130,12 +132,13 @@ def _side(angle: float, prev: int, left: int, right: int) -> int:
     return left if angle > 0 else right
 
 
-def mode_of(rec: dict[str, np.ndarray]) -> int:
-    return int(np.argmax(rec[OBS_NAV_MODE]))
+def previous_of(rec: dict[str, np.ndarray]) -> int:
+    """The previous step's manoeuvre, as the record carries it."""
+    return int(np.argmax(rec[OBS_PREV_MANOEUVRE]))
 
 
 def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV) -> int:
-    """The manoeuvre for this record, given the previous one (the planner's side: ``NavPipeline``).
+    """The manoeuvre for this record, given the previous one (the demonstrator's decision).
 
     Each switch has hysteresis, so a manoeuvre does not flip with centimetres of motion: a turn keeps
     its direction while the path point lies behind, and the truck leaves a manoeuvre on a threshold
@@ -162,8 +165,14 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV) -> int:
     return DRIVE
 
 
-def nav_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NAV) -> np.ndarray:
-    """The rule-based navigator's action on one record: the law of the record's manoeuvre."""
+def nav_decision(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NAV) -> tuple[np.ndarray, int]:
+    """The rule-based navigator's decision on one record: its manoeuvre, and that manoeuvre's action."""
+    mode = next_mode(previous_of(rec), rec, c)
+    return nav_law(mode, rec, env_cfg, c), mode
+
+
+def nav_law(mode: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NAV) -> np.ndarray:
+    """The action of manoeuvre ``mode`` on one record: continuous within the manoeuvre."""
     state = rec[OBS_STATE]
     gaps = rec[OBS_OBSTACLES].astype(np.float64)
     dist, err = goal_error(rec)
@@ -171,7 +180,6 @@ def nav_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NA
     path = rec[OBS_PATH].astype(np.float64)
     lx, ly = float(path[0]), float(path[1])
     alpha = math.atan2(ly, lx)
-    mode = mode_of(rec)
     if mode in ALIGNS:
         if at_goal(rec, c) or gaps[_SWEEP_GAP] < c.sweep_radius:
             return stop

@@ -6,12 +6,13 @@ face line of the bale, hence the pallet's position and heading. The true pose of
 read. The pipeline averages these measurements into a tracked pallet pose on the map and hands the
 controller the truck's pose relative to the seated pose (``observation.target``).
 
-The controller (``pick_action``) is a function of one record: search while the pallet is not
+The controller (``pick_decision``) is a function of one record: search while the pallet is not
 measured; otherwise drive the drive axle onto the pallet's axis (short of the standoff), turn onto
 the axis on the spot, insert while steering onto it, latch the clamp when the face is reached
 (creeping until the load is seated), then lift to the carry height. Which of these it does (the
-manoeuvre, ``observation.pick_mode``) is chosen by the pipeline with hysteresis (``next_mode``),
-so a learner is never asked to time a switch on a threshold of a centimetre or a degree.
+manoeuvre) is the picker's own decision (``next_mode``, with hysteresis on the previous step's
+manoeuvre, which the record carries as ``observation.previous_manoeuvre``); ``pick_decision``
+returns it with the action, and a learner predicts both.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from hmer_data.envs import layout as L
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.envs.geometry import to_frame, wrap_angle
 from hmer_data.envs.layout import Pose2D
-from hmer_data.keys import OBS_PICK_MODE, OBS_STATE, OBS_TARGET, PICK_MODE_NAMES, STATE_NAMES, TARGET_NAMES, index
+from hmer_data.keys import OBS_PREV_MANOEUVRE, OBS_STATE, OBS_TARGET, PICK_MANOEUVRES, STATE_NAMES, TARGET_NAMES, index
 from hmer_data.planner import motion
 from hmer_data.planner.skill import SkillStatus
 
@@ -140,7 +141,7 @@ def _insertion_remaining(t: np.ndarray, max_range: float) -> float:
     return remaining
 
 
-SEARCH, APPROACH, BACK_UP, TURN, INSERT, SEAT, LIFT = range(len(PICK_MODE_NAMES))
+SEARCH, APPROACH, BACK_UP, TURN, INSERT, SEAT, LIFT = range(len(PICK_MANOEUVRES))
 
 
 def _geometry(t: np.ndarray, c: PickConfig) -> tuple[float, float, bool, float]:
@@ -152,7 +153,7 @@ def _geometry(t: np.ndarray, c: PickConfig) -> tuple[float, float, bool, float]:
 
 
 def next_mode(prev: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: PickConfig = PICK) -> int:
-    """The manoeuvre for this record, given the previous one (the pipeline's side: ``PickPipeline``).
+    """The manoeuvre for this record, given the previous one (the demonstrator's decision).
 
     Each switch has hysteresis: insertion, once started, goes on within the wider inserted
     tolerances; backing up goes on until the standoff is reached; a turn onto the axis goes on while
@@ -180,15 +181,21 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: Pick
     return APPROACH
 
 
-def mode_of(rec: dict[str, np.ndarray]) -> int:
-    return int(np.argmax(rec[OBS_PICK_MODE]))
+def previous_of(rec: dict[str, np.ndarray]) -> int:
+    """The previous step's manoeuvre, as the record carries it."""
+    return int(np.argmax(rec[OBS_PREV_MANOEUVRE]))
 
 
-def pick_action(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: PickConfig = PICK) -> np.ndarray:
-    """The rule-based picker's action on one record: the law of its manoeuvre (the clamp as a level: +1 closed, -1 open)."""
+def pick_decision(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: PickConfig = PICK) -> tuple[np.ndarray, int]:
+    """The rule-based picker's decision on one record: its manoeuvre, and that manoeuvre's action."""
+    mode = next_mode(previous_of(rec), rec, env_cfg, c)
+    return pick_law(mode, rec, env_cfg, c), mode
+
+
+def pick_law(mode: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: PickConfig = PICK) -> np.ndarray:
+    """The action of manoeuvre ``mode`` on one record (the clamp as a level: +1 closed, -1 open)."""
     s = rec[OBS_STATE].astype(np.float64)
     t = rec[OBS_TARGET].astype(np.float64)
-    mode = mode_of(rec)
     if mode == LIFT:  # latched: lift to the carry height, then hold
         lift = env_cfg.h_dot_max if s[_H] < c.lift_height - 0.01 else 0.0
         return motion.action(env_cfg, h_dot=lift, clamp=1.0)

@@ -15,14 +15,16 @@ distance travelled since an observable event. They never keep a controller's own
   around the truck, the env's goal vector and the ego state. The path is planned on the static map
   from the localised pose, kept while the truck follows it, re-planned when it strays, and
   re-planned around a standing obstacle after the truck has stood ``replan_after_s`` in front of it.
-  The manoeuvre (``nav_mode``: drive, turn left or right, creep forward or back, align left or right) is
-  the planner's choice too, made from the record and the previous manoeuvre with hysteresis
-  (``planner.nav.next_mode``), so the navigator's decisions never flip on a threshold it sits at.
 - place: the raw and the low-pass filtered pose error of the load, the ego state, and the distance
   backed out since the clamp opened.
 - pick: the fork camera image, the perceived pallet relative to the seated pose (camera bearing +
-  LiDAR face fit, averaged on the map) with the LiDAR's range to the face, the ego state, and the
-  manoeuvre (``pick_mode``), chosen with hysteresis like the navigator's (``planner.pick.next_mode``).
+  LiDAR face fit, averaged on the map) with the LiDAR's range to the face, and the ego state.
+
+The manoeuvre (nav: drive, turn, creep, align; pick: search, approach, back up, turn, insert, seat,
+lift) is the expert's decision, not the pipeline's. The nav and pick records carry only the
+*previous* step's manoeuvre (``previous_manoeuvre``), which the acting controller hands back after
+each decision (``decided``): the demonstrator's own while it demonstrates, a learner's own while it
+acts, the expert's first manoeuvre after each ``reset`` (a hand-over).
 
 Every record value is float32 (images uint8), as the datasets store it.
 """
@@ -45,26 +47,25 @@ from hmer_data.keys import (
     LIDAR_BEAMS,
     LOCALISATION_POSE,
     NAV_GOAL_NAMES,
-    NAV_MODE_NAMES,
+    NAV_MANOEUVRES,
     OBS_CLEARANCE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
     OBS_LIDAR_DYNAMIC,
     OBS_NAV_GOAL,
-    OBS_NAV_MODE,
     OBS_OBSTACLES,
     OBS_PATH,
-    OBS_PICK_MODE,
     OBS_PLACE_MEMORY,
     OBS_POSE_ERROR,
     OBS_POSE_ERROR_FILTERED,
+    OBS_PREV_MANOEUVRE,
     OBS_STATE,
     OBS_TARGET,
     OBSTACLE_NAMES,
     PATH_AHEAD_M,
     PATH_NAMES,
-    PICK_MODE_NAMES,
+    PICK_MANOEUVRES,
     PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
@@ -91,14 +92,14 @@ RECORD_KEYS: dict[Expert, dict[str, tuple[int, ...]]] = {
         OBS_NAV_GOAL: (len(NAV_GOAL_NAMES),),
         OBS_CLEARANCE: (len(CLEARANCE_NAMES),),
         OBS_OBSTACLES: (len(OBSTACLE_NAMES),),
-        OBS_NAV_MODE: (len(NAV_MODE_NAMES),),
+        OBS_PREV_MANOEUVRE: (len(NAV_MANOEUVRES),),
         OBS_GOAL: (len(GOAL_NAMES),),
         OBS_STATE: (len(STATE_NAMES),),
     },
     Expert.PICK: {
         OBS_IMAGE_FRONT: IMAGE_SHAPE,
         OBS_TARGET: (len(TARGET_NAMES),),
-        OBS_PICK_MODE: (len(PICK_MODE_NAMES),),
+        OBS_PREV_MANOEUVRE: (len(PICK_MANOEUVRES),),
         OBS_STATE: (len(STATE_NAMES),),
     },
     Expert.PLACE: {
@@ -117,9 +118,34 @@ class Pipeline(Protocol):
 
     def update(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
 
+    def decided(self, manoeuvre: int) -> None: ...
+
 
 def _f32(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float32)
+
+
+class PreviousManoeuvre:
+    """The controller's last manoeuvre, fed back into the next record (``observation.previous_manoeuvre``).
+
+    Memory of the controller's output, not a decision: the pipeline never chooses it. After a reset
+    (a hand-over) it is the expert's first manoeuvre, ``initial``.
+    """
+
+    def __init__(self, n: int, initial: int):
+        self.eye = np.eye(n, dtype=np.float32)
+        self.initial = self.previous = initial
+
+    def reset(self) -> None:
+        self.previous = self.initial
+
+    def decided(self, manoeuvre: int) -> None:
+        if not 0 <= manoeuvre < len(self.eye):
+            raise ValueError(f"manoeuvre {manoeuvre} is not one of 0..{len(self.eye) - 1}")
+        self.previous = int(manoeuvre)
+
+    def one_hot(self) -> np.ndarray:
+        return self.eye[self.previous].copy()
 
 
 # -- navigation ----------------------------------------------------------------------------------------
@@ -149,6 +175,7 @@ class NavPipeline:
         self.dt = 1.0 / env_cfg.control_hz
         self.planned_paths: list[np.ndarray] = []
         self.events: list[str] = []
+        self.manoeuvre = PreviousManoeuvre(len(NAV_MANOEUVRES), nav.DRIVE)
         self.reset(None)
 
     def reset(self, goal: Pose2D | None) -> None:
@@ -156,8 +183,11 @@ class NavPipeline:
         self.path: np.ndarray | None = None
         self.no_path = False
         self.standing = 0.0
-        self.mode = nav.DRIVE
+        self.manoeuvre.reset()
         self.grid.clear_blocked()
+
+    def decided(self, manoeuvre: int) -> None:
+        self.manoeuvre.decided(manoeuvre)
 
     def dynamic_mask(self, pose: Pose2D, ranges: np.ndarray, loaded: bool) -> np.ndarray:
         """Beams whose return is not the static map (nor, while unloaded, the cargo in the pick zone)."""
@@ -251,12 +281,10 @@ class NavPipeline:
             OBS_NAV_GOAL: _f32((gx, gy, math.sin(dyaw), math.cos(dyaw))),
             OBS_CLEARANCE: _f32(clearance),
             OBS_OBSTACLES: _f32(nav.obstacle_gaps(pts, self.env_cfg)),
+            OBS_PREV_MANOEUVRE: self.manoeuvre.one_hot(),
             OBS_GOAL: _f32(obs[OBS_GOAL]),
             OBS_STATE: _f32(state),
         }
-        # The manoeuvre is chosen on the float32 record, as it is stored, and kept as planner memory.
-        self.mode = nav.next_mode(self.mode, record)
-        record[OBS_NAV_MODE] = np.eye(len(NAV_MODE_NAMES), dtype=np.float32)[self.mode]
         return record
 
 
@@ -274,6 +302,9 @@ class PlacePipeline:
     def reset(self, goal: Pose2D | None) -> None:
         self.filtered: np.ndarray | None = None
         self.retreat = 0.0
+
+    def decided(self, manoeuvre: int) -> None:
+        raise ValueError("the placer has no manoeuvres")
 
     def update(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         err, state = obs[OBS_POSE_ERROR], obs[OBS_STATE]
@@ -307,11 +338,14 @@ class PickPipeline:
     def __init__(self, env_cfg: EnvConfig):
         self.env_cfg = env_cfg
         self.tracker = pick.PalletTracker(env_cfg)
-        self.mode = 0
+        self.manoeuvre = PreviousManoeuvre(len(PICK_MANOEUVRES), pick.SEARCH)
 
     def reset(self, goal: Pose2D | None) -> None:
         self.tracker.reset()
-        self.mode = pick.SEARCH
+        self.manoeuvre.reset()
+
+    def decided(self, manoeuvre: int) -> None:
+        self.manoeuvre.decided(manoeuvre)
 
     def update(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         pose: Pose2D = tuple(float(v) for v in obs[LOCALISATION_POSE])  # type: ignore[assignment]
@@ -320,11 +354,9 @@ class PickPipeline:
         record = {
             OBS_IMAGE_FRONT: image,
             OBS_TARGET: _f32(self.tracker.update(image, obs[OBS_LIDAR], pose, loaded=bool(obs[OBS_STATE][_CLAMP] > 0.5))),
+            OBS_PREV_MANOEUVRE: self.manoeuvre.one_hot(),
             OBS_STATE: _f32(obs[OBS_STATE]),
         }
-        # The manoeuvre is chosen on the float32 record, as it is stored, and kept as pipeline memory.
-        self.mode = pick.next_mode(self.mode, record, self.env_cfg)
-        record[OBS_PICK_MODE] = np.eye(len(PICK_MODE_NAMES), dtype=np.float32)[self.mode]
         return record
 
 
@@ -333,10 +365,12 @@ def make_pipeline(expert: Expert, env_cfg: EnvConfig) -> Pipeline:
 
 
 # LeRobot's policies read the ego state, the images and one flat vector of the environment's state
-# and ignore every other key; so that they see everything the expert sees, the rest of the record
+# and ignore every other key; so that they see what the expert perceives, the rest of the record
 # (in this order) is also stored concatenated as OBS_ENV_STATE. Our own policies read the parts.
+# The previous manoeuvre is left out: it is a controller's own output fed back, and a LeRobot
+# policy predicts no manoeuvre to feed back (in our LeRobot env it would stay at its reset value).
 ENV_STATE_KEYS: dict[Expert, tuple[str, ...]] = {
-    e: tuple(k for k in keys if k not in (OBS_STATE, OBS_IMAGE_FRONT)) for e, keys in RECORD_KEYS.items()
+    e: tuple(k for k in keys if k not in (OBS_STATE, OBS_IMAGE_FRONT, OBS_PREV_MANOEUVRE)) for e, keys in RECORD_KEYS.items()
 }
 
 

@@ -4,6 +4,11 @@ The FSM only ever calls ``reset(goal)``, ``act(obs)`` and (during its own recove
 ``observe(obs)``; it does not know whether a skill is a heuristic or a network. Every skill runs
 its expert's observation pipeline (``planner.pipeline``) on the env observation and acts on the
 resulting record, which is also what the datasets store (``skill.record`` after each call).
+
+A skill's decision is its action and, for nav and pick, its manoeuvre (``skill.manoeuvre`` after
+each ``act``). The skill feeds the manoeuvre back to its pipeline, whose next record carries it as
+``observation.previous_manoeuvre``: the previous decision of whichever controller acted, never one
+the pipeline computes.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from hmer_data.envs.layout import Pose2D
-from hmer_data.keys import Expert
+from hmer_data.keys import NO_MANOEUVRE, Expert
 
 
 @dataclass
@@ -32,6 +37,7 @@ class Skill(Protocol):
     expert: Expert
     status: SkillStatus
     record: dict[str, np.ndarray]
+    manoeuvre: int
 
     def reset(self, goal: Pose2D | None) -> None: ...
 
@@ -61,6 +67,7 @@ class PipelineSkill(ABC):
         self.goal = goal
         self.status = SkillStatus()
         self.elapsed = 0.0
+        self.manoeuvre = NO_MANOEUVRE  # the manoeuvre of the last decision (none yet)
         self.pipeline.reset(goal)
 
     def observe(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -71,12 +78,15 @@ class PipelineSkill(ABC):
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         rec = self.observe(obs)
         self.elapsed += self.dt
-        action, status = self.decide(rec)
+        action, manoeuvre, status = self.decide(rec)
         if not (status.done or status.failed) and self.elapsed > self.give_up_s:
             status = SkillStatus(failed=True, reason=f"{self.expert.value}_timeout")
         self.status = status
+        self.manoeuvre = manoeuvre
+        if manoeuvre != NO_MANOEUVRE:
+            self.pipeline.decided(manoeuvre)
         return action
 
     @abstractmethod
-    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
-        """The action on one record, and whether the sub-task is done or has failed."""
+    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, int, SkillStatus]:
+        """The action and the manoeuvre (``NO_MANOEUVRE`` if none) on one record, and whether the sub-task is done or has failed."""

@@ -6,9 +6,18 @@ of Gaussians on action bins (``ACTION_BINS``, ``policies.bins``);
 their log-std is a state-independent parameter floored at ``log_std_min`` (under behavioural
 cloning the NLL of near-deterministic actions would drive it to minus infinity and leave PPO
 nothing to explore with). Each discrete action has a categorical head (``DISCRETE_ACTIONS``: the
-lift lower / hold / raise, the clamp open / closed). The same object serves
-BC (``fit_log_prob_parts`` of dataset actions), PPO (sampling, ``evaluate_actions``, ``value``) and the
-planner (deterministic ``act`` inside a :class:`~hmer_data.policies.skill.LearnedSkill`).
+lift lower / hold / raise, the clamp open / closed).
+
+The navigator and the picker also decide their manoeuvre (``keys.MANOEUVRES``: drive / turn / creep /
+align; search / approach / back up / turn / insert / seat / lift): a categorical head of its own,
+and, per manoeuvre, its own copy of the action head above (a parameterised action: the manoeuvre,
+then that manoeuvre's action; :class:`ManoeuvreDistribution`). The manoeuvre is not an env action:
+the skill feeds it back to its pipeline, whose next record carries it as the previous manoeuvre.
+Its log-prob and entropy are part of the joint ones, so PPO improves it like the other discrete heads.
+
+The same object serves BC (``fit_log_prob_parts`` of dataset actions and manoeuvres), PPO
+(sampling, ``evaluate_actions``, ``value``) and the planner (deterministic ``mode_one`` inside a
+:class:`~hmer_data.policies.skill.LearnedSkill`).
 
 Inputs are the datasets' feature keys (``hmer_data.keys``); low-dimensional inputs are normalised
 by statistics stored in the model (buffers, so they travel in ``model.safetensors``), images are
@@ -39,6 +48,8 @@ from hmer_data.keys import (
     GOAL_NAMES,
     IMAGE_SHAPE,
     LIDAR_BEAMS,
+    MANOEUVRES,
+    NO_MANOEUVRE,
     OBS_GOAL,
     OBS_IMAGE_FRONT,
     OBS_LIDAR,
@@ -146,16 +157,23 @@ def policy_config(kind: str, **overrides: Any) -> dict[str, Any]:
     cfg["action_names"] = list(owned)
     cfg["continuous_actions"] = [n for n in owned if n not in DISCRETE_ACTIONS]
     cfg["discrete_actions"] = [[n, list(DISCRETE_ACTIONS[n])] for n in owned if n in DISCRETE_ACTIONS]
+    cfg["manoeuvres"] = list(MANOEUVRES[Expert(kind)]) if kind != FLAT else []
+    if cfg["manoeuvres"] and cfg["action_bins"]:
+        raise ValueError("action bins and a manoeuvre head do not combine: the manoeuvre already separates the modes")
     return cfg
 
 
 class HybridDistribution:
     """The continuous actions' distribution (``policies.bins``) and one categorical per discrete action.
 
-    Actions are env actions ``[B, 4]`` (the columns the policy does not own are ignored); a discrete
+    Actions are env actions ``[*B, 4]`` (the columns the policy does not own are ignored); a discrete
     column is read as the class whose value is nearest. The joint log-prob and entropy are the sums
-    of the parts'.
+    of the parts'. The batch shape ``*B`` may have several dimensions (:class:`ManoeuvreDistribution`
+    holds one per manoeuvre). Methods take ``manoeuvres`` for the interface they share with
+    :class:`ManoeuvreDistribution`; here there is none, and they are ignored.
     """
+
+    has_manoeuvre = False
 
     def __init__(
         self, cont: DiagGaussian | BinnedGaussian, cats: list[Categorical], cont_index: torch.Tensor, disc: list[tuple[int, torch.Tensor]]
@@ -163,25 +181,25 @@ class HybridDistribution:
         self.cont, self.cats, self.cont_index, self.disc = cont, cats, cont_index, disc
 
     def classes(self, actions: torch.Tensor) -> list[torch.Tensor]:
-        """Class index ``[B]`` of each discrete action column."""
+        """Class index ``[*B]`` of each discrete action column."""
         return [(actions[..., col, None] - vals.to(actions)).abs().argmin(-1) for col, vals in self.disc]
 
     def continuous(self, actions: torch.Tensor) -> torch.Tensor:
         return actions.index_select(-1, self.cont_index.to(actions.device))
 
-    def log_prob_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """The continuous part's log-density ``[B]`` and each categorical's log-prob ``[B]``."""
-        return self.cont.log_prob(self.continuous(actions)), self._discrete_log_probs(actions)
+    def log_prob_parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None):
+        """The continuous part's log-density ``[*B]``, each categorical's log-prob ``[*B]`` and (none here) the manoeuvre's."""
+        return self.cont.log_prob(self.continuous(actions)), self._discrete_log_probs(actions), None
 
-    def fit_log_prob_parts(self, actions: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    def fit_log_prob_parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None):
         """As ``log_prob_parts``, with the continuous part's behavioural-cloning objective (``fit_log_prob``)."""
-        return self.cont.fit_log_prob(self.continuous(actions)), self._discrete_log_probs(actions)
+        return self.cont.fit_log_prob(self.continuous(actions)), self._discrete_log_probs(actions), None
 
     def _discrete_log_probs(self, actions: torch.Tensor) -> list[torch.Tensor]:
         return [c.log_prob(k) for c, k in zip(self.cats, self.classes(actions), strict=True)]
 
-    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
-        g, parts = self.log_prob_parts(actions)
+    def log_prob(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
+        g, parts, _ = self.log_prob_parts(actions)
         return g + sum(parts, torch.zeros_like(g))
 
     def entropy(self) -> torch.Tensor:
@@ -196,12 +214,119 @@ class HybridDistribution:
         return out
 
     def mode(self) -> torch.Tensor:
-        """The most likely env action ``[B, 4]`` (the continuous part's mode, each categorical's argmax)."""
+        """The most likely env action ``[*B, 4]`` (the continuous part's mode, each categorical's argmax)."""
         return self._env(self.cont.mode(), [c.logits.argmax(-1) for c in self.cats])
 
     def sample(self) -> torch.Tensor:
-        """A sampled env action ``[B, 4]`` (continuous columns unclipped)."""
+        """A sampled env action ``[*B, 4]`` (continuous columns unclipped)."""
         return self._env(self.cont.sample(), [c.sample() for c in self.cats])
+
+    def _none(self, like: torch.Tensor) -> torch.Tensor:
+        return torch.full(like.shape[:-1], NO_MANOEUVRE, dtype=torch.long, device=like.device)
+
+    def mode_decision(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mode env action ``[*B, 4]`` and the manoeuvre ``[*B]`` (``NO_MANOEUVRE`` here)."""
+        a = self.mode()
+        return a, self._none(a)
+
+    def sample_decision(self) -> tuple[torch.Tensor, torch.Tensor]:
+        a = self.sample()
+        return a, self._none(a)
+
+    def cont_mode(self, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
+        """The continuous part's mode ``[*B, len(continuous)]``."""
+        return self.cont.mode()
+
+    def discrete_logits(self, manoeuvres: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """Each discrete action's logits ``[*B, n]``."""
+        return [c.logits for c in self.cats]
+
+
+class ManoeuvreDistribution:
+    """A parameterised action: the manoeuvre (categorical over ``M``), then that manoeuvre's action.
+
+    ``heads`` is a :class:`HybridDistribution` of batch shape ``[B, M]``: row ``k`` is the action's
+    distribution under manoeuvre ``k``. The joint density of a decision ``(k, a)`` is
+    ``p(k) p_k(a)``, its entropy ``H(K) + sum_k p(k) H_k``. Acting takes the most likely manoeuvre
+    and that manoeuvre's mode; sampling draws the manoeuvre, then its action. Behavioural cloning
+    fits each manoeuvre's action on the frames where the demonstrator chose it (``fit_log_prob_parts``
+    with the demonstrated manoeuvres) and the manoeuvre head by cross-entropy.
+    """
+
+    has_manoeuvre = True
+
+    def __init__(self, manoeuvre: Categorical, heads: HybridDistribution):
+        self.manoeuvre, self.heads = manoeuvre, heads
+        self.cont_index, self.disc = heads.cont_index, heads.disc
+
+    @staticmethod
+    def _at(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Row ``k[b]`` of ``x[b]``: ``[B, M, ...]`` -> ``[B, ...]``."""
+        idx = k.long().reshape(-1, 1, *([1] * (x.dim() - 2))).expand(-1, 1, *x.shape[2:])
+        return x.gather(1, idx).squeeze(1)
+
+    def _k(self, manoeuvres: torch.Tensor | None) -> torch.Tensor:
+        if manoeuvres is None:
+            raise ValueError("a policy with a manoeuvre head needs the manoeuvres of its actions")
+        k = manoeuvres.long().reshape(-1)
+        if bool((k < 0).any()):
+            raise ValueError("a manoeuvre is missing (NO_MANOEUVRE) where the policy needs one")
+        return k
+
+    def _expand(self, actions: torch.Tensor) -> torch.Tensor:
+        return actions[:, None, :].expand(-1, self.manoeuvre.logits.shape[-1], -1)
+
+    def classes(self, actions: torch.Tensor) -> list[torch.Tensor]:
+        return [(actions[..., col, None] - vals.to(actions)).abs().argmin(-1) for col, vals in self.disc]
+
+    def _parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None, fit: bool):
+        k = self._k(manoeuvres)
+        parts = self.heads.fit_log_prob_parts if fit else self.heads.log_prob_parts
+        g, disc, _ = parts(self._expand(actions))
+        return self._at(g, k), [self._at(d, k) for d in disc], self.manoeuvre.log_prob(k)
+
+    def log_prob_parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None):
+        """At the given manoeuvres: the continuous log-density ``[B]``, each categorical's ``[B]``, the manoeuvre's ``[B]``."""
+        return self._parts(actions, manoeuvres, fit=False)
+
+    def fit_log_prob_parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None):
+        return self._parts(actions, manoeuvres, fit=True)
+
+    def log_prob(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
+        g, parts, m = self.log_prob_parts(actions, manoeuvres)
+        return g + sum(parts, torch.zeros_like(g)) + m
+
+    def entropy(self) -> torch.Tensor:
+        return self.manoeuvre.entropy() + (self.manoeuvre.probs * self.heads.entropy()).sum(-1)
+
+    def mode_decision(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The most likely manoeuvre ``[B]`` and its mode env action ``[B, 4]``."""
+        k = self.manoeuvre.logits.argmax(-1)
+        return self._at(self.heads.mode(), k), k
+
+    def sample_decision(self) -> tuple[torch.Tensor, torch.Tensor]:
+        k = self.manoeuvre.sample()
+        return self._at(self.heads.sample(), k), k
+
+    def mode(self) -> torch.Tensor:
+        return self.mode_decision()[0]
+
+    def sample(self) -> torch.Tensor:
+        return self.sample_decision()[0]
+
+    def _or_mode(self, manoeuvres: torch.Tensor | None) -> torch.Tensor:
+        return self.manoeuvre.logits.argmax(-1) if manoeuvres is None else manoeuvres.long().reshape(-1)
+
+    def cont_mode(self, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
+        """The continuous mode ``[B, len(continuous)]`` under ``manoeuvres`` (default: the most likely one)."""
+        return self._at(self.heads.cont.mode(), self._or_mode(manoeuvres))
+
+    def discrete_logits(self, manoeuvres: torch.Tensor | None = None) -> list[torch.Tensor]:
+        k = self._or_mode(manoeuvres)
+        return [self._at(c.logits, k) for c in self.heads.cats]
+
+
+PolicyDistribution = HybridDistribution | ManoeuvreDistribution
 
 
 def _slot(key: str) -> str:
@@ -264,7 +389,15 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         # The bins' centres are fitted to the training actions (``set_action_bins``) and saved with the weights.
         self.register_buffer("bin_centers", torch.zeros(self.n_bins, nc), persistent=self.n_bins > 0)
         self.n_continuous_out = self.n_bins * (1 + nc) if self.n_bins else nc
-        self.actor = mlp(feat, config["hidden"], self.n_continuous_out + sum(self.n_logits))
+        # Checkpoints from before the manoeuvre heads have none.
+        self.manoeuvres = tuple(config.get("manoeuvres", []))
+        if self.manoeuvres and self.n_bins:
+            raise ValueError("action bins and a manoeuvre head do not combine")
+        # The actor's output: [manoeuvre logits (M) | M x head] with a manoeuvre head, else [head];
+        # a head is [continuous part | each discrete action's logits].
+        self.head_dim = self.n_continuous_out + sum(self.n_logits)
+        m = len(self.manoeuvres)
+        self.actor = mlp(feat, config["hidden"], m * (1 + self.head_dim) if m else self.head_dim)
         self.critic = mlp(feat, config["hidden"], 1)
         self.log_std_param = nn.Parameter(torch.full((len(self.continuous),), float(config["log_std_init"])))
         self.feature_dim = feat
@@ -334,16 +467,23 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         f = self.features(obs)
         return self.actor(f), self.critic(f).squeeze(-1)
 
-    def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[HybridDistribution, torch.Tensor]:
+    def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[PolicyDistribution, torch.Tensor]:
         f = self.features(obs)
         return self.distribution_from_features(f), self.critic(f).squeeze(-1)
 
-    def distribution_from_features(self, f: torch.Tensor) -> HybridDistribution:
+    def distribution_from_features(self, f: torch.Tensor) -> PolicyDistribution:
         """The actor's distribution on encoder features ``f`` (PPO detaches them for the critic)."""
         return self.distribution_from_output(self.actor(f))
 
-    def distribution_from_output(self, out: torch.Tensor) -> HybridDistribution:
+    def distribution_from_output(self, out: torch.Tensor) -> PolicyDistribution:
         """The distribution of the actor head's raw output ``out`` (PPO's KL anchor keeps the reference's)."""
+        m = len(self.manoeuvres)
+        if not m:
+            return self._head_distribution(out)
+        heads = out[..., m:].reshape(*out.shape[:-1], m, self.head_dim)  # [B, M, head]
+        return ManoeuvreDistribution(Categorical(logits=out[..., :m], validate_args=False), self._head_distribution(heads))
+
+    def _head_distribution(self, out: torch.Tensor) -> HybridDistribution:
         nc, k = len(self.continuous), self.n_bins
         std = self.log_std.exp()
         if k:
@@ -357,50 +497,68 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
             i += n
         return HybridDistribution(cont, cats, self.cont_index, self._disc)
 
-    def sample_one(self, out: torch.Tensor, sample: bool = True) -> tuple[np.ndarray, float]:
-        """One decision from the actor head's output ``out`` ``[1, D]``: env action and log-prob.
+    @staticmethod
+    def _draw(logits: np.ndarray, u: float | None) -> tuple[int, float]:
+        """A class of ``logits`` (the argmax if ``u`` is None, else by inverse CDF at ``u``) and its log-prob."""
+        e = np.exp(logits - logits.max())
+        log_p = np.log(e / e.sum())
+        # Clipped: rounding can leave the last sum below u.
+        k = min(int(np.searchsorted(np.cumsum(e), u * e.sum())), len(logits) - 1) if u is not None else int(logits.argmax())
+        return k, float(log_p[k])
 
-        The env action ``[4]`` (sampled, or the mode) and its joint log-prob, as
-        ``distribution_from_output(out)`` gives them.
+    def sample_one(self, out: torch.Tensor, sample: bool = True) -> tuple[np.ndarray, int, float]:
+        """One decision from the actor head's output ``out`` ``[1, D]``: env action, manoeuvre and log-prob.
+
+        The env action ``[4]`` (sampled, or the mode), the manoeuvre (``NO_MANOEUVRE`` without a
+        manoeuvre head) and their joint log-prob, as ``distribution_from_output(out)`` gives them.
 
         The same distribution without building it: a rollout makes one decision per env step, and
         torch's distribution objects cost more than the network at a batch of one (``BENCHMARKS.md``).
-        The noise comes from torch's global generator, as ``sample()``'s does. Single-Gaussian
+        The noise comes from torch's global generator, as ``sample()``'s does (the manoeuvre's uniform
+        first, then the Gaussian's noise, then the discrete actions' uniforms). Single-Gaussian
         policies only (``action_bins`` 0).
         """
         if self.n_bins:
             raise ValueError("sample_one needs a single-Gaussian policy (action_bins 0)")
         o = out.detach().reshape(-1).cpu().numpy().astype(np.float64)
+        m, log_prob, manoeuvre = len(self.manoeuvres), 0.0, NO_MANOEUVRE
+        if m:
+            u = float(torch.rand(1)[0]) if sample else None
+            manoeuvre, log_prob = self._draw(o[:m], u)
+            o = o[m + manoeuvre * self.head_dim : m + (manoeuvre + 1) * self.head_dim]
         nc = len(self.continuous)
         log_std = self.log_std.detach().cpu().numpy().astype(np.float64)
         eps = torch.randn(nc).numpy().astype(np.float64) if sample else np.zeros(nc)
         action = np.full(len(ACTION_NAMES), HOLD_ACTION, np.float64)
         action[self.cont_index.cpu().numpy()] = o[:nc] + np.exp(log_std) * eps
-        log_prob = float(np.sum(-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)))
+        log_prob += float(np.sum(-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)))
         i = self.n_continuous_out
-        u = torch.rand(len(self._disc)).numpy() if sample and self._disc else None
+        us = torch.rand(len(self._disc)).numpy() if sample and self._disc else None
         for j, ((col, vals), n) in enumerate(zip(self._disc, self.n_logits, strict=True)):
-            logits = o[i : i + n]
+            k, lp = self._draw(o[i : i + n], None if us is None else float(us[j]))
             i += n
-            e = np.exp(logits - logits.max())
-            log_p = np.log(e / e.sum())
-            # Inverse CDF of the categorical (clipped: rounding can leave the last sum below u).
-            k = min(int(np.searchsorted(np.cumsum(e), u[j] * e.sum())), n - 1) if u is not None else int(logits.argmax())
             action[col] = float(vals[k])
-            log_prob += float(log_p[k])
-        return action.astype(np.float32), log_prob
+            log_prob += lp
+        return action.astype(np.float32), manoeuvre, log_prob
 
     @torch.inference_mode()
-    def mode_one(self, inputs: dict[str, np.ndarray]) -> np.ndarray:
-        """The mode env action ``[4]`` of one env-side input, as ``act(batch_of_one(inputs))[0]`` gives it.
+    def mode_one(self, inputs: dict[str, np.ndarray]) -> tuple[np.ndarray, int]:
+        """The mode env action ``[4]`` and manoeuvre of one env-side input, as ``decide(batch_of_one(inputs))`` gives them.
 
         The learned skills' per-step call: no critic and no distribution objects (``sample_one``), the
-        same numbers. Binned policies go through ``act``.
+        same numbers. Binned policies go through ``decide``.
         """
         obs = self.batch_of_one(inputs)
         if self.n_bins:
-            return self.act(obs, deterministic=True)[0].numpy()
-        return self.sample_one(self.actor(self.features(obs)), sample=False)[0]
+            a, k = self.decide(obs, deterministic=True)
+            return a[0].numpy(), int(k[0])
+        action, manoeuvre, _ = self.sample_one(self.actor(self.features(obs)), sample=False)
+        return action, manoeuvre
+
+    def decide(self, obs: dict[str, torch.Tensor], deterministic: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """Env actions ``[B, 4]`` and manoeuvres ``[B]`` (``NO_MANOEUVRE`` without a manoeuvre head): the mode or a sample."""
+        dist, _ = self.distribution(obs)
+        return dist.mode_decision() if deterministic else dist.sample_decision()
 
     def act(self, obs: dict[str, torch.Tensor], deterministic: bool = True) -> torch.Tensor:
         """Env actions ``[B, 4]``: the mode (deterministic) or a sample; unowned columns at ``HOLD_ACTION``.
@@ -425,19 +583,21 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         full[..., self.action_index.to(actions.device)] = actions
         return full
 
-    def evaluate_actions(self, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Joint log-probability ``[B]`` and entropy ``[B]`` of ``actions``, and the value ``[B]``.
+    def evaluate_actions(
+        self, obs: dict[str, torch.Tensor], actions: torch.Tensor, manoeuvres: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Joint log-probability ``[B]`` and entropy ``[B]`` of ``actions`` (and ``manoeuvres`` ``[B]``), and the value ``[B]``.
 
         ``actions`` are env ``[B, 4]`` or owned ``[B, k]``: a policy has no density over actions it
-        does not own.
+        does not own. A policy with a manoeuvre head needs the decisions' manoeuvres.
         """
         dist, value = self.distribution(obs)
-        return dist.log_prob(self._as_env(actions)), dist.entropy(), value
+        return dist.log_prob(self._as_env(actions), manoeuvres), dist.entropy(), value
 
-    def log_prob(self, obs: dict[str, torch.Tensor], actions: torch.Tensor) -> torch.Tensor:
-        """Joint log-probability ``[B]`` of env ``[B, 4]`` or owned ``[B, k]`` actions."""
+    def log_prob(self, obs: dict[str, torch.Tensor], actions: torch.Tensor, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
+        """Joint log-probability ``[B]`` of env ``[B, 4]`` or owned ``[B, k]`` actions (and their manoeuvres)."""
         dist, _ = self.distribution(obs)
-        return dist.log_prob(self._as_env(actions))
+        return dist.log_prob(self._as_env(actions), manoeuvres)
 
     def value(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         return self.critic(self.features(obs)).squeeze(-1)

@@ -2,7 +2,9 @@
 
 A :class:`LearnedSkill` runs an :class:`ExpertPolicy` on its expert's record (the same pipeline as
 the demonstrator's, ``planner.pipeline``, exactly what the phase datasets store) and acts with the
-policy's mode. Networks do not say when they are finished, so each skill ends by its sub-task's
+policy's mode: for nav and pick, its own manoeuvre and that manoeuvre's action. The manoeuvre goes
+back to the pipeline, so the next record's ``observation.previous_manoeuvre`` is the policy's own
+output of this step (``planner.skill.PipelineSkill.act``). Networks do not say when they are finished, so each skill ends by its sub-task's
 termination condition, read from the record (the FSM's own predicates decide the transitions):
 
 - nav: the planner's goal (``observation.nav_goal``) is within ``nav_goal_tol_m`` and
@@ -25,6 +27,7 @@ import numpy as np
 
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.keys import (
+    NO_MANOEUVRE,
     OBS_PLACE_MEMORY,
     OBS_STATE,
     PLACE_MEMORY_NAMES,
@@ -96,10 +99,11 @@ class LearnedSkill(PipelineSkill):
             return bool(s[_CLAMP] > 0.5 and s[_H] >= c.pick_lift_height and s[_LOAD] > c.pick_min_load_kg)
         return bool(s[_CLAMP] < 0.5 and rec[OBS_PLACE_MEMORY][_RETREAT] >= c.place_retreat_m)
 
-    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, SkillStatus]:
+    def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, int, SkillStatus]:
         if self._finished(record):
-            return np.zeros(4, np.float32), SkillStatus(done=True)
-        return np.clip(self.policy.mode_one(record), -1.0, 1.0).astype(np.float32), SkillStatus()
+            return np.zeros(4, np.float32), NO_MANOEUVRE, SkillStatus(done=True)
+        action, manoeuvre = self.policy.mode_one(record)
+        return np.clip(action, -1.0, 1.0).astype(np.float32), manoeuvre, SkillStatus()
 
 
 def learned_skills(checkpoints: str | Path, env_cfg: EnvConfig, cfg: LearnedSkillConfig | None = None) -> dict[Expert, LearnedSkill]:
@@ -130,6 +134,6 @@ class FlatController:
 
     def act(self, obs: dict[str, np.ndarray], info: dict) -> tuple[np.ndarray, Expert]:
         self.log.last_state = str(info["stage"])
-        a = self.policy.mode_one({k: obs[k] for k in self.keys})
+        a, _ = self.policy.mode_one({k: obs[k] for k in self.keys})
         label = Expert.PLACE if info["stage"] in (Stage.PLACED.value, Stage.RELEASED.value) else Expert.NAV
         return np.clip(a, -1.0, 1.0).astype(np.float32), label

@@ -4,12 +4,17 @@ Minimises the NLL of the demonstrator's continuous actions under the policy's Ga
 policies: the cross-entropy of the action's bin plus that bin's Gaussian, with the bins fitted to
 the training actions by k-means first) plus the
 class-weighted cross-entropy of its discrete ones (the lift's lower / hold / raise, the clamp's
-level; Adam, lr 1e-3, 50 epochs by default). Validation frames come from held-out source
+level) and, for nav and pick, of its manoeuvre (the dataset's ``manoeuvre`` column; each
+manoeuvre's action head learns on the frames where the demonstrator chose that manoeuvre). Adam,
+lr 1e-3, 50 epochs by default. Validation frames come from held-out source
 trajectories, so no frame of a validation trajectory is ever trained on. The policy is judged by the
 error of its mode on the validation frames: the continuous actions' MSE against the best constant
 predictor (the training actions' mean), since the NLL alone rewards a shrinking std as much as a
-better mean, and each discrete action's balanced accuracy; the best epoch minimises their sum
-(``val_score``). Only the actions the expert owns are cloned (``policy.OWNED_ACTIONS``: the
+better mean, and each discrete head's balanced accuracy; the best epoch minimises their sum
+(``val_score``). The manoeuvre's balanced accuracy is also reported on the frames where the
+demonstrator's manoeuvre changes (``val_bacc_manoeuvre_change``): a head that copies its
+previous-manoeuvre input scores high overall and low there (the copycat failure of history
+inputs). The mode's error is that of the manoeuvre the policy predicts, as it would act. Only the actions the expert owns are cloned (``policy.OWNED_ACTIONS``: the
 Navigation expert drives v and omega; the lift and clamp hold).
 
 Writes to ``OUT``: ``best/`` (lowest ``val_score``) and ``last/`` checkpoints,
@@ -32,7 +37,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from hmer_data.keys import ACTION, ACTION_NAMES
+from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, OBS_PREV_MANOEUVRE
 from hmer_data.policies.bins import kmeans
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
@@ -103,6 +108,12 @@ class BCConfig:
             raise BCDataError("--val-fraction must be in [0, 1)")
 
 
+def _weights(k: np.ndarray, n_classes: int, power: float) -> torch.Tensor:
+    n_c = np.bincount(k, minlength=n_classes).astype(np.float64)
+    w = np.where(n_c > 0, (len(k) / (n_classes * np.maximum(n_c, 1.0))) ** power, 0.0)
+    return torch.tensor(w, dtype=torch.float32)
+
+
 def class_weights(policy: ExpertPolicy, actions: np.ndarray, power: float = 0.5) -> list[torch.Tensor]:
     """Per-class weights of each discrete action's cross-entropy, ``(n / (K n_c)) ** power``.
 
@@ -113,22 +124,43 @@ def class_weights(policy: ExpertPolicy, actions: np.ndarray, power: float = 0.5)
     for name, values in policy.discrete:
         col = actions[:, ACTION_NAMES.index(name)]
         k = np.abs(col[:, None] - np.asarray(values)[None]).argmin(1)
-        n_c = np.bincount(k, minlength=len(values)).astype(np.float64)
-        w = np.where(n_c > 0, (len(k) / (len(values) * np.maximum(n_c, 1.0))) ** power, 0.0)
-        out.append(torch.tensor(w, dtype=torch.float32))
+        out.append(_weights(k, len(values), power))
     return out
 
 
-def bc_loss(policy: ExpertPolicy, batch: dict[str, torch.Tensor], weights: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Gaussian NLL of the continuous actions plus weighted cross-entropy of the discrete ones; and the mode's MSE."""
+def manoeuvre_weights(policy: ExpertPolicy, manoeuvres: np.ndarray | None, power: float = 0.5) -> torch.Tensor | None:
+    """Per-class weights of the manoeuvre's cross-entropy, as ``class_weights`` (a creep or a seat is rare)."""
+    if not policy.manoeuvres or manoeuvres is None:
+        return None
+    return _weights(manoeuvres, len(policy.manoeuvres), power)
+
+
+def bc_loss(
+    policy: ExpertPolicy, batch: dict[str, torch.Tensor], weights: list[torch.Tensor], manoeuvre_w: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The BC loss of a batch and the mode's MSE.
+
+    Gaussian NLL of the continuous actions plus the weighted cross-entropy of the discrete ones and
+    of the manoeuvre; the action heads are fitted under the demonstrated manoeuvre.
+    """
     dist, _ = policy.distribution(batch)
-    a = batch[ACTION]
-    g, parts = dist.fit_log_prob_parts(a)
+    a, k_man = batch[ACTION], batch.get(MANOEUVRE)
+    g, parts, man = dist.fit_log_prob_parts(a, k_man)
     loss = -g.mean()
     for lp, k, w in zip(parts, dist.classes(a), weights, strict=True):
         loss = loss - (w.to(lp.device)[k] * lp).mean()
-    mse = ((dist.cont.mode().detach() - policy.continuous_part(a)) ** 2).mean() if policy.continuous else torch.zeros(())
+    if man is not None:
+        k = k_man.long().reshape(-1)
+        w = manoeuvre_w.to(man.device)[k] if manoeuvre_w is not None else torch.ones_like(man)
+        loss = loss - (w * man).mean()
+    mse = ((dist.cont_mode(k_man).detach() - policy.continuous_part(a)) ** 2).mean() if policy.continuous else torch.zeros(())
     return loss, mse
+
+
+def _balanced(m: np.ndarray) -> float:
+    """Mean per-class recall of a confusion matrix (rows: truth), over the classes that occur."""
+    seen = m.sum(1) > 0
+    return float((np.diag(m)[seen] / m.sum(1)[seen]).mean()) if seen.any() else math.nan
 
 
 @torch.no_grad()
@@ -148,16 +180,25 @@ def evaluate(
     se = np.zeros(len(names))
     se_const = np.zeros(len(names))
     confusion = [np.zeros((len(v), len(v))) for _, v in policy.discrete]
+    n_man = len(policy.manoeuvres)
+    man_all, man_change = np.zeros((n_man, n_man)), np.zeros((n_man, n_man))
     for b in batches(data, idx, batch_size * 4, None):
         b = {k: v.to(device) for k, v in b.items()}
-        a = b[ACTION]
+        a, k_man = b[ACTION], b.get(MANOEUVRE)
         dist, _ = policy.distribution(b)
-        nll += float(-dist.log_prob(a).sum())
+        nll += float(-dist.log_prob(a, k_man).sum())
         cont = policy.continuous_part(a)
-        se += ((dist.cont.mode() - cont) ** 2).sum(0).cpu().numpy()
+        # The mode as the policy would act: under the manoeuvre it predicts.
+        se += ((dist.cont_mode() - cont) ** 2).sum(0).cpu().numpy()
         se_const += ((cont.cpu().numpy() - const) ** 2).sum(0)
-        for m, cat, k in zip(confusion, dist.cats, dist.classes(a), strict=True):
-            np.add.at(m, (k.cpu().numpy(), cat.logits.argmax(-1).cpu().numpy()), 1)
+        for m, logits, k in zip(confusion, dist.discrete_logits(), dist.classes(a), strict=True):
+            np.add.at(m, (k.cpu().numpy(), logits.argmax(-1).cpu().numpy()), 1)
+        if n_man:
+            truth = k_man.reshape(-1).cpu().numpy()
+            pred = dist.manoeuvre.logits.argmax(-1).cpu().numpy()
+            change = truth != b[OBS_PREV_MANOEUVRE].argmax(-1).cpu().numpy()
+            np.add.at(man_all, (truth, pred), 1)
+            np.add.at(man_change, (truth[change], pred[change]), 1)
     n = len(idx)
     out = {
         "val_nll": nll / n,
@@ -167,12 +208,15 @@ def evaluate(
     for i, name in enumerate(names):
         out[f"val_mse_{name}"] = float(se[i] / n)
     errors = []
-    for (name, _), m in zip(policy.discrete, confusion, strict=True):
-        seen = m.sum(1) > 0
-        recall = np.diag(m)[seen] / m.sum(1)[seen]
+    heads = [(name, m) for (name, _), m in zip(policy.discrete, confusion, strict=True)] + ([(MANOEUVRE, man_all)] if n_man else [])
+    for name, m in heads:
         out[f"val_acc_{name}"] = float(np.trace(m) / m.sum())
-        out[f"val_bacc_{name}"] = float(recall.mean())
+        out[f"val_bacc_{name}"] = _balanced(m)
         errors.append(1.0 - out[f"val_bacc_{name}"])
+    if n_man:
+        out["val_change_frames"] = int(man_change.sum())
+        out["val_acc_manoeuvre_change"] = float(np.trace(man_change) / man_change.sum()) if man_change.sum() else math.nan
+        out["val_bacc_manoeuvre_change"] = _balanced(man_change)
     # One number to pick the best epoch by: the continuous error plus the discrete heads' mean miss rate.
     out["val_score"] = out["val_mse"] + (float(np.mean(errors)) if errors else 0.0)
     return out
@@ -282,6 +326,7 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     opt = torch.optim.Adam(policy.parameters(), lr=cfg.lr)
     const = policy.continuous_part(torch.from_numpy(data.actions[train_idx])).mean(0).numpy()
     weights = class_weights(policy, data.actions[train_idx])
+    manoeuvre_w = manoeuvre_weights(policy, None if data.manoeuvres is None else data.manoeuvres[train_idx])
 
     data_info = {
         "dataset": [str(d) for d in cfg.dataset],
@@ -332,7 +377,7 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
             n = 0
             for b in batches(data, train_idx, cfg.batch_size, rng):
                 b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
-                loss, mse = bc_loss(policy, b, weights)
+                loss, mse = bc_loss(policy, b, weights, manoeuvre_w)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()

@@ -33,8 +33,8 @@ import pyarrow.parquet as pq
 import torch
 
 from hmer_data.collect.features import IMAGE_RENDERED, RECOVERY, TRAJECTORY_INDEX
-from hmer_data.keys import ACTION, ACTION_NAMES, OBS_IMAGE_FRONT
-from hmer_data.policies.policy import FLAT, INPUTS, POLICY_KINDS
+from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, OBS_IMAGE_FRONT
+from hmer_data.policies.policy import FLAT, INPUTS, POLICY_KINDS, policy_config
 
 DATASET_OF = {"nav": "nav", "pick": "pick", "place": "place", FLAT: "full"}
 RENDERED = "full_images"  # where `hmer-collect render` puts full with images by default
@@ -97,9 +97,20 @@ def pooled_stats(stats: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def has_manoeuvre(kind: str) -> bool:
+    """Whether ``kind``'s policy decides a manoeuvre, learned from the dataset's ``manoeuvre`` column."""
+    return bool(policy_config(kind)["manoeuvres"])
+
+
 def check_features(info: dict[str, Any], kind: str, where: Path) -> None:
     feats = info.get("features", {})
-    for key, shape in {**INPUTS[kind], ACTION: (len(ACTION_NAMES),)}.items():
+    labels = {ACTION: (len(ACTION_NAMES),), **({MANOEUVRE: (1,)} if has_manoeuvre(kind) else {})}
+    for key, shape in {**INPUTS[kind], **labels}.items():
+        if key == MANOEUVRE and key not in feats:
+            raise BCDataError(
+                f"{where} lacks {key!r}: it was collected before the {kind} expert's manoeuvre was its own action "
+                "(re-collect it with this version of hmer-collect)"
+            )
         if key not in feats:
             hint = " (collect with --full-images, or add images with `hmer-collect render`)" if key == OBS_IMAGE_FRONT else ""
             raise BCDataError(f"{where} lacks {key!r}, which the {kind} expert needs{hint}")
@@ -139,6 +150,7 @@ class BCData:
     inputs: dict[str, np.ndarray]  # low-dim: float32 [N, d]; image: uint8 [N, H, W, C] or object [N] of PNG bytes
     actions: np.ndarray  # float32 [N, 4]
     trajectory: np.ndarray  # int64 [N]: source trajectory (the split is by trajectory)
+    manoeuvres: np.ndarray | None  # int64 [N]: the demonstrator's manoeuvre (nav, pick), None for the others
     stats: dict[str, Any]  # the dataset's meta/stats.json
     info: dict[str, Any]
     dropped: dict[str, int] = field(default_factory=dict)  # frames left out, by reason
@@ -200,7 +212,8 @@ def load_bc_data(
         if not files:
             raise BCDataError(f"{where} has no data files")
         has_rendered = all(IMAGE_RENDERED in json.loads((r / "meta" / "info.json").read_text())["features"] for r in roots)
-        cols = [*keys, ACTION, TRAJECTORY_INDEX, RECOVERY] + ([IMAGE_RENDERED] if has_rendered else [])
+        labels = [ACTION, MANOEUVRE] if has_manoeuvre(kind) else [ACTION]
+        cols = [*keys, *labels, TRAJECTORY_INDEX, RECOVERY] + ([IMAGE_RENDERED] if has_rendered else [])
         table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
         keep = np.ones(table.num_rows, bool)
         trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
@@ -224,6 +237,11 @@ def load_bc_data(
         # Columns become arrays per source: sources may store the same feature as list or fixed-size list.
         tables.append({k: _blobs(table[k]) if k == OBS_IMAGE_FRONT else _vectors(table[k], INPUTS[kind][k][0]) for k in keys})
         tables[-1][ACTION] = _vectors(table[ACTION], len(ACTION_NAMES))
+        if has_manoeuvre(kind):
+            tables[-1][MANOEUVRE] = _vectors(table[MANOEUVRE], 1).reshape(-1).astype(np.int64)
+            m = tables[-1][MANOEUVRE] >= 0  # NO_MANOEUVRE: a frame no expert decided (the planner's recovery)
+            _count(dropped, "no_manoeuvre", keep & ~m)
+            keep &= m
         keeps.append(keep)
     root = all_roots[0] if len(all_roots) == 1 else (sources[0] if len(sources) == 1 else Path(", ".join(str(s) for s in sources)))
     stats = pooled_stats(
@@ -248,6 +266,7 @@ def load_bc_data(
         inputs=inputs,
         actions=np.concatenate([t[ACTION] for t in tables])[idx],
         trajectory=trajectory[idx],
+        manoeuvres=np.concatenate([t[MANOEUVRE] for t in tables])[idx] if has_manoeuvre(kind) else None,
         stats=stats,
         info=info,
         dropped=dropped,
@@ -276,6 +295,8 @@ def batches(
         for k, arr in data.inputs.items():
             out[k] = torch.from_numpy(arr[ix] if arr.dtype != object else np.stack([decode_png(b) for b in arr[ix]]))
         out[ACTION] = torch.from_numpy(data.actions[ix])
+        if data.manoeuvres is not None:
+            out[MANOEUVRE] = torch.from_numpy(data.manoeuvres[ix])
         return out
 
     q: queue.Queue = queue.Queue(maxsize=prefetch)

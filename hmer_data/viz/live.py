@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from hmer_data.keys import ACTION_NAMES, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_STATE, STATE_NAMES, Expert
+from hmer_data.keys import ACTION_NAMES, EXPERTS, MANOEUVRES, NO_MANOEUVRE, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_STATE, STATE_NAMES, Expert
 from hmer_data.planner.runner import EpisodeResult, run_episode
 from hmer_data.viz.log import EpisodeLogger, blueprint, log_static_scene
 
@@ -41,6 +41,15 @@ def planner_event_level(event: str) -> str:
     if event.startswith("enter:"):
         return "DEBUG"
     return "INFO"
+
+
+def live_manoeuvre(planner: Any, expert: str | None) -> tuple[str, int, str] | None:
+    """(expert, class index, name) of the acting skill's manoeuvre of this step, if it decided one."""
+    k = getattr(planner, "manoeuvre", NO_MANOEUVRE)
+    names = MANOEUVRES.get(Expert(expert), ()) if expert in EXPERTS else ()
+    if not 0 <= k < len(names):
+        return None
+    return str(expert), int(k), names[k]
 
 
 class LiveRecording:
@@ -115,6 +124,7 @@ class LiveRecording:
                 action=dict(zip(ACTION_NAMES, np.asarray(action, dtype=np.float64).tolist(), strict=True)),
                 image=obs[OBS_IMAGE_FRONT] if info.get("image_rendered") and OBS_IMAGE_FRONT in obs else None,
                 events=events,
+                manoeuvre=live_manoeuvre(planner, expert),
             )
             if plans is not None and len(plans) > seen["plans"]:
                 log.planned_path(plans[-1])

@@ -16,6 +16,8 @@ an optional prefix (``""`` for a replay, ``"<method>/seed_<seed>"`` for an evalu
 - ``world/lidar``: LiDAR returns in the world frame;
 - ``camera/front``: the fork camera image (when rendered);
 - ``plots/state/<name>`` and ``plots/action/<name>``: time series;
+- ``manoeuvre``: the acting expert's manoeuvre (nav, pick), a text log line per step and
+  ``plots/manoeuvre/<expert>`` its class index, so a timeline shows which manoeuvre each action came from;
 - ``events``: a text log (acting expert, planner events, recoveries, the outcome).
 
 Timelines: ``frame`` (the episode's frame index) and ``time`` (frame / fps, seconds).
@@ -188,11 +190,13 @@ class EpisodeLogger:
         action: Mapping[str, float] | None = None,
         image: np.ndarray | None = None,
         events: Iterable[tuple[str, str]] = (),
+        manoeuvre: tuple[str, int, str] | None = None,
     ) -> None:
         """Log frame ``frame``.
 
         ``base_pose`` is (x, y, yaw), ``cargo_pose`` (x, y, z, qw, qx, qy, qz: MuJoCo's quaternion
-        order), ``lidar`` the scan's ranges, ``state`` and ``action`` named values, ``image`` RGB.
+        order), ``lidar`` the scan's ranges, ``state`` and ``action`` named values, ``image`` RGB,
+        ``manoeuvre`` (expert, class index, class name) of the step's decision.
         """
         import rerun as rr
 
@@ -235,6 +239,10 @@ class EpisodeLogger:
                 self.rec.log(self._p(f"plots/state/{name}"), rr.Scalars(float(state[name])))
         for name, value in (action or {}).items():
             self.rec.log(self._p(f"plots/action/{name}"), rr.Scalars(float(value)))
+        if manoeuvre is not None:
+            expert, k, name = manoeuvre
+            self.rec.log(self._p("manoeuvre"), rr.TextLog(f"{expert}: {name}", level="INFO"))
+            self.rec.log(self._p(f"plots/manoeuvre/{expert}"), rr.Scalars(float(k)))
         self.events(events)
 
     def _log_trajectory(self) -> None:

@@ -39,7 +39,7 @@ from hmer_data.collect.features import (
     SEGMENT_OUTCOME,
     SEGMENT_OUTCOMES,
 )
-from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_STATE
+from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, MANOEUVRE, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_STATE
 from hmer_data.viz.log import STATE_SERIES, TRAJECTORY_EVERY, EpisodeLogger, blueprint, log_static_scene
 
 
@@ -207,6 +207,17 @@ def _events(ep: Episode, i: int, prev: dict[str, Any]) -> list[tuple[str, str]]:
     return out
 
 
+def _manoeuvre(ep: Episode, i: int) -> tuple[str, int, str] | None:
+    """(expert, class index, name) of frame ``i``'s manoeuvre, where the dataset stores one."""
+    if MANOEUVRE not in ep.columns:
+        return None
+    k, names = int(np.asarray(ep.columns[MANOEUVRE][i]).reshape(-1)[0]), ep.names(MANOEUVRE)
+    if not 0 <= k < len(names):  # NO_MANOEUVRE: a recovery motion of the planner
+        return None
+    e = int(ep.columns[EXPERT_INDEX][i]) if EXPERT_INDEX in ep.columns else -1
+    return (EXPERTS[e] if 0 <= e < len(EXPERTS) else ep.name), k, names[k]
+
+
 def log_episode(rec: Any, ep: Episode, lidar_max_range: float | None = None, trajectory_every: int = TRAJECTORY_EVERY) -> None:
     """Log every frame of ``ep`` on the ``frame`` and ``time`` timelines.
 
@@ -233,6 +244,7 @@ def log_episode(rec: Any, ep: Episode, lidar_max_range: float | None = None, tra
             action={n: float(c[ACTION][i, k]) for k, n in enumerate(action_names)} if ACTION in c else None,
             image=image,
             events=_events(ep, i, prev),
+            manoeuvre=_manoeuvre(ep, i),
         )
     log.finish()
 

@@ -1,0 +1,141 @@
+"""The experts decide: the manoeuvre is each expert's own discrete action, never a field of its input.
+
+The nav and pick records carry only the previous step's manoeuvre, fed back by whichever controller
+acted; the learned experts predict the manoeuvre with a head of their own (a parameterised action:
+the manoeuvre, then that manoeuvre's action), and the datasets store it beside ``action``.
+"""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import hmer_data.envs  # noqa: F401  (registers the env)
+from hmer_data.collect.features import phase_features
+from hmer_data.eval.subtasks import subtask_goal
+from hmer_data.finetune.ppo import kl_from
+from hmer_data.finetune.rollout import SampledSkill
+from hmer_data.keys import MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_PREV_MANOEUVRE, Expert
+from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS, environment_state
+from hmer_data.planner.runner import skill_obs
+from hmer_data.policies.policy import INPUTS, ExpertPolicy, policy_config
+from hmer_data.seeds import TUNING
+
+FIRST = {Expert.NAV: 0, Expert.PICK: 0}  # drive, search: each expert's manoeuvre after a hand-over
+
+
+@pytest.mark.parametrize("expert", [Expert.NAV, Expert.PICK])
+@pytest.mark.parametrize("sample", [False, True])
+def test_a_learned_experts_previous_manoeuvre_input_is_its_own_last_output(expert, sample, monkeypatch):
+    """During a learned rollout the manoeuvre input at step t is the policy's own output at t-1, and
+    the demonstrator's decision rule (``next_mode``) is never called to make it."""
+    from hmer_data.planner import nav, pick
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("next_mode was called while a learned expert acted")
+
+    monkeypatch.setattr(nav, "next_mode", forbidden)
+    monkeypatch.setattr(pick, "next_mode", forbidden)
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    policy = ExpertPolicy(policy_config(expert.value)).eval()
+    env = gym.make("hmer/ForkliftWarehouse-v0", camera=expert == Expert.PICK)
+    try:
+        skill = SampledSkill(expert, policy, env.unwrapped.cfg, sample=sample)
+        obs, info = env.reset(seed=TUNING.start + 5, options={"task": expert.value})
+        env.unwrapped.request_camera(expert == Expert.PICK)
+        skill.reset(subtask_goal(expert.value, info))
+        previous, outputs = FIRST[expert], []
+        for _ in range(40):
+            action = skill.act(skill_obs(obs, info))
+            rec = skill.record
+            assert rec[OBS_PREV_MANOEUVRE].sum() == 1.0 and int(rec[OBS_PREV_MANOEUVRE].argmax()) == previous
+            assert 0 <= skill.manoeuvre < len(MANOEUVRES[expert])
+            previous = skill.manoeuvre
+            outputs.append(previous)
+            # what LeRobot's policies read holds no manoeuvre at all
+            assert environment_state(expert, rec).shape == (sum(RECORD_KEYS[expert][k][0] for k in ENV_STATE_KEYS[expert]),)
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    assert len(outputs) > 10
+    if sample:  # sampled decisions change, and each change reached the next input (checked above)
+        assert len(set(outputs)) > 1, outputs
+    assert OBS_PREV_MANOEUVRE not in ENV_STATE_KEYS[expert]
+
+
+def test_a_hand_over_resets_the_previous_manoeuvre():
+    from hmer_data.planner.pipeline import make_pipeline
+
+    env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
+    try:
+        obs, info = env.reset(seed=TUNING.start + 1, options={"task": "pick"})
+        pipe = make_pipeline(Expert.PICK, env.unwrapped.cfg)
+        pipe.reset(None)
+        pipe.decided(4)
+        assert int(pipe.update(skill_obs(obs, info))[OBS_PREV_MANOEUVRE].argmax()) == 4
+        pipe.reset(None)
+        assert int(pipe.update(skill_obs(obs, info))[OBS_PREV_MANOEUVRE].argmax()) == FIRST[Expert.PICK]
+        with pytest.raises(ValueError, match="not one of"):
+            pipe.decided(len(MANOEUVRES[Expert.PICK]))
+    finally:
+        env.close()
+
+
+def _pick_output(seed: int, repeat: int = 1) -> torch.Tensor:
+    """A picker's raw actor output on 3 random feature rows (logits far from uniform), each row ``repeat`` times."""
+    torch.manual_seed(seed)
+    p = ExpertPolicy(policy_config("pick")).eval()
+    with torch.no_grad():
+        return (p.actor(torch.randn(3, p.feature_dim)) * 2.0).repeat(repeat, 1)
+
+
+def test_the_manoeuvre_kl_and_entropy_agree_with_monte_carlo_estimates():
+    """KL(ref || d) of the parameterised action and its entropy, against averages over 40,000 samples a row."""
+    p = ExpertPolicy(policy_config("pick")).eval()
+    ref, other = p.distribution_from_output(_pick_output(0)), p.distribution_from_output(_pick_output(1))
+    assert torch.equal(kl_from(ref, ref), torch.zeros(3))
+    n = 40_000
+    big_ref, big_other = p.distribution_from_output(_pick_output(0, n)), p.distribution_from_output(_pick_output(1, n))
+    torch.manual_seed(2)
+    with torch.no_grad():
+        actions, manoeuvres = big_ref.sample_decision()
+        lr, lo = big_ref.log_prob(actions, manoeuvres), big_other.log_prob(actions, manoeuvres)
+        kl, h = kl_from(ref, other), ref.entropy()
+    rows = torch.arange(3).repeat(n)
+    for b in range(3):
+        d, own = (lr - lo)[rows == b], lr[rows == b]
+        assert abs(float(d.mean()) - float(kl[b])) < 5 * float(d.std()) / np.sqrt(n) + 1e-3
+        assert abs(float(-own.mean()) - float(h[b])) < 5 * float(own.std()) / np.sqrt(n) + 1e-3
+
+
+def test_a_policy_with_a_manoeuvre_head_needs_the_manoeuvres_of_its_actions():
+    torch.manual_seed(0)
+    p = ExpertPolicy(policy_config("nav")).eval()
+    obs = {k: torch.randn(2, *s) for k, s in INPUTS["nav"].items()}
+    with torch.no_grad(), pytest.raises(ValueError, match="needs the manoeuvres"):
+        p.log_prob(obs, torch.zeros(2, 4))
+    with torch.no_grad(), pytest.raises(ValueError, match="missing"):
+        p.log_prob(obs, torch.zeros(2, 4), torch.tensor([0, NO_MANOEUVRE]))
+    with pytest.raises(ValueError, match="do not combine"):
+        policy_config("pick", action_bins=4)
+
+
+def test_the_nav_and_pick_datasets_store_the_manoeuvre_beside_the_action(bc_run):
+    for expert in Expert:
+        feats = phase_features(expert.value)
+        info = json.loads((bc_run / expert.value / "meta" / "info.json").read_text())["features"]
+        if MANOEUVRES[expert]:
+            assert feats[MANOEUVRE] == {"dtype": "int64", "shape": (1,), "names": list(MANOEUVRES[expert])}
+            assert info[MANOEUVRE]["dtype"] == "int64" and info[MANOEUVRE]["names"] == list(MANOEUVRES[expert])
+            assert info[OBS_PREV_MANOEUVRE]["names"] == list(MANOEUVRES[expert])
+            card = (bc_run / expert.value / "README.md").read_text()
+            assert "`manoeuvre`" in card and "previous_manoeuvre" in card
+        else:
+            assert MANOEUVRE not in feats and MANOEUVRE not in info and OBS_PREV_MANOEUVRE not in info
