@@ -325,6 +325,35 @@ def test_transport_subtask_starts_loaded_and_the_rule_based_navigator_delivers()
     assert result["success"] and result["skill_status"] == "done" and result["steps"] > 0
 
 
+def test_pick_and_place_subtasks_start_from_the_planners_hand_over_on_odd_seeds():
+    """Odd seeds start where the rule-based planner hands over (it has just entered pick or place),
+    even ones from the env's parametric reset, at rest; each episode says which start it had."""
+    from hmer_data.eval import subtasks
+    from hmer_data.keys import OBS_STATE, STATE_NAMES
+    from hmer_data.planner.fsm import FsmState
+
+    subtasks._init("rule-based", None)
+    env, planner = subtasks._w["env"], subtasks._w["handover"]
+    try:
+        for task, stage in (("pick", Stage.UNLOADED), ("place", Stage.CARRYING)):
+            for seed in (TUNING.start + 2, TUNING.start + 3):
+                handover = subtasks.starts_at_handover(task, seed)
+                assert handover == (seed % 2 == 1)
+                obs, info = subtasks.start_subtask(env, task, seed, planner)
+                assert obs is not None and info["stage"] == stage.value
+                if handover:  # the planner's own state: after a drive, so later than a reset's first step
+                    assert planner.state == FsmState(task) and info["cycle_time_s"] > 5.0
+                else:
+                    assert info["cycle_time_s"] < 1.0 and abs(float(obs[OBS_STATE][STATE_NAMES.index("v")])) < 1e-3
+        result = subtasks._episode(("pick", TUNING.start + 3))
+    finally:
+        env.close()
+        subtasks._w.clear()
+    assert result["start"] == "handover" and result["success"], result
+    summary = subtasks.summarise([result, {**result, "seed": TUNING.start + 2, "start": "reset", "success": False}])
+    assert summary["pick"]["by_start"] == {"reset": {"episodes": 1, "success_rate": 0.0}, "handover": {"episodes": 1, "success_rate": 1.0}}
+
+
 def test_a_place_subtask_episode_reports_its_set_downs_as_the_env_measured_them():
     """The rule-based placer's episode: a success has a set-down in the slot, within the env's
     tolerance, and the episode's releases are the env's own placement errors."""

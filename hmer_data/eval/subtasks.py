@@ -4,10 +4,20 @@
 
 A sub-task reset (``env.reset(seed, options={"task": ...})``) starts the truck where the planner
 would hand over to that expert: ``nav`` far from the pick zone with the goal its approach pose,
-``pick`` at the approach pose facing the load, ``place`` loaded in front of the slot. ``transport``
+``pick`` near the approach pose facing the load, ``place`` loaded in front of the slot. ``transport``
 is the navigation expert with the load on board: the full task runs under the rule-based planner
 until it hands over to ``nav_to_slot``, then the method's navigation expert drives to the slot
-approach pose. An episode succeeds when the expert reaches its sub-goal without a collision:
+approach pose.
+
+The env's parametric ``pick`` and ``place`` resets spread over a box around the approach poses,
+at rest; the states the planner actually hands over in are narrower and not quite at rest (the
+navigator stops within its tolerance of the approach pose, still turning slowly as it settles).
+A picker can score high on the resets and fail after a real hand-over, so half of the ``pick`` and
+``place`` episodes start from a hand-over: on odd seeds the rule-based planner runs the full task
+until it enters ``pick`` (or ``place``), as for ``transport`` (``starts_at_handover``). Each
+episode records its ``start``, and the summary gives the success of each start as well.
+
+An episode succeeds when the expert reaches its sub-goal without a collision:
 
 - nav: the skill says it is done and the truck is within 0.3 m and 6 degrees of the goal pose;
 - transport: the same, with the load still lifted and clamped (a load set down is ``dropped``);
@@ -78,8 +88,8 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
     env, skill = _w["env"], _w["skills"][EXPERT_OF[task]]
     obs, info = start_subtask(env, task, seed, _w["handover"])
     if obs is None:
-        return {"task": task, "seed": seed, "success": False, "collision": False, "steps": 0, "return": 0.0, "releases": [],
-                "skill_status": "no_handover", "failure_reason": info.get("failure_reason", "")}  # fmt: skip
+        return {"task": task, "seed": seed, "start": "handover", "success": False, "collision": False, "steps": 0, "return": 0.0,
+                "releases": [], "skill_status": "no_handover", "failure_reason": info.get("failure_reason", "")}  # fmt: skip
     skill.reset(subtask_goal(task, info))
     steps, ret = 0, 0.0
     for _ in range(MAX_STEPS[task]):
@@ -94,7 +104,16 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
     # ``return``: the expert's own reward summed over the episode (what PPO maximises, undiscounted);
     # ``releases``: [cm, deg] of each set-down in the slot (the env's ``placement_errors``).
     outcome = subtask_outcome(task, skill.status, info)
-    return {"task": task, "seed": seed, **outcome, "steps": steps, "return": ret, "releases": env.unwrapped.placement_errors}
+    start = "handover" if starts_at_handover(task, seed) else "reset"
+    return {
+        "task": task,
+        "seed": seed,
+        "start": start,
+        **outcome,
+        "steps": steps,
+        "return": ret,
+        "releases": env.unwrapped.placement_errors,
+    }
 
 
 def subtask_goal(task: str, info: dict[str, Any]):
@@ -103,14 +122,23 @@ def subtask_goal(task: str, info: dict[str, Any]):
     return tuple(info["targets"][goal]) if goal else None
 
 
+# The planner state whose entry a hand-over start waits for.
+HANDOVER_STATE = {"transport": "nav_to_slot", "pick": "pick", "place": "place"}
+
+
+def starts_at_handover(task: str, seed: int) -> bool:
+    """Whether an episode of ``task`` on ``seed`` starts from the rule-based planner's hand-over (module docstring)."""
+    return task == "transport" or (task in ("pick", "place") and seed % 2 == 1)
+
+
 def start_subtask(env, task: str, seed: int, handover_planner):
-    """Reset ``env`` to a sub-task's start; ``(obs, info)``, or ``(None, info)`` when a transport start is never reached.
+    """Reset ``env`` to a sub-task's start; ``(obs, info)``, or ``(None, info)`` when a hand-over is never reached.
 
     ``handover_planner`` is a rule-based planner (``eval.methods.make_planner("rule-based-fsm", cfg)``):
-    it brings the load to the start of a transport episode.
+    it runs the full task to the hand-over (``starts_at_handover``).
     """
-    if task == "transport":
-        obs, info = _handover_to_transport(env, seed, handover_planner)
+    if starts_at_handover(task, seed):
+        obs, info = _handover(env, seed, handover_planner, HANDOVER_STATE[task])
     else:
         obs, info = env.reset(seed=seed, options={"task": task})
     env.unwrapped.request_camera(task == "pick")
@@ -144,8 +172,8 @@ def subtask_outcome(task: str, status, info: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _handover_to_transport(env, seed: int, planner):
-    """Run the full task under the rule-based planner until it enters nav_to_slot; (None, info) if it never does."""
+def _handover(env, seed: int, planner, state: str):
+    """Run the full task under the rule-based planner until it enters ``state``; (None, info) if it never does."""
     from hmer_data.planner.fsm import FsmState
     from hmer_data.planner.runner import skill_obs
 
@@ -154,7 +182,7 @@ def _handover_to_transport(env, seed: int, planner):
     for _ in range(HANDOVER_STEPS):
         env.unwrapped.request_camera(planner.wants_camera)
         action, expert = planner.act(skill_obs(obs, info), info)
-        if planner.state == FsmState.NAV_TO_SLOT:
+        if planner.state == FsmState(state):
             return obs, info
         if expert is None:
             break
@@ -202,6 +230,11 @@ def summarise(results: list[dict]) -> dict[str, dict[str, Any]]:
             "collision_rate": sum(r["collision"] for r in rs) / len(rs),
             "mean_steps": sum(r["steps"] for r in rs) / len(rs),
             "outcomes": {s: sum(r["skill_status"] == s for r in rs) for s in sorted({r["skill_status"] for r in rs})},
+            "by_start": {
+                start: {"episodes": len(sel), "success_rate": sum(r["success"] for r in sel) / len(sel)}
+                for start in ("reset", "handover")
+                if (sel := [r for r in rs if r.get("start", "reset") == start])
+            },
         }
     return out
 
@@ -251,16 +284,17 @@ class SubtaskConfig:
 
 def table_markdown(summary: dict[str, dict[str, dict[str, Any]]], methods: tuple[str, ...], tasks: tuple[str, ...]) -> str:
     lines = [
-        "| expert | method | success | 95% CI | collisions | mean steps | how the skill ended |",
-        "|---|---|---|---|---|---|---|",
+        "| expert | method | success | 95% CI | by start | collisions | mean steps | how the skill ended |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for task in tasks:
         for m in methods:
             s = summary[m][task]
             lo, hi = s["success_ci95"]
+            starts = ", ".join(f"{k} {v['success_rate']:.0%} of {v['episodes']}" for k, v in s["by_start"].items())
             lines.append(
-                f"| {task} | {m} | {s['success_rate']:.1%} | [{lo:.1%}, {hi:.1%}] | {s['collision_rate']:.1%} | {s['mean_steps']:.0f} | "
-                f"{', '.join(f'{k} {v}' for k, v in s['outcomes'].items())} |"
+                f"| {task} | {m} | {s['success_rate']:.1%} | [{lo:.1%}, {hi:.1%}] | {starts} | {s['collision_rate']:.1%} | "
+                f"{s['mean_steps']:.0f} | {', '.join(f'{k} {v}' for k, v in s['outcomes'].items())} |"
             )
     return "\n".join(lines) + "\n"
 
