@@ -95,14 +95,15 @@ def write_report(run_dir: Path, bc: dict[str, dict], rrd: Path) -> Path:
     lines += (run_dir / "eval" / "table.md").read_text().splitlines()
     lines += ["", "![placement error CDF](eval/placement_cdf.png)", "", "## Behavioural cloning", ""]
     lines += [
-        "| expert | train / val frames | epochs | s | best epoch | val action MSE | constant predictor |",
-        "|---|---|---|---|---|---|---|",
+        "| expert | train / val frames | epochs | s | best epoch | val action MSE | constant predictor | manoeuvre balanced accuracy (where it changes) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for expert, s in bc.items():
         b = s["best"]
+        manoeuvre = f"{b['val_bacc_manoeuvre']:.3f} ({b['val_bacc_manoeuvre_change']:.3f})" if "val_bacc_manoeuvre" in b else "none"
         lines.append(
             f"| {expert} | {s['train_frames']} / {s['val_frames']} | {s['epochs']} | {s['train_s']:.0f} | {s['best_epoch']} | "
-            f"{b.get('val_mse', float('nan')):.4f} | {b.get('val_mse_const', float('nan')):.4f} |"
+            f"{b.get('val_mse', float('nan')):.4f} | {b.get('val_mse_const', float('nan')):.4f} | {manoeuvre} |"
         )
     lines += [""] + [f"![BC {e}](checkpoints/{e}/curves.png)" for e in bc]
     lines += ["", "## Pictures and recording", "", "![overview](pictures/overview.png) ![fork camera](pictures/fork_camera_x4.png)", ""]

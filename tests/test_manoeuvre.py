@@ -139,3 +139,35 @@ def test_the_nav_and_pick_datasets_store_the_manoeuvre_beside_the_action(bc_run)
             assert "`manoeuvre`" in card and "previous_manoeuvre" in card
         else:
             assert MANOEUVRE not in feats and MANOEUVRE not in info and OBS_PREV_MANOEUVRE not in info
+
+
+@pytest.mark.parametrize("kind", ["nav", "pick"])
+def test_frames_with_another_previous_manoeuvre_carry_the_demonstrators_labels(bc_run, kind):
+    """The copies differ from their originals in the previous manoeuvre alone, their labels are the
+    demonstrator's decision on the copy, and no validation frame is copied."""
+    from hmer_data.planner.demonstrator import demonstrator_decision
+    from hmer_data.train.augment import with_other_previous
+    from hmer_data.train.data import load_bc_data
+
+    data = load_bc_data(bc_run, kind)
+    train_idx, val_idx = data.split(0.25, seed=0)
+    grown, grown_idx = with_other_previous(data, train_idx, 0.5, seed=0)
+    n, added = len(data), len(grown) - len(data)
+    assert added == round(0.5 * len(train_idx)) == grown.added["other_previous_manoeuvre"]
+    assert np.array_equal(grown_idx[: len(train_idx)], train_idx) and np.array_equal(grown_idx[len(train_idx) :], n + np.arange(added))
+    assert not set(grown_idx) & set(val_idx)
+    prev = grown.inputs[OBS_PREV_MANOEUVRE]
+    changed = 0
+    for j in range(n, len(grown)):
+        i = int(grown.copy_of[j])
+        assert i in set(train_idx.tolist()) and all(np.array_equal(v[j], v[i]) for k, v in grown.inputs.items() if k != OBS_PREV_MANOEUVRE)
+        assert prev[j].sum() == 1.0 and not np.array_equal(prev[j], prev[i])  # another previous manoeuvre...
+        record = {k: v[j] for k, v in grown.inputs.items()}
+        action, manoeuvre = demonstrator_decision(kind, record)  # ...and the demonstrator's decision there
+        assert np.array_equal(grown.actions[j], action) and grown.manoeuvres[j] == manoeuvre
+        changed += int(manoeuvre != data.manoeuvres[i])
+        if j > n + 40:
+            break
+    assert grown.added["manoeuvre_label_changed"] >= changed and (grown.copy_of[:n] == -1).all()
+    same, _ = with_other_previous(data, train_idx, 0.0, seed=0)
+    assert same is data

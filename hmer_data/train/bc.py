@@ -42,6 +42,7 @@ from hmer_data.policies.bins import kmeans
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
+from hmer_data.train.augment import with_other_previous
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
 
 
@@ -77,6 +78,10 @@ class BCConfig:
     init: Path | None = None
     """Start from this saved policy (its weights, normalisation and action bins) instead of a fresh one:
     hmer-dagger continues each round's experts from the previous round's."""
+    other_previous_share: float = 0.0
+    """Nav and pick: add this share of the training frames again with another previous manoeuvre,
+    labelled by the demonstrator (``train.augment``), so that the manoeuvre head cannot score by
+    copying its previous-manoeuvre input. 0 adds none; validation frames are never copied."""
     include_recovery: bool | None = None
     """Also learn the planner's recovery motions (default: only for flat, which has no planner)."""
     max_trajectories: int | None = None
@@ -106,6 +111,8 @@ class BCConfig:
             raise BCDataError("--epochs, --batch-size and --lr must be positive")
         if not 0.0 <= self.val_fraction < 1.0:
             raise BCDataError("--val-fraction must be in [0, 1)")
+        if self.other_previous_share < 0:
+            raise BCDataError("--other-previous-share must be >= 0")
 
 
 def _weights(k: np.ndarray, n_classes: int, power: float) -> torch.Tensor:
@@ -298,6 +305,7 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     data = load_bc_data(cfg.dataset, cfg.expert, cfg.include_recovery, cfg.image_cache_gb, cfg.max_trajectories)
     t_load = time.perf_counter() - t_load
     train_idx, val_idx = data.split(cfg.val_fraction, cfg.seed)
+    data, train_idx = with_other_previous(data, train_idx, cfg.other_previous_share, cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
 
     if cfg.threads > 0:
@@ -336,6 +344,7 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
         "trajectories": int(len(np.unique(data.trajectory))),
         "val_trajectories": sorted(int(t) for t in np.unique(data.trajectory[val_idx])),
         "dropped_frames": data.dropped,
+        "added_frames": data.added,
         "images_decoded_up_front": data.images_decoded,
         "load_s": round(t_load, 2),
     }

@@ -8,10 +8,12 @@ the optimizer (OpenCV releases the GIL while it decodes), so the optimizer is no
 either way.
 
 Which frames a BC expert learns from (DESIGN.md): the phase dataset's frames minus the planner's
-recovery motions (``recovery``: BackOff steps are not the expert's behaviour) and, for pick,
-minus frames whose camera was not rendered for the expert (``camera_rendered``; the images stored
-in ``full`` are rendered at every step). Flat learns every step of ``full``: it has no planner,
-so the recoveries are part of the behaviour it has to imitate.
+recovery motions (``recovery``: BackOff steps are not the expert's behaviour). Every other frame
+is one its expert acted on, exactly as stored, and is kept: among them the picker's first frame
+after each hand-over, whose image the camera has not rendered yet (``camera_rendered`` false: the
+planner asks for the camera once the picker acts) and on which the pallet is not measured yet.
+Leaving those out made the hand-over state one no learned picker had seen. Flat learns every
+step of ``full``: it has no planner, so the recoveries are part of the behaviour it has to imitate.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from hmer_data.collect.features import IMAGE_RENDERED, RECOVERY, TRAJECTORY_INDEX
+from hmer_data.collect.features import RECOVERY, TRAJECTORY_INDEX
 from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, OBS_IMAGE_FRONT
 from hmer_data.policies.policy import FLAT, INPUTS, POLICY_KINDS, policy_config
 
@@ -154,6 +156,8 @@ class BCData:
     stats: dict[str, Any]  # the dataset's meta/stats.json
     info: dict[str, Any]
     dropped: dict[str, int] = field(default_factory=dict)  # frames left out, by reason
+    added: dict[str, int] = field(default_factory=dict)  # frames added for training (``train.augment``), by kind
+    copy_of: np.ndarray | None = None  # int64 [N]: the frame an added frame copies, -1 for a recorded one
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -211,9 +215,8 @@ def load_bc_data(
         files = [f for r in roots for f in sorted((r / "data").glob("*/*.parquet"))]
         if not files:
             raise BCDataError(f"{where} has no data files")
-        has_rendered = all(IMAGE_RENDERED in json.loads((r / "meta" / "info.json").read_text())["features"] for r in roots)
         labels = [ACTION, MANOEUVRE] if has_manoeuvre(kind) else [ACTION]
-        cols = [*keys, *labels, TRAJECTORY_INDEX, RECOVERY] + ([IMAGE_RENDERED] if has_rendered else [])
+        cols = [*keys, *labels, TRAJECTORY_INDEX, RECOVERY]
         table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
         keep = np.ones(table.num_rows, bool)
         trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
@@ -225,10 +228,6 @@ def load_bc_data(
         if not include_recovery:
             m = ~table[RECOVERY].to_numpy(zero_copy_only=False).astype(bool)
             _count(dropped, "recovery", keep & ~m)
-            keep &= m
-        if OBS_IMAGE_FRONT in keys and has_rendered and kind != FLAT:  # full's stored images are all rendered
-            m = table[IMAGE_RENDERED].to_numpy(zero_copy_only=False).astype(bool)
-            _count(dropped, "image_not_rendered", keep & ~m)
             keep &= m
         # Renumber this source's trajectories after the previous sources' (0, 1, ... in order).
         _, dense = np.unique(trajectory, return_inverse=True)

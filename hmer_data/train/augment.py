@@ -1,0 +1,67 @@
+"""Frames with another previous manoeuvre, labelled by the demonstrator: against the copycat shortcut.
+
+A learner that sees its previous manoeuvre can score well by copying it: in the demonstrations the
+manoeuvre changes on a few frames a segment, so "the same as before" is right almost everywhere
+(the copycat failure of history inputs, Wen et al. 2020). In closed loop such a learner stays in a
+manoeuvre after the record says to leave it: a turn onto the pallet's axis goes on after the truck
+has drifted off the axis, because the demonstrator never drifts and so never shows the way out.
+
+The demonstrator is a pure function of the record (``planner.demonstrator_decision``), so it can
+label a frame whose previous manoeuvre is another one: the decision it would take there, and that
+manoeuvre's action. ``with_other_previous`` adds such copies of a share of the training frames (the
+previous manoeuvre drawn uniformly among the others). Their labels are exact, as in DAgger; only
+the previous manoeuvre differs from a recorded frame, and the decision rules read nothing of the
+image or the raw scans, so the copies share those with their originals.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hmer_data.keys import MANOEUVRES, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_LIDAR_DYNAMIC, OBS_PREV_MANOEUVRE, Expert
+from hmer_data.planner.demonstrator import demonstrator_decision
+from hmer_data.train.data import BCData
+
+_NOT_READ = (OBS_IMAGE_FRONT, OBS_LIDAR, OBS_LIDAR_DYNAMIC)  # what no decision rule reads (the copies share them)
+
+
+def with_other_previous(data: BCData, train_idx: np.ndarray, share: float, seed: int) -> tuple[BCData, np.ndarray]:
+    """``data`` with relabelled copies of ``share`` of ``train_idx`` appended, and the grown training indices.
+
+    Each copy's previous manoeuvre is another class than the original's, drawn uniformly; its
+    action and manoeuvre are ``demonstrator_decision`` on the copy. Validation frames are never copied.
+    """
+    expert = Expert(data.kind) if data.kind in {e.value for e in Expert} else None
+    if share <= 0 or expert is None or not MANOEUVRES[expert] or data.manoeuvres is None or len(train_idx) == 0:
+        return data, train_idx
+    n_classes = len(MANOEUVRES[expert])
+    rng = np.random.default_rng(seed)
+    picked = np.sort(rng.choice(train_idx, size=max(1, round(share * len(train_idx))), replace=share > 1.0))
+    prev = data.inputs[OBS_PREV_MANOEUVRE][picked].argmax(1)
+    other = (prev + rng.integers(1, n_classes, size=len(picked))) % n_classes  # any class but the recorded one
+    new_prev = np.eye(n_classes, dtype=np.float32)[other]
+    actions = np.empty((len(picked), data.actions.shape[1]), np.float32)
+    manoeuvres = np.empty(len(picked), np.int64)
+    keys = [k for k in data.inputs if k not in _NOT_READ]
+    for j, i in enumerate(picked):
+        record = {k: data.inputs[k][i] for k in keys}
+        record[OBS_PREV_MANOEUVRE] = new_prev[j]
+        actions[j], manoeuvres[j] = demonstrator_decision(expert, record)
+    inputs = {k: np.concatenate([v, new_prev if k == OBS_PREV_MANOEUVRE else v[picked]]) for k, v in data.inputs.items()}
+    grown = BCData(
+        kind=data.kind,
+        source=data.source,
+        inputs=inputs,
+        actions=np.concatenate([data.actions, actions]),
+        trajectory=np.concatenate([data.trajectory, data.trajectory[picked]]),
+        manoeuvres=np.concatenate([data.manoeuvres, manoeuvres]),
+        stats=data.stats,
+        info=data.info,
+        dropped=dict(data.dropped),
+        copy_of=np.concatenate([np.full(len(data), -1) if data.copy_of is None else data.copy_of, picked]).astype(np.int64),
+    )
+    grown.added = {
+        "other_previous_manoeuvre": len(picked),
+        "manoeuvre_label_changed": int((manoeuvres != data.manoeuvres[picked]).sum()),
+    }
+    return grown, np.concatenate([train_idx, len(data) + np.arange(len(picked))])
