@@ -563,3 +563,30 @@ def test_the_recorded_manoeuvres_cover_the_navigators_and_the_pickers_sequences(
         seq = [int(m) for j, m in enumerate(m_e) if j == 0 or m != m_e[j - 1]]
         assert {pick.INSERT, pick.SEAT, pick.LIFT} <= set(seq) and seq[-1] == pick.LIFT, seq
         assert seq.index(pick.INSERT) < seq.index(pick.SEAT) < seq.index(pick.LIFT), seq
+
+
+def test_the_pickers_turn_onto_the_axis_ends_once_aligned_even_off_the_insertion_tolerance():
+    """Aligned 3-5 cm off the axis a turn turns by nothing: the picker must leave it (to approach the
+    axis again) instead of turning on the spot forever, which a learner that drifts there reached."""
+    from hmer_data.keys import OBS_PREV_MANOEUVRE, OBS_STATE, OBS_TARGET, PICK_MANOEUVRES, STATE_NAMES, TARGET_NAMES
+    from hmer_data.planner import pick
+
+    from hmer_data.envs.layout import DRIVE_AXLE_X
+
+    def rec(axle_lateral: float, dyaw_deg: float) -> dict[str, np.ndarray]:
+        """The drive axle ``axle_lateral`` off the axis (turning on the spot keeps it there), ``dyaw_deg`` to turn."""
+        dyaw = math.radians(dyaw_deg)
+        t = np.zeros(len(TARGET_NAMES), np.float32)
+        t[:5] = (-1.25, axle_lateral - DRIVE_AXLE_X * math.sin(dyaw), dyaw, 1.4, 1.0)
+        return {
+            OBS_TARGET: t,
+            OBS_STATE: np.zeros(len(STATE_NAMES), np.float32),
+            OBS_PREV_MANOEUVRE: np.eye(len(PICK_MANOEUVRES), dtype=np.float32)[pick.TURN],
+        }
+
+    cfg = EnvConfig()
+    assert pick.next_mode(pick.TURN, rec(0.04, 5.0), cfg) == pick.TURN  # heading left to turn: within the wider band
+    assert pick.next_mode(pick.TURN, rec(0.04, 0.2), cfg) == pick.APPROACH  # aligned off the tolerance: approach again
+    assert pick.next_mode(pick.TURN, rec(0.01, 0.2), cfg) == pick.INSERT
+    action, manoeuvre = pick.pick_decision(rec(0.04, 0.2), cfg)
+    assert manoeuvre == pick.APPROACH and abs(float(action[0])) > 0.0  # it drives, it does not stand turning by nothing

@@ -368,7 +368,7 @@ def test_normalisation_statistics_of_the_wrong_shape_are_refused():
 # -- behavioural cloning on a small run ------------------------------------------------------------------
 
 
-def test_bc_data_is_split_by_trajectory_and_leaves_out_recoveries(bc_run):
+def test_bc_data_is_split_by_trajectory_and_leaves_out_recoveries_only(bc_run):
     data = load_bc_data(bc_run, "nav")
     tr, va = data.split(0.25, seed=0)
     assert len(tr) + len(va) == len(data) and len(va) > 0
@@ -377,6 +377,12 @@ def test_bc_data_is_split_by_trajectory_and_leaves_out_recoveries(bc_run):
 
     table = pq.read_table(sorted((bc_run / "nav" / "data").glob("*/*.parquet")), columns=["recovery"])
     assert len(data) == table.num_rows - int(np.sum(table["recovery"].to_numpy()))
+    # The picker learns every frame it acted on, the first one after a hand-over (no image yet) included.
+    pick = load_bc_data(bc_run, "pick")
+    table = pq.read_table(sorted((bc_run / "pick" / "data").glob("*/*.parquet")), columns=["recovery", "camera_rendered"])
+    recovery, rendered = table["recovery"].to_numpy(), table["camera_rendered"].to_numpy()
+    assert len(pick) == int(np.sum(~recovery)) and int(np.sum(~rendered & ~recovery)) > 0
+    assert int((pick.inputs[OBS_IMAGE_FRONT].reshape(len(pick), -1).max(1) == 0).sum()) == int(np.sum(~rendered & ~recovery))
     flat = load_bc_data(bc_run, "flat")
     assert flat.inputs[OBS_IMAGE_FRONT].dtype == np.uint8 and flat.inputs[OBS_IMAGE_FRONT].shape[1:] == (84, 84, 3)
     assert len(flat) == pq.read_metadata(sorted((bc_run / "full" / "data").glob("*/*.parquet"))[0]).num_rows

@@ -157,7 +157,7 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: Pick
 
     Each switch has hysteresis: insertion, once started, goes on within the wider inserted
     tolerances; backing up goes on until the standoff is reached; a turn onto the axis goes on while
-    the axle stays within a wider band of it. Within a manoeuvre the picker's law is continuous.
+    the axle stays within a wider band of it and heading is left to turn. Within a manoeuvre the picker's law is continuous.
     """
     s = rec[OBS_STATE].astype(np.float64)
     t = rec[OBS_TARGET].astype(np.float64)
@@ -172,7 +172,10 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: Pick
     if abs(axle_lat) < tol_m and dyaw < math.radians(tol_deg):
         seated = prev == SEAT or _insertion_remaining(t, env_cfg.lidar_max_range) <= c.seat_margin
         return SEAT if seated else INSERT
-    turn_band = c.turn_band_m if prev == TURN else c.insert_tol_m
+    # A turn goes on within the wider band while there is heading left to turn; once aligned off the
+    # insertion tolerance it is over (else aligned at 3-5 cm off the axis it would turn by nothing, forever).
+    turning = prev == TURN and dyaw >= math.radians(c.insert_tol_deg)
+    turn_band = c.turn_band_m if turning else c.insert_tol_m
     if abs(axle_lat) < turn_band and not tines_in:  # the axle is on the axis: turning on the spot keeps it there
         return TURN
     past = axle_along - standoff_axle
