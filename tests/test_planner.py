@@ -568,10 +568,9 @@ def test_the_recorded_manoeuvres_cover_the_navigators_and_the_pickers_sequences(
 def test_the_pickers_turn_onto_the_axis_ends_once_aligned_even_off_the_insertion_tolerance():
     """Aligned 3-5 cm off the axis a turn turns by nothing: the picker must leave it (to approach the
     axis again) instead of turning on the spot forever, which a learner that drifts there reached."""
+    from hmer_data.envs.layout import DRIVE_AXLE_X
     from hmer_data.keys import OBS_PREV_MANOEUVRE, OBS_STATE, OBS_TARGET, PICK_MANOEUVRES, STATE_NAMES, TARGET_NAMES
     from hmer_data.planner import pick
-
-    from hmer_data.envs.layout import DRIVE_AXLE_X
 
     def rec(axle_lateral: float, dyaw_deg: float) -> dict[str, np.ndarray]:
         """The drive axle ``axle_lateral`` off the axis (turning on the spot keeps it there), ``dyaw_deg`` to turn."""
