@@ -159,6 +159,7 @@ def test_with_beta_one_a_rounds_frames_are_the_demonstration(bc_run, trained):
     import hmer_data.envs  # noqa: F401
     from hmer_data.dagger.rollout import run_dagger_episode
     from hmer_data.eval.methods import make_planner
+    from hmer_data.eval.subtasks import start_subtask
     from hmer_data.planner.demonstrator import DemonstratorSkill
     from hmer_data.planner.runner import skill_obs
     from hmer_data.policies.skill import learned_skills
@@ -167,7 +168,7 @@ def test_with_beta_one_a_rounds_frames_are_the_demonstration(bc_run, trained):
     env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
     cfg = env.unwrapped.cfg
     try:
-        seed = 500_123
+        seed = 500_122  # even: the env's place reset (odd seeds start from the planner's hand-over)
         ep = run_dagger_episode(
             env,
             learned_skills(trained, cfg)[Expert.PLACE],
@@ -179,7 +180,7 @@ def test_with_beta_one_a_rounds_frames_are_the_demonstration(bc_run, trained):
         )
         assert ep is not None and ep.steps > 20 and all(ep.by_demonstrator)
         demo = DemonstratorSkill("place", cfg)
-        obs, info = env.reset(seed=seed, options={"task": "place"})
+        obs, info = start_subtask(env, "place", seed, make_planner("rule-based-fsm", cfg))
         demo.reset(None)
         for t in range(ep.steps):
             a = demo.act(skill_obs(obs, info))
