@@ -277,7 +277,7 @@ class ManoeuvreDistribution:
         return actions[:, None, :].expand(-1, self.manoeuvre.logits.shape[-1], -1)
 
     def classes(self, actions: torch.Tensor) -> list[torch.Tensor]:
-        return [(actions[..., col, None] - vals.to(actions)).abs().argmin(-1) for col, vals in self.disc]
+        return self.heads.classes(actions)
 
     def _parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None, fit: bool):
         k = self._k(manoeuvres)
