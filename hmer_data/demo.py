@@ -83,7 +83,7 @@ def run(cfg: DemoConfig) -> Path:
     print(f"\nDemo done. Report: {report}")
     print(f"Pictures: {', '.join(str(p) for p in pics.values())}")
     print(f"Datasets (LeRobot v3.0): {datasets}/{{nav,pick,place,full}}")
-    print(f"BC checkpoints: {run_dir / 'checkpoints'}/{{nav,pick,place}}/best (curves.png, metrics.csv beside them)")
+    print(f"BC checkpoints: {run_dir / 'checkpoints'}/{{nav,pick,place}}/deployed (curves.png, metrics.csv beside them)")
     print(f"Evaluation: {run_dir / 'eval'}/table.md, metrics.json, placement_cdf.png")
     print(f"Rerun recording: {rrd} (open with: rerun {rrd})")
     return run_dir
@@ -95,14 +95,14 @@ def write_report(run_dir: Path, bc: dict[str, dict], rrd: Path) -> Path:
     lines += (run_dir / "eval" / "table.md").read_text().splitlines()
     lines += ["", "![placement error CDF](eval/placement_cdf.png)", "", "## Behavioural cloning", ""]
     lines += [
-        "| expert | train / val frames | epochs | s | best epoch | val action MSE | constant predictor | manoeuvre balanced accuracy (where it changes) |",
+        "| expert | train / val frames | epochs | s | deployed epoch | val action MSE | constant predictor | manoeuvre balanced accuracy (where it changes) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for expert, s in bc.items():
-        b = s["best"]
+        b = s.get("deployed", s["best"])
         manoeuvre = f"{b['val_bacc_manoeuvre']:.3f} ({b['val_bacc_manoeuvre_change']:.3f})" if "val_bacc_manoeuvre" in b else "none"
         lines.append(
-            f"| {expert} | {s['train_frames']} / {s['val_frames']} | {s['epochs']} | {s['train_s']:.0f} | {s['best_epoch']} | "
+            f"| {expert} | {s['train_frames']} / {s['val_frames']} | {s['epochs']} | {s['train_s']:.0f} | {s.get('deployed_epoch', s['best_epoch'])} | "
             f"{b.get('val_mse', float('nan')):.4f} | {b.get('val_mse_const', float('nan')):.4f} | {manoeuvre} |"
         )
     lines += [""] + [f"![BC {e}](checkpoints/{e}/curves.png)" for e in bc]

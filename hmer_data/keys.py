@@ -102,6 +102,7 @@ NAV_MANOEUVRES = (
     "creep_back",  # the same, straight back
     "align_left",  # at the goal position: turn to the goal heading, counter-clockwise, creeping onto the goal
     "align_right",  # clockwise
+    "wait",  # a moving obstacle where the manoeuvre would meet it: stand still until it has gone
 )
 PICK_MANOEUVRES = (
     "search",  # the pallet not measured yet: turn on the spot

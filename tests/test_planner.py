@@ -402,6 +402,7 @@ def test_subtasks_cli_writes_its_outputs_and_refuses_bad_input(tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+from hmer_data.keys import OBS_CLEARANCE as OBS_CLEARANCE_KEY  # noqa: E402
 from hmer_data.keys import OBS_NAV_GOAL as OBS_NAV_GOAL_KEY  # noqa: E402
 from hmer_data.keys import OBS_OBSTACLES as OBS_OBSTACLES_KEY  # noqa: E402
 
@@ -471,13 +472,44 @@ def test_the_navigators_turn_keeps_its_direction_while_the_point_is_behind():
             rec[OBS_NAV_GOAL_KEY][2:] = (math.sin(math.radians(dyaw)), math.cos(math.radians(dyaw)))
             assert nav.next_mode(mode, rec) == mode
             assert float(nav.nav_decision(rec, cfg)[0][1]) * sign > 0.5
-    # A moving obstacle within the sweep radius stops the turn; one in the corridor ahead stops the drive.
+    # A moving obstacle within the sweep radius stops the turn; one in the corridor ahead stops the
+    # drive: each stop is the manoeuvre WAIT, standing still, never a drive law that happens to stop.
     rec = _nav_record(150.0, nav.TURN_LEFT)
     rec[OBS_OBSTACLES_KEY][1] = nav.NAV.sweep_radius - 0.1
-    assert not nav.nav_decision(rec, cfg)[0].any()
+    action, mode = nav.nav_decision(rec, cfg)
+    assert mode == nav.WAIT and not action.any()
     rec = _nav_record(0.0, nav.DRIVE)
     assert nav.nav_decision(rec, cfg)[0][0] > 0.3
     rec[OBS_OBSTACLES_KEY][0] = nav.NAV.stop_margin - 0.1
+    action, mode = nav.nav_decision(rec, cfg)
+    assert mode == nav.WAIT and not action.any()
+
+
+def test_the_navigators_wait_lasts_while_the_obstacle_is_there_and_then_the_motion_is_chosen_afresh():
+    """WAIT is decided from the gaps alone, whatever the previous manoeuvre; once the gap has opened,
+    the previous WAIT counts as DRIVE (a wait keeps no memory of the motion it interrupted)."""
+    from hmer_data.planner import nav
+
+    cfg = EnvConfig()
+    for deg, prev in ((0.0, nav.DRIVE), (0.0, nav.WAIT), (150.0, nav.TURN_LEFT), (150.0, nav.WAIT)):
+        rec = _nav_record(deg, prev)
+        rec[OBS_OBSTACLES_KEY][0] = nav.NAV.stop_margin - 0.1  # ahead, in the corridor
+        rec[OBS_OBSTACLES_KEY][1] = nav.NAV.sweep_radius - 0.1  # and within the turn's sweep
+        assert nav.next_mode(prev, rec, env_cfg=cfg) == nav.WAIT, (deg, prev)
+    for deg, prev in ((0.0, nav.WAIT), (25.0, nav.WAIT), (150.0, nav.WAIT)):
+        rec = _nav_record(deg, prev)  # the obstacle has gone
+        assert nav.next_mode(prev, rec, env_cfg=cfg) == nav.next_mode(nav.DRIVE, _nav_record(deg, nav.DRIVE), env_cfg=cfg) != nav.WAIT
+    # Between the turn thresholds the interrupted turn is not resumed: the motion is chosen afresh.
+    assert nav.next_mode(nav.WAIT, _nav_record(25.0, nav.WAIT)) == nav.DRIVE
+    # An obstacle behind stops a creep back only; at the goal, at rest, the alignment is done, not waiting.
+    rec = _nav_record(90.0, nav.CREEP_BACK, room=1.5)
+    rec[OBS_CLEARANCE_KEY][:] = (1.5, 1.0, 2.0)  # more room behind than ahead: it backs out
+    assert nav.next_mode(nav.CREEP_BACK, rec) == nav.CREEP_BACK
+    rec[OBS_OBSTACLES_KEY][2] = nav.REVERSE_LOOK_M - 0.1
+    assert nav.next_mode(nav.CREEP_BACK, rec) == nav.WAIT
+    rec = _nav_record(0.0, nav.ALIGN_LEFT, dist=0.0)
+    rec[OBS_OBSTACLES_KEY][1] = nav.NAV.sweep_radius - 0.1
+    assert nav.next_mode(nav.ALIGN_LEFT, rec) in nav.ALIGNS
     assert not nav.nav_decision(rec, cfg)[0].any()
 
 

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 import torch
 
-from hmer_data.keys import ACTION, ACTION_NAMES, OBS_IMAGE_FRONT, Expert
+from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRES, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.runner import skill_obs
 from hmer_data.policies import HOLD_ACTION, INPUTS, OWNED_ACTIONS, POLICY_KINDS, ExpertPolicy, policy_config
-from hmer_data.policies.skill import LearnedSkill
+from hmer_data.policies.skill import LearnedSkill, load_policy, policy_dir
 from hmer_data.seeds import TUNING
 from hmer_data.train.data import BCDataError, load_bc_data
 
@@ -422,7 +422,10 @@ def test_bc_resumed_after_an_epoch_equals_an_uninterrupted_run(bc_run, tmp_path)
     from hmer_data.train.data import BCDataError
 
     def cfg(out, epochs, **kw):
-        return BCConfig(dataset=bc_run, expert="place", out=out, epochs=epochs, batch_size=64, threads=1, progress=False, **kw)
+        # A constant rate: under cosine the rates depend on --epochs, which a resume may not change.
+        return BCConfig(
+            dataset=bc_run, expert="place", out=out, epochs=epochs, batch_size=64, threads=1, progress=False, lr_schedule="constant", **kw
+        )
 
     train(cfg(tmp_path / "whole", 3))
     train(cfg(tmp_path / "parts", 2))
@@ -445,10 +448,11 @@ def test_cosine_schedule_decays_within_the_run_and_binds_its_epochs(bc_run, tmp_
     def cfg(out, epochs, **kw):
         return BCConfig(dataset=bc_run, expert="place", out=out, epochs=epochs, batch_size=64, threads=1, progress=False, **kw)
 
-    c = cfg(tmp_path / "x", 8, lr_schedule="cosine")
+    c = cfg(tmp_path / "x", 8)
+    assert c.lr_schedule == "cosine"  # the default
     rates = [lr_at(c, e) for e in range(1, 9)]
     assert rates[0] == c.lr and all(a > b > 0 for a, b in zip(rates, rates[1:], strict=False))
-    assert all(lr_at(cfg(tmp_path / "y", 8), e) == 1e-3 for e in range(1, 9))
+    assert all(lr_at(cfg(tmp_path / "y", 8, lr_schedule="constant"), e) == 1e-3 for e in range(1, 9))
     # a cosine run's schedule is fixed by its epochs: resuming with more of them is refused
     train(cfg(tmp_path / "cos", 1, lr_schedule="cosine"))
     with pytest.raises(BCDataError, match="lr-schedule"):
@@ -486,8 +490,13 @@ def test_bc_beats_a_constant_predictor_on_held_out_trajectories(trained, kind):
         assert s["best"]["val_change_frames"] > 0 and 0.0 <= s["best"]["val_bacc_manoeuvre_change"] <= 1.0
     rows = (trained / kind / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + s["epochs"]
-    for sub in ("best", "last"):
+    for sub in ("best", "last", "deployed"):
         ExpertPolicy.load(trained / kind / sub)
+    # The loaders' checkpoint is the one --deploy named before training (the last epoch by default).
+    assert s["deploy"] == "last" and s["deployed_epoch"] == s["epochs"] == s["last"]["epoch"]
+    assert policy_dir(trained, kind) == trained / kind / "deployed"
+    deployed, last = ((trained / kind / d / "model.safetensors").read_bytes() for d in ("deployed", "last"))
+    assert deployed == last
 
 
 def _place_episode(env, skill: LearnedSkill, seed: int, steps: int = 600) -> tuple[float, float]:
@@ -588,3 +597,19 @@ def test_refuse_nonempty_keeps_what_is_there(tmp_path):
         with pytest.raises(FileExistsError, match="is a file"):
             refuse_nonempty(tmp_path / "a_file", force=force)
     assert (tmp_path / "a_file").read_text() == "keep me"
+
+
+def test_a_checkpoint_of_another_record_contract_is_refused_by_name(tmp_path):
+    """A navigator trained before its manoeuvres changed reads a one-hot of another length: the
+    loader names the folder and the contract instead of failing inside a forward pass."""
+    from hmer_data.keys import OBS_PREV_MANOEUVRE
+    from hmer_data.policies.policy import policy_config
+
+    ExpertPolicy(policy_config("nav")).save(tmp_path / "now" / "nav" / "deployed", {})
+    assert list(load_policy(tmp_path / "now", "nav").manoeuvres) == list(MANOEUVRES[Expert.NAV])
+    old = policy_config("nav")
+    old["manoeuvres"] = old["manoeuvres"][:-1]  # the contract before "wait"
+    old["inputs"] = [[k, [len(old["manoeuvres"])] if k == OBS_PREV_MANOEUVRE else s] for k, s in old["inputs"]]
+    ExpertPolicy(old).save(tmp_path / "old" / "nav" / "deployed", {})
+    with pytest.raises(ValueError, match=r"nav/deployed was trained on another record contract"):
+        load_policy(tmp_path / "old", "nav")

@@ -157,6 +157,7 @@ NAME_UNITS[MANOEUVRE] = {
     "creep_back": "nav: as creep_forward, straight back",
     "align_left": "nav: at the goal position, turn to the goal heading counter-clockwise, creeping onto the goal",
     "align_right": "nav: as align_left, clockwise",
+    "wait": "nav: a moving obstacle where the chosen motion would meet it, stand still until it has gone",
     "search": "pick: the pallet not measured yet, turn on the spot",
     "approach": "pick: drive the drive axle onto the pallet's axis, short of the standoff",
     "back_up": "pick: too close to the pallet to converge, back to the standoff",

@@ -13,7 +13,7 @@ Round 0 is the BC experts given by ``--checkpoints``. Round k (1..K):
 2. the round's frames are written as LeRobot datasets, ``DIR/round-k/data/<expert>`` (``writer``),
    committed by an atomic rename: a round killed before it is simulated again on ``--resume``;
 3. each expert is trained by BC on the demonstrations plus every round's frames so far
-   (``hmer-train-bc --dataset RUN DIR/round-1/data ... --init DIR/round-(k-1)/<expert>/best``),
+   (``hmer-train-bc --dataset RUN DIR/round-1/data ... --init DIR/round-(k-1)/<expert>/deployed``),
    into ``DIR/round-k/<expert>`` (resumable itself);
 4. every expert is evaluated alone on its sub-tasks on fixed tuning seeds (``eval.subtasks``).
 
@@ -77,9 +77,10 @@ class DaggerConfig:
     """BC epochs per round, continuing from the previous round's expert."""
     lr: float = 1e-3
     """BC learning rate of each round (hmer-train-bc's --lr)."""
-    lr_schedule: Literal["constant", "cosine"] = "constant"
+    lr_schedule: Literal["constant", "cosine"] = "cosine"
     """hmer-train-bc's --lr-schedule for each round: ``cosine`` ends every round's few epochs at a
-    small rate, so a round's expert is not caught mid-jitter (see docs/results.md, DAgger)."""
+    small rate, so a round's expert (its last epoch, hmer-train-bc's --deploy) is not caught
+    mid-jitter (see docs/results.md, DAgger)."""
     max_trajectories: int | None = None
     """Use only the first N trajectories of each --dataset (e.g. 100 demonstrations)."""
     eval_episodes: int = 20

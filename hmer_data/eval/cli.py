@@ -30,7 +30,7 @@ class EvalConfig:
     experts under the planner), hrl (experts trained by PPO from scratch, under the planner), seq-hybrid (fine-tuned
     experts in the fixed sequence, no recovery)."""
     checkpoints: Path | None = None
-    """The learned methods' experts: hbc, flat-bc: hmer-train-bc outputs (DIR/{nav,pick,place}/best, DIR/flat/best);
+    """The learned methods' experts: hbc, flat-bc: hmer-train-bc outputs (DIR/{nav,pick,place}/deployed, DIR/flat/deployed; best/ where there is none);
     hmer, hrl, seq-hybrid: a step folder of hmer-finetune (DIR/step-N)."""
     checkpoints_of: dict[str, Path] = field(default_factory=dict)
     """Per-method folders overriding --checkpoints, to compare learned methods on the same scenarios:

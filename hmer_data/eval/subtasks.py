@@ -244,7 +244,7 @@ class SubtaskConfig:
     """Each expert alone on its sub-task resets: rule-based against BC, on the same seeds."""
 
     checkpoints: Path | None = None
-    """Folder of hmer-train-bc outputs, DIR/{nav,pick,place}/best (needed for method bc)."""
+    """Folder of hmer-train-bc outputs, DIR/{nav,pick,place}/deployed (needed for method bc)."""
     episodes: int = 50
     """Seeds per sub-task and method."""
     split: Literal["evaluation", "tuning"] = "evaluation"

@@ -1,4 +1,4 @@
-"""Rule-based navigation: pure pursuit along the planner's A* path, stop-and-wait, turn to the goal.
+"""Rule-based navigation: pure pursuit along the planner's A* path, waits for moving obstacles, turn to the goal.
 
 A function of the navigation record (``planner.pipeline.NavPipeline``) and nothing else: the path
 ahead and the goal in the truck's frame, the gaps to the moving obstacles (``obstacles``, from the
@@ -92,12 +92,13 @@ def nav_status(rec: dict[str, np.ndarray], c: NavConfig = NAV) -> SkillStatus:
     return SkillStatus()
 
 
-DRIVE, TURN_LEFT, TURN_RIGHT, CREEP_FORWARD, CREEP_BACK, ALIGN_LEFT, ALIGN_RIGHT = range(len(NAV_MANOEUVRES))
+DRIVE, TURN_LEFT, TURN_RIGHT, CREEP_FORWARD, CREEP_BACK, ALIGN_LEFT, ALIGN_RIGHT, WAIT = range(len(NAV_MANOEUVRES))
 TURNS = (TURN_LEFT, TURN_RIGHT)
 ALIGNS = (ALIGN_LEFT, ALIGN_RIGHT)
 _AHEAD_GAP, _SWEEP_GAP, _BEHIND_GAP = (index(OBSTACLE_NAMES, n) for n in OBSTACLE_NAMES)
 REVERSE_LOOK_M = 3.0  # backing up waits for moving obstacles this close behind the axle
 _MIN_ALIGN_RATE = 0.05  # [rad/s]
+_ENV = EnvConfig()
 
 
 def obstacle_gaps(pts: np.ndarray, env_cfg: EnvConfig, c: NavConfig = NAV) -> np.ndarray:
@@ -137,13 +138,45 @@ def previous_of(rec: dict[str, np.ndarray]) -> int:
     return int(np.argmax(rec[OBS_PREV_MANOEUVRE]))
 
 
-def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV) -> int:
+def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV, env_cfg: EnvConfig | None = None) -> int:
     """The manoeuvre for this record, given the previous one (the demonstrator's decision).
 
     Each switch has hysteresis, so a manoeuvre does not flip with centimetres of motion: a turn keeps
     its direction while the path point lies behind, and the truck leaves a manoeuvre on a threshold
     away from the one that started it. Within a manoeuvre the navigator's law is continuous.
+
+    A moving obstacle where the chosen motion would meet it makes the manoeuvre ``WAIT``: the stop is
+    a decision of its own, not a corner of the drive law. Inside one continuous law the stop is a
+    step from cruise speed to zero on a few rare frames, which a regression averages into a crawl
+    (BC's navigator drove on at 0.1-0.2 m/s with the obstacle 0.1 m ahead, where this law stops); as
+    a class the learner is trained on, class-balanced, it is as weighty as any other. A wait keeps no
+    memory of the motion it interrupted: after it the motion is chosen afresh, as after ``DRIVE``.
     """
+    chosen = _motion(DRIVE if prev == WAIT else prev, rec, c)
+    return WAIT if _waits(chosen, rec, env_cfg or _ENV, c) else chosen
+
+
+def _waits(chosen: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig) -> bool:
+    """Whether a moving obstacle stops the motion ``chosen`` here.
+
+    In the corridor it drives or creeps into, behind a creep back, or inside the circle an
+    on-the-spot turn or alignment sweeps.
+    """
+    if rec[OBS_PATH][_PATH_OK] < 0.5 and chosen not in ALIGNS:
+        return False  # no path: the law stands still for that, not for an obstacle
+    gaps = rec[OBS_OBSTACLES].astype(np.float64)
+    if chosen in ALIGNS:
+        return not at_goal(rec, c) and bool(gaps[_SWEEP_GAP] < c.sweep_radius)
+    if chosen in TURNS:
+        return bool(gaps[_SWEEP_GAP] < c.sweep_radius)
+    if chosen == CREEP_BACK:
+        return bool(gaps[_BEHIND_GAP] < REVERSE_LOOK_M)
+    v_now = 0.0 if chosen == CREEP_FORWARD else max(0.0, float(rec[OBS_STATE][_V]))
+    return _corridor_blocked(env_cfg, gaps, v_now, c)
+
+
+def _motion(prev: int, rec: dict[str, np.ndarray], c: NavConfig) -> int:
+    """The motion manoeuvre for this record (all but ``WAIT``), with hysteresis on ``prev``."""
     dist, err = goal_error(rec)
     path = rec[OBS_PATH].astype(np.float64)
     alpha = math.atan2(float(path[1]), float(path[0]))
@@ -167,21 +200,22 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV) -> int:
 
 def nav_decision(rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NAV) -> tuple[np.ndarray, int]:
     """The rule-based navigator's decision on one record: its manoeuvre, and that manoeuvre's action."""
-    mode = next_mode(previous_of(rec), rec, c)
+    mode = next_mode(previous_of(rec), rec, c, env_cfg)
     return nav_law(mode, rec, env_cfg, c), mode
 
 
 def nav_law(mode: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig = NAV) -> np.ndarray:
     """The action of manoeuvre ``mode`` on one record: continuous within the manoeuvre."""
     state = rec[OBS_STATE]
-    gaps = rec[OBS_OBSTACLES].astype(np.float64)
     dist, err = goal_error(rec)
     stop = motion.action(env_cfg)
+    if mode == WAIT:
+        return stop
     path = rec[OBS_PATH].astype(np.float64)
     lx, ly = float(path[0]), float(path[1])
     alpha = math.atan2(ly, lx)
     if mode in ALIGNS:
-        if at_goal(rec, c) or gaps[_SWEEP_GAP] < c.sweep_radius:
+        if at_goal(rec, c):
             return stop
         omega = _turn_towards(err, mode == ALIGN_LEFT, c.turn_rate)
         if abs(omega) < _MIN_ALIGN_RATE:  # a small floor, so that the last degree is turned out
@@ -194,29 +228,18 @@ def nav_law(mode: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavCon
     if path[_PATH_OK] < 0.5:
         return stop
     if mode == CREEP_BACK:
-        return _back_out(env_cfg, gaps)
+        return motion.action(env_cfg, v=-0.4)
     if mode == CREEP_FORWARD:
-        return stop if _corridor_blocked(env_cfg, gaps, 0.0, c) else motion.action(env_cfg, v=0.3)
+        return motion.action(env_cfg, v=0.3)
     if mode in TURNS:
-        if gaps[_SWEEP_GAP] < c.sweep_radius:
-            return stop
         # Through the angle still to turn this way (beyond 180 degrees once the point has passed behind).
         return motion.action(env_cfg, omega=_turn_towards(alpha, mode == TURN_LEFT, c.turn_rate))
     loaded = float(state[_LOAD]) > 50.0
     v_max = c.loaded_speed if loaded else c.cruise_speed
     # Slow down in proportion to the distance left, so the stop at the goal is no step a learner must time.
     v = min(v_max * max(0.2, 1.0 - abs(alpha) / math.radians(70)), c.stop_gain * dist + c.stop_speed)
-    if _corridor_blocked(env_cfg, gaps, max(0.0, float(state[_V])), c):
-        return stop
     omega = 2.0 * v * math.sin(alpha) / max(math.hypot(lx, ly), 0.3)
     return motion.action(env_cfg, v=v, omega=omega)
-
-
-def _back_out(env_cfg: EnvConfig, gaps: np.ndarray) -> np.ndarray:
-    """Straight back at 0.4 m/s, unless a moving obstacle is close behind."""
-    if gaps[_BEHIND_GAP] < REVERSE_LOOK_M:
-        return motion.action(env_cfg)
-    return motion.action(env_cfg, v=-0.4)
 
 
 def _corridor_blocked(env_cfg: EnvConfig, gaps: np.ndarray, v_now: float, c: NavConfig) -> bool:

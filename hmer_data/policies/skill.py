@@ -27,6 +27,7 @@ import numpy as np
 
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.keys import (
+    MANOEUVRES,
     NO_MANOEUVRE,
     OBS_PLACE_MEMORY,
     OBS_STATE,
@@ -64,18 +65,34 @@ class LearnedSkillConfig:
 
 
 def policy_dir(checkpoints: str | Path, kind: str) -> Path:
-    """Where a kind's policy lies under an ``--checkpoints`` folder: ``DIR/kind/best``, ``DIR/kind`` or ``DIR``."""
+    """Where a kind's policy lies under an ``--checkpoints`` folder.
+
+    ``DIR/kind/deployed`` (hmer-train-bc's choice), ``DIR/kind/best`` (older runs, hmer-dagger's
+    selections), ``DIR/kind`` or ``DIR``.
+    """
     root = Path(checkpoints)
-    for d in (root / kind / "best", root / kind, root / "best", root):
+    for d in (root / kind / "deployed", root / kind / "best", root / kind, root / "deployed", root / "best", root):
         if (d / "config.json").is_file() and (d / "model.safetensors").is_file():
             return d
-    raise FileNotFoundError(f"no saved {kind} policy under {root} (looked for {root / kind / 'best'}, {root / kind})")
+    raise FileNotFoundError(
+        f"no saved {kind} policy under {root} (looked for {root / kind / 'deployed'}, {root / kind / 'best'}, {root / kind})"
+    )
 
 
 def load_policy(checkpoints: str | Path, kind: str) -> ExpertPolicy:
     policy = ExpertPolicy.load(policy_dir(checkpoints, kind))
     if policy.kind != kind:
         raise ValueError(f"{policy_dir(checkpoints, kind)} holds a {policy.kind} policy, not {kind}")
+    # A checkpoint from data of another contract would fail deep in a forward pass, or worse, run
+    # on inputs it reads differently (a one-hot over other manoeuvres).
+    made_for = ({k: tuple(s) for k, s in policy.config["inputs"]}, list(policy.config.get("manoeuvres", [])))
+    expected = (dict(INPUTS[kind]), list(MANOEUVRES[Expert(kind)]) if kind != FLAT else [])
+    if made_for != expected:
+        raise ValueError(
+            f"{policy_dir(checkpoints, kind)} was trained on another record contract (manoeuvres {made_for[1]}, "
+            f"inputs {sorted(made_for[0])}); this version's {kind} expert has manoeuvres {expected[1]}: "
+            "train it again on a collection of this version"
+        )
     return policy
 
 

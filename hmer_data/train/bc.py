@@ -6,7 +6,7 @@ the training actions by k-means first) plus the
 class-weighted cross-entropy of its discrete ones (the lift's lower / hold / raise, the clamp's
 level) and, for nav and pick, of its manoeuvre (the dataset's ``manoeuvre`` column; each
 manoeuvre's action head learns on the frames where the demonstrator chose that manoeuvre). Adam,
-lr 1e-3, 50 epochs by default. Validation frames come from held-out source
+lr 1e-3 with a cosine decay, 50 epochs by default. Validation frames come from held-out source
 trajectories, so no frame of a validation trajectory is ever trained on. The policy is judged by the
 error of its mode on the validation frames: the continuous actions' MSE against the best constant
 predictor (the training actions' mean), since the NLL alone rewards a shrinking std as much as a
@@ -17,7 +17,8 @@ previous-manoeuvre input scores high overall and low there (the copycat failure 
 inputs). The mode's error is that of the manoeuvre the policy predicts, as it would act. Only the actions the expert owns are cloned (``policy.OWNED_ACTIONS``: the
 Navigation expert drives v and omega; the lift and clamp hold).
 
-Writes to ``OUT``: ``best/`` (lowest ``val_score``) and ``last/`` checkpoints,
+Writes to ``OUT``: ``best/`` (lowest ``val_score``) and ``last/`` checkpoints, ``deployed/`` (a
+copy of the one ``--deploy`` names, last by default: what ``--checkpoints`` loaders use),
 ``metrics.csv`` (one row per epoch), ``curves.png``, ``config.json`` (the resolved config, the data
 and provenance) and ``summary.json``; after every epoch ``resume.pt`` (weights, optimiser, random
 state, the rows so far), from which ``--resume`` continues exactly as an uninterrupted run would.
@@ -29,6 +30,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -59,10 +61,16 @@ class BCConfig:
     """Output folder; refused if it exists and is not empty, unless --force."""
     epochs: int = 50
     lr: float = 1e-3
-    lr_schedule: Literal["constant", "cosine"] = "constant"
+    lr_schedule: Literal["constant", "cosine"] = "cosine"
     """``cosine`` decays the learning rate from --lr to 0 over --epochs (set at each epoch's start),
-    so the last epochs settle instead of jittering at the full rate: what a few epochs of continued
-    training on a grown dataset (hmer-dagger's rounds) need to end near a minimum."""
+    so the last epochs settle instead of jittering at the full rate, and the last epoch is a
+    checkpoint worth deploying (--deploy last); ``constant`` keeps --lr throughout."""
+    deploy: Literal["last", "val"] = "last"
+    """Which checkpoint the loaders use (``deployed/``): ``last``, the final epoch, or ``val``, the
+    epoch of lowest validation score (``best/``). Fixed before training, never chosen on results. The
+    validation error of one-step predictions does not rank closed-loop policies: on a second
+    collection of 100 demonstrations the navigator of lowest ``val_score`` was epoch 2 of 50, and its
+    HBC ran at 15% on tuning scenarios where the last epoch's reached 77% (docs/results.md)."""
     batch_size: int = 256
     val_fraction: float = 0.1
     """Share of source trajectories held out for validation."""
@@ -113,6 +121,18 @@ class BCConfig:
             raise BCDataError("--val-fraction must be in [0, 1)")
         if self.other_previous_share < 0:
             raise BCDataError("--other-previous-share must be >= 0")
+
+
+DEPLOYED = "deployed"  # the checkpoint loaders use (policies.skill.policy_dir): a copy of last/ or best/
+
+
+def _publish(src: Path, dst: Path) -> None:
+    """Copy the checkpoint ``src`` to ``dst`` whole or not at all (a copy beside it, then a rename)."""
+    tmp = dst.with_name(dst.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    shutil.rmtree(dst, ignore_errors=True)
+    tmp.rename(dst)
 
 
 def _weights(k: np.ndarray, n_classes: int, power: float) -> torch.Tensor:
@@ -258,7 +278,7 @@ def plot_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 
 
 # Settings a resumed run may change: they do not alter what it computes.
-RESUMABLE_CHANGES = ("epochs", "resume", "force", "progress", "threads", "device", "image_cache_gb")
+RESUMABLE_CHANGES = ("epochs", "resume", "force", "progress", "threads", "device", "image_cache_gb", "deploy")
 RESUME_FILE = "resume.pt"
 
 
@@ -432,6 +452,8 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     policy.save(out / "last", prov | {"epoch": cfg.epochs, "metrics": rows[-1]})
     plot_curves(rows, out / "curves.png", f"BC {cfg.expert}: {len(train_idx)} train / {len(val_idx)} val frames")
     best_row = min(rows, key=lambda r: r.get("val_score", r["train_mse"]))
+    deployed_row = rows[-1] if cfg.deploy == "last" else best_row
+    _publish(out / ("last" if cfg.deploy == "last" else "best"), out / DEPLOYED)
     summary = {
         "expert": cfg.expert,
         "epochs": cfg.epochs,
@@ -441,6 +463,9 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
         "best_epoch": best_row["epoch"],
         "best": best_row,
         "last": rows[-1],
+        "deploy": cfg.deploy,
+        "deployed_epoch": deployed_row["epoch"],
+        "deployed": deployed_row,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     return summary

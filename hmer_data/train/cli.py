@@ -32,11 +32,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; checkpoints saved so far are kept", file=sys.stderr)
         return 130
-    b = s["best"]
+    b = s["deployed"]
     print(
         f"{PROG}: {s['expert']} on {s['train_frames']} train / {s['val_frames']} val frames, {s['epochs']} epochs in {s['train_s']:.0f} s; "
-        f"best epoch {s['best_epoch']}: val action MSE {b.get('val_mse', float('nan')):.4f} "
-        f"(constant predictor {b.get('val_mse_const', float('nan')):.4f}) -> {cfg.out}/best"
+        f"deployed epoch {s['deployed_epoch']} ({s['deploy']}; lowest val_score at epoch {s['best_epoch']}): val action MSE {b.get('val_mse', float('nan')):.4f} "
+        f"(constant predictor {b.get('val_mse_const', float('nan')):.4f}) -> {cfg.out}/deployed"
     )
     return 0
 
