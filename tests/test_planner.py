@@ -501,6 +501,17 @@ def test_the_navigators_wait_lasts_while_the_obstacle_is_there_and_then_the_moti
         assert nav.next_mode(prev, rec, env_cfg=cfg) == nav.next_mode(nav.DRIVE, _nav_record(deg, nav.DRIVE), env_cfg=cfg) != nav.WAIT
     # Between the turn thresholds the interrupted turn is not resumed: the motion is chosen afresh.
     assert nav.next_mode(nav.WAIT, _nav_record(25.0, nav.WAIT)) == nav.DRIVE
+    # A wait has hysteresis: a gap a little wider than the one that stops a drive does not end it;
+    # one wider by the release margin does (at rest, so the braking distance is nothing).
+    for gap, after_drive, after_wait in (
+        (nav.NAV.stop_margin - 0.05, nav.WAIT, nav.WAIT),
+        (nav.NAV.stop_margin + 0.5 * nav.NAV.wait_release_m, nav.DRIVE, nav.WAIT),
+        (nav.NAV.stop_margin + 1.5 * nav.NAV.wait_release_m, nav.DRIVE, nav.DRIVE),
+    ):
+        for prev, expected in ((nav.DRIVE, after_drive), (nav.WAIT, after_wait)):
+            rec = _nav_record(0.0, prev)
+            rec[OBS_OBSTACLES_KEY][0] = gap
+            assert nav.next_mode(prev, rec, env_cfg=cfg) == expected, (gap, prev)
     # An obstacle behind stops a creep back only; at the goal, at rest, the alignment is done, not waiting.
     rec = _nav_record(90.0, nav.CREEP_BACK, room=1.5)
     rec[OBS_CLEARANCE_KEY][:] = (1.5, 1.0, 2.0)  # more room behind than ahead: it backs out

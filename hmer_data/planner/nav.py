@@ -67,6 +67,7 @@ class NavConfig:
     align_gain: float = 0.8  # [1/s] while aligning, speed along the heading per metre the goal lies ahead or behind
     align_speed: float = 0.1  # [m/s] and at most this
     stop_margin: float = 0.8  # beyond the braking distance [m]
+    wait_release_m: float = 0.5  # a wait ends once each gap it reads is this much wider than what started it [m]
 
 
 NAV = NavConfig()
@@ -149,22 +150,27 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV, env_cfg
     a decision of its own, not a corner of the drive law. Inside one continuous law the stop is a
     step from cruise speed to zero on a few rare frames, which a regression averages into a crawl
     (BC's navigator drove on at 0.1-0.2 m/s with the obstacle 0.1 m ahead, where this law stops); as
-    a class the learner is trained on, class-balanced, it is as weighty as any other. A wait keeps no
-    memory of the motion it interrupted: after it the motion is chosen afresh, as after ``DRIVE``.
+    a class the learner is trained on, class-balanced, it is as weighty as any other. A wait ends
+    only once the gap it reads is ``wait_release_m`` wider than the one that started it: without
+    that margin the stop's threshold, which grows with speed, let the truck go as it slowed and stop
+    as it sped up, so most waits of the demonstrations lasted one frame, and a learner's head,
+    trained on those alternations, alternated beside obstacles (docs/results.md, v6). A wait keeps
+    no memory of the motion it interrupted: after it the motion is chosen afresh, as after ``DRIVE``.
     """
     chosen = _motion(DRIVE if prev == WAIT else prev, rec, c)
-    return WAIT if _waits(chosen, rec, env_cfg or _ENV, c) else chosen
+    release = c.wait_release_m if prev == WAIT else 0.0
+    return WAIT if _waits(chosen, rec, env_cfg or _ENV, c, release) else chosen
 
 
-def _waits(chosen: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig) -> bool:
-    """Whether a moving obstacle stops the motion ``chosen`` here.
+def _waits(chosen: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavConfig, release: float = 0.0) -> bool:
+    """Whether a moving obstacle stops the motion ``chosen`` here (each gap ``release`` wider while waiting).
 
     In the corridor it drives or creeps into, behind a creep back, or inside the circle an
     on-the-spot turn or alignment sweeps.
     """
     if rec[OBS_PATH][_PATH_OK] < 0.5 and chosen not in ALIGNS:
         return False  # no path: the law stands still for that, not for an obstacle
-    gaps = rec[OBS_OBSTACLES].astype(np.float64)
+    gaps = rec[OBS_OBSTACLES].astype(np.float64) - release
     if chosen in ALIGNS:
         return not at_goal(rec, c) and bool(gaps[_SWEEP_GAP] < c.sweep_radius)
     if chosen in TURNS:
