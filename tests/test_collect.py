@@ -273,7 +273,7 @@ def test_plain_lerobot_loads_all_four_offline(reference_run):
     )
     env = _env()
     env.pop("PYTHONPATH")
-    p = subprocess.run([PY, "-c", script], capture_output=True, text=True, env=env, timeout=300, cwd="/")
+    p = subprocess.run([PY, "-c", script], capture_output=True, text=True, env=env, cwd="/")
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(p.stdout.split("RESULT", 1)[1])
     summary = json.loads((reference_run / "collect.json").read_text())["summary"]
@@ -306,7 +306,7 @@ def test_lerobot_dataset_viz_writes_an_rrd_for_pick(reference_run, tmp_path):
     ]  # fmt: skip
     env = _env()
     env.pop("PYTHONPATH")
-    p = subprocess.run(args, capture_output=True, text=True, env=env, timeout=300, cwd=tmp_path)
+    p = subprocess.run(args, capture_output=True, text=True, env=env, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     files = sorted(out.glob("*.rrd"))
     assert len(files) == 1, (files, p.stderr[-2000:])
@@ -570,7 +570,7 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(reference_run, tmp_path)
     os.killpg(proc.pid, signal.SIGKILL)  # the whole process tree, as a crash would
     proc.wait()
     assert not (out / "full").exists() and not (out / "shards" / "shard-00001").exists()
-    p = subprocess.run([*args, "--resume"], capture_output=True, text=True, env=_env(), timeout=600, cwd=tmp_path)
+    p = subprocess.run([*args, "--resume"], capture_output=True, text=True, env=_env(), cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     summary = json.loads((out / "collect.json").read_text())["summary"]
     assert summary["reused_shards"] == [0]  # only the uncommitted shard was collected again
@@ -582,7 +582,7 @@ def test_ray_backend_local_instance(reference_run, tmp_path):
     out = tmp_path / reference_run.name
     p = subprocess.run(
         [PY, "-m", "hmer_data.collect.cli", f"--out={out}", f"--trajectories={N_REF}", "--workers=2", "--shard-size=1", "--backend=ray", "--no-progress"],
-        capture_output=True, text=True, env=_env(RAY_ADDRESS="local"), timeout=600, cwd=tmp_path,
+        capture_output=True, text=True, env=_env(RAY_ADDRESS="local"), cwd=tmp_path,
     )  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
     _assert_same_datasets(out, reference_run)

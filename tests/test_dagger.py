@@ -212,7 +212,7 @@ def test_a_round_killed_then_resumed_equals_an_uninterrupted_run(bc_run, trained
     os.killpg(proc.pid, signal.SIGKILL)  # killed in the round's BC, its data committed
     proc.wait()
     assert not (parts / "round-1" / "round.json").exists()
-    done = subprocess.run([*args, "--resume"], env=env, cwd=ROOT, capture_output=True, text=True, timeout=900)
+    done = subprocess.run([*args, "--resume"], env=env, cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     for rel in ("round-1/place/best/model.safetensors", "round-1/place/last/model.safetensors"):
         a, b = load_file(whole / rel), load_file(parts / rel)

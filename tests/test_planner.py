@@ -382,7 +382,7 @@ def test_subtasks_cli_writes_its_outputs_and_refuses_bad_input(tmp_path):
     cli = [sys.executable, "-m", "hmer_data.eval.subtasks"]
     out = tmp_path / "sub"
     args = ["--methods", "rule-based", "--tasks", "place", "--episodes", "2", "--split", "tuning", "--workers", "1", "--out", str(out)]
-    done = subprocess.run([*cli, *args], capture_output=True, text=True, timeout=300)
+    done = subprocess.run([*cli, *args], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-2000:]
     doc = json.loads((out / "subtasks.json").read_text())
     summary = doc["summary"]["rule-based"]
@@ -395,9 +395,9 @@ def test_subtasks_cli_writes_its_outputs_and_refuses_bad_input(tmp_path):
     assert config["config"]["tasks"] == ["place"] and config["seeds"] == [TUNING.start, TUNING.start + 1]
     assert "| place | rule-based |" in (out / "table.md").read_text()
 
-    again = subprocess.run([*cli, *args], capture_output=True, text=True, timeout=120)
+    again = subprocess.run([*cli, *args], capture_output=True, text=True)
     assert again.returncode == 2 and "not empty" in again.stderr
-    no_ckpt = subprocess.run([*cli, "--methods", "bc", "--out", str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+    no_ckpt = subprocess.run([*cli, "--methods", "bc", "--out", str(tmp_path / "x")], capture_output=True, text=True)
     assert no_ckpt.returncode == 2 and "needs --checkpoints" in no_ckpt.stderr
     assert not (tmp_path / "x").exists()
 

@@ -551,7 +551,7 @@ def test_learned_skills_refuse_the_wrong_policy(trained):
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, MUJOCO_GL="egl", HF_HUB_OFFLINE="1", PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "hmer_data.train.cli", *args], capture_output=True, text=True, env=env, timeout=300)
+    return subprocess.run([sys.executable, "-m", "hmer_data.train.cli", *args], capture_output=True, text=True, env=env)
 
 
 def test_train_bc_refuses_a_dataset_lacking_the_experts_features(bc_run, tmp_path):

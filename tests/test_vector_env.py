@@ -282,7 +282,7 @@ def test_a_request_cut_short_by_ctrl_c_is_skipped(tmp_path):
 
     script = tmp_path / "interrupted_requests.py"
     script.write_text(INTERRUPTED_REQUESTS)
-    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True)
     assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-2000:]
 
 

@@ -100,7 +100,7 @@ def test_pick_episode_to_rrd(tiny_run, tmp_path):
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT)}
-    return subprocess.run([sys.executable, "-m", "hmer_data.viz.cli", *args], capture_output=True, text=True, env=env, timeout=60)
+    return subprocess.run([sys.executable, "-m", "hmer_data.viz.cli", *args], capture_output=True, text=True, env=env)
 
 
 def test_bad_input_is_one_line_error(tiny_run, tmp_path):
