@@ -171,3 +171,28 @@ def test_frames_with_another_previous_manoeuvre_carry_the_demonstrators_labels(b
     assert grown.added["manoeuvre_label_changed"] >= changed and (grown.copy_of[:n] == -1).all()
     same, _ = with_other_previous(data, train_idx, 0.0, seed=0)
     assert same is data
+
+
+def test_the_change_weight_scales_the_manoeuvre_loss_on_change_frames_only():
+    """Keyframe weighting: on frames whose manoeuvre is the previous one the loss does not depend on
+    --change-weight; where every frame changes, the loss grows linearly with it (the manoeuvre's
+    cross-entropy, and nothing else, is scaled)."""
+    from hmer_data.keys import ACTION
+    from hmer_data.train.bc import bc_loss
+
+    torch.manual_seed(0)
+    policy = ExpertPolicy(policy_config("nav"))
+    n, m = 16, len(MANOEUVRES[Expert.NAV])
+    batch = {k: torch.randn(n, *s) for k, s in INPUTS["nav"].items()}
+    batch[ACTION] = torch.rand(n, 4) * 2 - 1
+    k = torch.randint(0, m, (n,))
+    batch[MANOEUVRE] = k
+    weights = [torch.ones(len(v)) for _, v in policy.discrete]
+    with torch.no_grad():
+        batch[OBS_PREV_MANOEUVRE] = torch.nn.functional.one_hot(k, m).float()  # no frame changes
+        same = [float(bc_loss(policy, batch, weights, change_weight=c)[0]) for c in (1.0, 5.0)]
+        assert same[0] == same[1]
+        batch[OBS_PREV_MANOEUVRE] = torch.nn.functional.one_hot((k + 1) % m, m).float()  # every frame changes
+        loss = [float(bc_loss(policy, batch, weights, change_weight=c)[0]) for c in (1.0, 2.0, 3.0)]
+    assert loss[1] > loss[0]
+    assert loss[2] - loss[0] == pytest.approx(2 * (loss[1] - loss[0]), rel=1e-4)

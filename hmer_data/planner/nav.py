@@ -149,7 +149,7 @@ def next_mode(prev: int, rec: dict[str, np.ndarray], c: NavConfig = NAV, env_cfg
     A moving obstacle where the chosen motion would meet it makes the manoeuvre ``WAIT``: the stop is
     a decision of its own, not a corner of the drive law. Inside one continuous law the stop is a
     step from cruise speed to zero on a few rare frames, which a regression averages into a crawl
-    (BC's navigator drove on at 0.1-0.2 m/s with the obstacle 0.1 m ahead, where this law stops); as
+    (BC's navigator commanded 0.2-0.4 m/s with the obstacle 0.1 m ahead, where this law stops); as
     a class the learner is trained on, class-balanced, it is as weighty as any other. A wait ends
     only once the gap it reads is ``wait_release_m`` wider than the one that started it: without
     that margin the stop's threshold, which grows with speed, let the truck go as it slowed and stop

@@ -90,6 +90,11 @@ class BCConfig:
     """Nav and pick: add this share of the training frames again with another previous manoeuvre,
     labelled by the demonstrator (``train.augment``), so that the manoeuvre head cannot score by
     copying its previous-manoeuvre input. 0 adds none; validation frames are never copied."""
+    change_weight: float = 1.0
+    """Nav and pick: weight of the manoeuvre's cross-entropy on the frames where the demonstrated
+    manoeuvre differs from the previous one, relative to the others (keyframe weighting, against the
+    copycat pull of the previous-manoeuvre input: the onset of a wait is a few hundred of 45,000
+    frames). 1 weighs every frame alike."""
     include_recovery: bool | None = None
     """Also learn the planner's recovery motions (default: only for flat, which has no planner)."""
     max_trajectories: int | None = None
@@ -119,6 +124,8 @@ class BCConfig:
             raise BCDataError("--epochs, --batch-size and --lr must be positive")
         if not 0.0 <= self.val_fraction < 1.0:
             raise BCDataError("--val-fraction must be in [0, 1)")
+        if self.change_weight <= 0:
+            raise BCDataError("--change-weight must be > 0")
         if self.other_previous_share < 0:
             raise BCDataError("--other-previous-share must be >= 0")
 
@@ -163,12 +170,17 @@ def manoeuvre_weights(policy: ExpertPolicy, manoeuvres: np.ndarray | None, power
 
 
 def bc_loss(
-    policy: ExpertPolicy, batch: dict[str, torch.Tensor], weights: list[torch.Tensor], manoeuvre_w: torch.Tensor | None = None
+    policy: ExpertPolicy,
+    batch: dict[str, torch.Tensor],
+    weights: list[torch.Tensor],
+    manoeuvre_w: torch.Tensor | None = None,
+    change_weight: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The BC loss of a batch and the mode's MSE.
 
     Gaussian NLL of the continuous actions plus the weighted cross-entropy of the discrete ones and
-    of the manoeuvre; the action heads are fitted under the demonstrated manoeuvre.
+    of the manoeuvre (``change_weight`` times more where the manoeuvre changes from the previous
+    one); the action heads are fitted under the demonstrated manoeuvre.
     """
     dist, _ = policy.distribution(batch)
     a, k_man = batch[ACTION], batch.get(MANOEUVRE)
@@ -179,6 +191,9 @@ def bc_loss(
     if man is not None:
         k = k_man.long().reshape(-1)
         w = manoeuvre_w.to(man.device)[k] if manoeuvre_w is not None else torch.ones_like(man)
+        if change_weight != 1.0:
+            changed = batch[OBS_PREV_MANOEUVRE].argmax(-1).reshape(-1) != k
+            w = torch.where(changed, w * change_weight, w)
         loss = loss - (w * man).mean()
     mse = ((dist.cont_mode(k_man).detach() - policy.continuous_part(a)) ** 2).mean() if policy.continuous else torch.zeros(())
     return loss, mse
@@ -406,7 +421,7 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
             n = 0
             for b in batches(data, train_idx, cfg.batch_size, rng):
                 b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
-                loss, mse = bc_loss(policy, b, weights, manoeuvre_w)
+                loss, mse = bc_loss(policy, b, weights, manoeuvre_w, cfg.change_weight)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
