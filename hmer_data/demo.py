@@ -8,8 +8,9 @@ planner) evaluated on the same seeded scenarios -> Table II rows, placement CDF,
 under ``reports/demo/`` and overwrites nothing.
 
 The BC experts of the demo learn from a handful of demonstrations for a few epochs: expect HBC
-to fail most scenarios here; the point is the pipeline, the numbers come from large runs
-(docs/results.md).
+to fail most scenarios here; the point is the pipeline. So the demo also evaluates the experts that
+ship with the repository (``pretrained/``; their card says what they learned from and what they
+score) on the same scenarios: a learned result that works, beside the pipeline that makes one.
 """
 
 from __future__ import annotations
@@ -47,6 +48,9 @@ class DemoConfig:
     """Processes for the collection and the evaluation."""
     bc_epochs: dict[str, int] = field(default_factory=lambda: {"nav": 10, "pick": 8, "place": 100})
     """BC epochs per expert (hmer-train-bc's default is 50; the demo's datasets are small)."""
+    pretrained: Path | None = Path("pretrained")
+    """Shipped experts (the repository's ``pretrained/``, from its root) evaluated as HBC beside the
+    demo's own; skipped when the folder is absent or this is None."""
 
 
 def run(cfg: DemoConfig) -> Path:
@@ -76,24 +80,39 @@ def run(cfg: DemoConfig) -> Path:
     run_eval(
         EvalConfig(method=methods, episodes=cfg.episodes, out=run_dir / "eval", workers=cfg.workers, checkpoints=run_dir / "checkpoints")
     )
+    if cfg.pretrained is not None and cfg.pretrained.is_dir():
+        logger.info("[4/6] evaluating the shipped experts (%s) as HBC on the same scenarios", cfg.pretrained)
+        run_eval(
+            EvalConfig(
+                method=["hbc"], episodes=cfg.episodes, out=run_dir / "eval-pretrained", workers=cfg.workers, checkpoints=cfg.pretrained
+            )
+        )
+    else:
+        logger.info("[4/6] no shipped experts at %s: skipped", cfg.pretrained)
     logger.info("[5/6] replaying trajectory 0 of the full dataset to Rerun")
     rrd = replay(datasets / "full", episode=0, save=run_dir / "replay_full_episode0.rrd", spawn=False)
     logger.info("[6/6] writing the report")
-    report = write_report(run_dir, bc, rrd)
+    report = write_report(run_dir, bc, rrd, cfg.pretrained)
     print(f"\nDemo done. Report: {report}")
     print(f"Pictures: {', '.join(str(p) for p in pics.values())}")
     print(f"Datasets (LeRobot v3.0): {datasets}/{{nav,pick,place,full}}")
     print(f"BC checkpoints: {run_dir / 'checkpoints'}/{{nav,pick,place}}/deployed (curves.png, metrics.csv beside them)")
     print(f"Evaluation: {run_dir / 'eval'}/table.md, metrics.json, placement_cdf.png")
+    if (run_dir / "eval-pretrained").is_dir():
+        print(f"Shipped experts ({cfg.pretrained}): {run_dir / 'eval-pretrained'}/table.md")
     print(f"Rerun recording: {rrd} (open with: rerun {rrd})")
     return run_dir
 
 
-def write_report(run_dir: Path, bc: dict[str, dict], rrd: Path) -> Path:
+def write_report(run_dir: Path, bc: dict[str, dict], rrd: Path, pretrained: Path | None = None) -> Path:
     """``report.md``: the evaluation table, the BC summaries and links to every picture."""
     lines = [f"# hmer-demo report ({run_dir.name})", "", "## Evaluation", ""]
     lines += (run_dir / "eval" / "table.md").read_text().splitlines()
-    lines += ["", "![placement error CDF](eval/placement_cdf.png)", "", "## Behavioural cloning", ""]
+    lines += ["", "![placement error CDF](eval/placement_cdf.png)", ""]
+    if (run_dir / "eval-pretrained" / "table.md").is_file():
+        lines += ["## The shipped experts (HBC, same scenarios)", "", f"`{pretrained}`: see its README.md.", ""]
+        lines += (run_dir / "eval-pretrained" / "table.md").read_text().splitlines() + [""]
+    lines += ["## Behavioural cloning", ""]
     lines += [
         "| expert | train / val frames | epochs | s | deployed epoch | val action MSE | constant predictor | manoeuvre balanced accuracy (where it changes) |",
         "|---|---|---|---|---|---|---|---|",

@@ -173,6 +173,19 @@ def test_frames_with_another_previous_manoeuvre_carry_the_demonstrators_labels(b
     assert same is data
 
 
+@pytest.mark.parametrize("kind", ["nav", "pick", "place"])
+def test_copies_and_change_weight_default_to_the_kinds_and_explicit_values_are_kept(bc_run, kind, tmp_path):
+    """The resolved values are what the saved config records; ``--other-previous-share 0 --change-weight 1`` stay so."""
+    from hmer_data.train.augment import OTHER_PREVIOUS_SHARE
+    from hmer_data.train.bc import CHANGE_WEIGHT, BCConfig
+
+    default = BCConfig(dataset=bc_run, expert=kind, out=tmp_path / "a")
+    assert default.other_previous_share == OTHER_PREVIOUS_SHARE.get(kind, 0.0)
+    assert default.change_weight == CHANGE_WEIGHT.get(kind, 1.0)
+    plain = BCConfig(dataset=bc_run, expert=kind, out=tmp_path / "b", other_previous_share=0.0, change_weight=1.0)
+    assert (plain.other_previous_share, plain.change_weight) == (0.0, 1.0)
+
+
 def test_the_change_weight_scales_the_manoeuvre_loss_on_change_frames_only():
     """Keyframe weighting: on frames whose manoeuvre is the previous one the loss does not depend on
     --change-weight; where every frame changes, the loss grows linearly with it (the manoeuvre's

@@ -81,6 +81,10 @@ class DaggerConfig:
     """hmer-train-bc's --lr-schedule for each round: ``cosine`` ends every round's few epochs at a
     small rate, so a round's expert (its last epoch, hmer-train-bc's --deploy) is not caught
     mid-jitter (see docs/results.md, DAgger)."""
+    other_previous_share: float | None = None
+    """hmer-train-bc's --other-previous-share for each round (default: the kind's)."""
+    change_weight: float | None = None
+    """hmer-train-bc's --change-weight for each round (default: the kind's)."""
     max_trajectories: int | None = None
     """Use only the first N trajectories of each --dataset (e.g. 100 demonstrations)."""
     eval_episodes: int = 20
@@ -292,6 +296,8 @@ def _train_round(cfg: DaggerConfig, k: int, prev: Path, prov: dict[str, Any]) ->
             lr=cfg.lr,
             lr_schedule=cfg.lr_schedule,
             init=policy_dir(prev, e),
+            other_previous_share=cfg.other_previous_share,
+            change_weight=cfg.change_weight,
             max_trajectories=cfg.max_trajectories,
             seed=cfg.seed,
             threads=cfg.threads,
@@ -379,7 +385,13 @@ def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
         if not state_file.is_file():
             raise DaggerError(f"--resume: {out} holds no {STATE_FILE} of an hmer-dagger run")
         before = json.loads(state_file.read_text())["config"]
-        diff = changed_settings(before, cfg, ("rounds", "resume", "force", "progress", "workers", "threads", "device"))
+        # Runs from before these options trained every round without copies, every frame weighed alike.
+        diff = changed_settings(
+            before,
+            cfg,
+            ("rounds", "resume", "force", "progress", "workers", "threads", "device"),
+            predates={"other_previous_share": 0.0, "change_weight": 1.0},
+        )
         if diff:
             raise DaggerError(f"--resume with settings that differ from the run in {out}: {', '.join(diff)}")
     else:

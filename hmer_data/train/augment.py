@@ -24,6 +24,14 @@ from hmer_data.train.data import BCData
 
 _NOT_READ = (OBS_IMAGE_FRONT, OBS_LIDAR, OBS_LIDAR_DYNAMIC)  # what no decision rule reads (the copies share them)
 
+# hmer-train-bc's default share per kind. The navigator's: a learned navigator cloned without copies
+# began a wait about 1 m past the demonstrator's stop distance, because the only frames with
+# "drive" before and "wait" to do are the few hundred onsets, one a wait; the copies fill that
+# region with exact labels (the boundary moved to about 0.4 m past; HBC on 100 tuning scenarios 84%
+# against 79%, the rule fixed before either figure; docs/results.md, v8). The picker's copies cost
+# it its pick (timeouts in 52 of 100 tuning scenarios, v5), so it has none.
+OTHER_PREVIOUS_SHARE = {"nav": 0.5, "pick": 0.0}
+
 
 def with_other_previous(data: BCData, train_idx: np.ndarray, share: float, seed: int) -> tuple[BCData, np.ndarray]:
     """``data`` with relabelled copies of ``share`` of ``train_idx`` appended, and the grown training indices.

@@ -44,8 +44,14 @@ from hmer_data.policies.bins import kmeans
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
-from hmer_data.train.augment import with_other_previous
+from hmer_data.train.augment import OTHER_PREVIOUS_SHARE, with_other_previous
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
+
+# hmer-train-bc's default change weight per kind. The navigator's (with its other-previous copies):
+# its waits began about 0.2 m past the demonstrator's stop distance instead of 0.4 m, and HBC on 100
+# tuning scenarios rose from 84% to 88%, the rule (1 or 10) fixed before either figure
+# (docs/results.md, v8). The picker's is not measured.
+CHANGE_WEIGHT = {"nav": 10.0, "pick": 1.0}
 
 
 @dataclass
@@ -86,15 +92,16 @@ class BCConfig:
     init: Path | None = None
     """Start from this saved policy (its weights, normalisation and action bins) instead of a fresh one:
     hmer-dagger continues each round's experts from the previous round's."""
-    other_previous_share: float = 0.0
+    other_previous_share: float | None = None
     """Nav and pick: add this share of the training frames again with another previous manoeuvre,
     labelled by the demonstrator (``train.augment``), so that the manoeuvre head cannot score by
-    copying its previous-manoeuvre input. 0 adds none; validation frames are never copied."""
-    change_weight: float = 1.0
+    copying its previous-manoeuvre input. 0 adds none; validation frames are never copied. Default:
+    the kind's (``train.augment.OTHER_PREVIOUS_SHARE``: nav 0.5, the others 0)."""
+    change_weight: float | None = None
     """Nav and pick: weight of the manoeuvre's cross-entropy on the frames where the demonstrated
     manoeuvre differs from the previous one, relative to the others (keyframe weighting, against the
     copycat pull of the previous-manoeuvre input: the onset of a wait is a few hundred of 45,000
-    frames). 1 weighs every frame alike."""
+    frames). 1 weighs every frame alike. Default: the kind's (``CHANGE_WEIGHT``: nav 10, the others 1)."""
     include_recovery: bool | None = None
     """Also learn the planner's recovery motions (default: only for flat, which has no planner)."""
     max_trajectories: int | None = None
@@ -124,8 +131,12 @@ class BCConfig:
             raise BCDataError("--epochs, --batch-size and --lr must be positive")
         if not 0.0 <= self.val_fraction < 1.0:
             raise BCDataError("--val-fraction must be in [0, 1)")
+        if self.change_weight is None:
+            self.change_weight = CHANGE_WEIGHT.get(self.expert, 1.0)
         if self.change_weight <= 0:
             raise BCDataError("--change-weight must be > 0")
+        if self.other_previous_share is None:
+            self.other_previous_share = OTHER_PREVIOUS_SHARE.get(self.expert, 0.0)
         if self.other_previous_share < 0:
             raise BCDataError("--other-previous-share must be >= 0")
 
