@@ -90,6 +90,13 @@ COMMANDS: tuple[Command, ...] = (
         "each expert alone on its sub-task resets",
     ),
     Command(
+        "python -m hmer_data.eval.pair",
+        "hmer_data.eval.pair",
+        "PairConfig",
+        "hmer_data.eval.pair",
+        "two evaluations of the same scenarios, paired (exact McNemar)",
+    ),
+    Command(
         "python -m hmer_data.dagger.curve",
         "hmer_data.dagger.curve",
         "CurveConfig",

@@ -1,0 +1,85 @@
+"""``python -m hmer_data.eval.pair A B``: two evaluations of the same scenarios, paired.
+
+Each of ``A`` and ``B`` is an ``episodes_<method>.jsonl`` that hmer-eval wrote (or its folder, when
+it holds one such file). Prints the scenarios both ran, the successes of each, those only one of
+them succeeded in, and the two-sided exact McNemar p-value: the paired figures of docs/results.md.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from hmer_data.eval.stats import mcnemar_exact
+
+
+@dataclass
+class PairConfig:
+    """Two evaluations of the same scenarios, paired by seed (exact McNemar on success)."""
+
+    a: tyro.conf.Positional[Path]
+    """An hmer-eval ``episodes_<method>.jsonl``, or a folder holding exactly one."""
+    b: tyro.conf.Positional[Path]
+    """The same for the other evaluation."""
+
+
+def episodes_file(path: Path) -> Path:
+    if path.is_dir():
+        found = sorted(path.glob("episodes_*.jsonl"))
+        if len(found) != 1:
+            raise ValueError(f"{path} holds {len(found)} episodes_*.jsonl files; name one")
+        return found[0]
+    if not path.is_file():
+        raise ValueError(f"{path}: no such file or folder")
+    return path
+
+
+def successes(path: Path) -> dict[int, bool]:
+    """Seed -> success of every episode in one ``episodes_*.jsonl``."""
+    out: dict[int, bool] = {}
+    for n, line in enumerate(episodes_file(path).read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                e = json.loads(line)
+                out[int(e["seed"])] = bool(e["success"])
+            except (ValueError, KeyError, TypeError):
+                raise ValueError(f"{path}: line {n} is not an episode record with a seed and a success") from None
+    return out
+
+
+def pair(a: dict[int, bool], b: dict[int, bool]) -> dict[str, float | int]:
+    common = sorted(set(a) & set(b))
+    only_a = sum(a[s] and not b[s] for s in common)
+    only_b = sum(b[s] and not a[s] for s in common)
+    return {
+        "scenarios": len(common),
+        "a_successes": sum(a[s] for s in common),
+        "b_successes": sum(b[s] for s in common),
+        "only_a": only_a,
+        "only_b": only_b,
+        "p": mcnemar_exact(only_a, only_b),
+    }
+
+
+def main() -> None:
+    cfg = tyro.cli(PairConfig)
+    try:
+        r = pair(successes(cfg.a), successes(cfg.b))
+    except ValueError as e:
+        print(f"hmer_data.eval.pair: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    if r["scenarios"] == 0:
+        print("hmer_data.eval.pair: error: the two evaluations share no scenario", file=sys.stderr)
+        sys.exit(2)
+    print(
+        f"{r['scenarios']} scenarios in both: A {r['a_successes']} successes, B {r['b_successes']}; "
+        f"only A {r['only_a']}, only B {r['only_b']}; exact McNemar p = {r['p']:.2g}"
+    )
+
+
+if __name__ == "__main__":
+    main()
