@@ -37,7 +37,10 @@ for name, k in (("drive", nav.DRIVE), ("wait", nav.WAIT)):
     obs[OBS_PREV_MANOEUVRE] = torch.nn.functional.one_hot(torch.full((len(sel),), k), len(NAV_MANOEUVRES)).float()
     with torch.no_grad():
         p_wait = torch.cat(
-            [policy.distribution({kk: vv[i : i + 2048] for kk, vv in obs.items()})[0].manoeuvre.probs[:, nav.WAIT] for i in range(0, len(sel), 2048)]
+            [
+                policy.distribution({kk: vv[i : i + 2048] for kk, vv in obs.items()})[0].manoeuvre.probs[:, nav.WAIT]
+                for i in range(0, len(sel), 2048)
+            ]
         ).numpy()
     print(f"previous manoeuvre {name}: margin [m] | frames | mean P(wait) | share with P(wait) > 0.5")
     for a, b in zip(edges[:-1], edges[1:], strict=True):
