@@ -82,4 +82,8 @@ def quiet_library_bars() -> None:
     import datasets
 
     datasets.disable_progress_bars()
+    # LeRobot's SuppressProgressBars turns them back on as it exits, whatever they were before.
+    import lerobot.utils.utils as lerobot_utils
+
+    lerobot_utils.SuppressProgressBars.__exit__ = lambda self, *exc: None
     aggregate.tqdm = types.SimpleNamespace(tqdm=functools.partial(tqdm, disable=True))  # it calls tqdm.tqdm(...)

@@ -572,6 +572,7 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(reference_run, tmp_path)
     assert not (out / "full").exists() and not (out / "shards" / "shard-00001").exists()
     p = subprocess.run([*args, "--resume"], capture_output=True, text=True, env=_env(), cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
+    assert "Map:" not in p.stderr and "Generating train split" not in p.stderr  # a log, not a terminal: our lines only
     summary = json.loads((out / "collect.json").read_text())["summary"]
     assert summary["reused_shards"] == [0]  # only the uncommitted shard was collected again
     _assert_same_datasets(out, reference_run)

@@ -31,6 +31,10 @@ def pin_threads() -> None:
         torch.set_num_threads(1)
     # LeRobot warns at import that torchcodec cannot load (images here are PNG, video decodes with pyav).
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
+    # Each shard's finalize draws the `datasets` library's bars too, from this process.
+    from hmer_data.progress import quiet_library_bars
+
+    quiet_library_bars()
 
 
 class ShardWorker:
