@@ -10,7 +10,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from hmer_data.eval.stats import mcnemar_exact, mean_interval, wilson_interval
+from hmer_data.eval.stats import mean_interval, paired_successes, wilson_interval
 from hmer_data.planner.runner import EpisodeResult
 from hmer_data.progress import progress as progress_bar
 
@@ -134,16 +134,7 @@ def paired_comparison(a: list[EpisodeResult], b: list[EpisodeResult]) -> dict[st
     sb = {r.seed: r.success for r in b}
     if set(sa) != set(sb):
         raise ValueError("paired comparison needs the same scenarios for both methods")
-    a_only = sum(sa[s] and not sb[s] for s in sa)
-    b_only = sum(sb[s] and not sa[s] for s in sa)
-    return {
-        "scenarios": len(sa),
-        "both_succeed": sum(sa[s] and sb[s] for s in sa),
-        "neither": sum(not sa[s] and not sb[s] for s in sa),
-        "only_first": a_only,
-        "only_second": b_only,
-        "mcnemar_p": mcnemar_exact(a_only, b_only),
-    }
+    return paired_successes(sa, sb)
 
 
 def fixed_by_second(a: list[EpisodeResult], b: list[EpisodeResult]) -> dict[str, int]:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import tyro
 
-from hmer_data.eval.stats import mcnemar_exact
+from hmer_data.eval.stats import paired_successes
 
 
 @dataclass
@@ -52,16 +52,15 @@ def successes(path: Path) -> dict[int, bool]:
 
 
 def pair(a: dict[int, bool], b: dict[int, bool]) -> dict[str, float | int]:
-    common = sorted(set(a) & set(b))
-    only_a = sum(a[s] and not b[s] for s in common)
-    only_b = sum(b[s] and not a[s] for s in common)
+    """``stats.paired_successes`` over the seeds both ran, with each side's successes."""
+    r = paired_successes(a, b)
     return {
-        "scenarios": len(common),
-        "a_successes": sum(a[s] for s in common),
-        "b_successes": sum(b[s] for s in common),
-        "only_a": only_a,
-        "only_b": only_b,
-        "p": mcnemar_exact(only_a, only_b),
+        "scenarios": r["scenarios"],
+        "a_successes": r["both_succeed"] + r["only_first"],
+        "b_successes": r["both_succeed"] + r["only_second"],
+        "only_a": r["only_first"],
+        "only_b": r["only_second"],
+        "p": r["mcnemar_p"],
     }
 
 

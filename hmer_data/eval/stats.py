@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 Z95 = 1.959963984540054
 
@@ -40,3 +40,18 @@ def mcnemar_exact(a_only: int, b_only: int) -> float:
     k = min(a_only, b_only)
     tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
     return min(1.0, 2 * tail)
+
+
+def paired_successes(a: Mapping[int, bool], b: Mapping[int, bool]) -> dict[str, float | int]:
+    """Success of two methods paired over the scenarios (seeds) both ran, with the exact McNemar p."""
+    common = sorted(set(a) & set(b))
+    only_first = sum(a[s] and not b[s] for s in common)
+    only_second = sum(b[s] and not a[s] for s in common)
+    return {
+        "scenarios": len(common),
+        "both_succeed": sum(a[s] and b[s] for s in common),
+        "neither": sum(not a[s] and not b[s] for s in common),
+        "only_first": only_first,
+        "only_second": only_second,
+        "mcnemar_p": mcnemar_exact(only_first, only_second),
+    }
