@@ -7,6 +7,7 @@ session (shared between xdist workers through a file lock) and checked from seve
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -42,7 +43,10 @@ from hmer_data.collect.features import (
     OUTCOME_FAILED,
     OUTCOME_RECOVERY,
     PHASES,
+    PRIV_BASE_POSE,
     RECOVERY,
+    RESET_TASK,
+    RESET_TASKS,
     SEED,
     SEGMENT_OUTCOME,
     TRAJECTORY_INDEX,
@@ -60,7 +64,8 @@ DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_i
 
 
 def _cfg(out: Path, **kw) -> CollectConfig:
-    base = {"trajectories": N_REF, "workers": 1, "seed": 0, "shard_size": 1, "progress": False}
+    # nav_starts 0.5: seed 0 starts at the dock, seed 1 in the aisles (reset_task_of)
+    base = {"trajectories": N_REF, "workers": 1, "seed": 0, "shard_size": 1, "progress": False, "nav_starts": 0.5}
     base.update(kw)
     return CollectConfig(out=out, **base)
 
@@ -368,6 +373,18 @@ def test_phase_episodes_are_expert_segments(reference_run):
     assert pick[IMAGE_RENDERED].mean() > 0.9  # the planner asks for the camera while picking
 
 
+def test_nav_starts_pick_their_share_of_seeds_by_the_seed_alone():
+    from hmer_data.collect.config import reset_task_of
+
+    for share in (0.0, 0.1, 0.25, 0.5, 1.0):
+        picked = [reset_task_of(s, share) == "nav" for s in range(1000)]
+        for a in range(0, 900, 97):  # every window of consecutive seeds holds the share to within one
+            assert abs(sum(picked[a : a + 100]) - 100 * share) <= 1, (share, a)
+    assert all(reset_task_of(s, 1.0) == "nav" for s in range(50)) and not any(reset_task_of(s, 0.0) == "nav" for s in range(50))
+    with pytest.raises(ConfigError, match="nav-starts"):
+        _cfg(Path("x"), nav_starts=1.5).validate()
+
+
 def test_resimulation_reproduces_recorded_observations_bit_for_bit(reference_run):
     from hmer_data.collect.recorder import make_env
     from hmer_data.collect.render import replay
@@ -376,15 +393,24 @@ def test_resimulation_reproduces_recorded_observations_bit_for_bit(reference_run
     cols = _columns(ds)
     eps = ds.meta.episodes
     env = make_env()
+    starts = set()
     try:
         for a, b in zip(eps["dataset_from_index"], eps["dataset_to_index"], strict=True):
-            seen = replay(env, int(cols[SEED][a]), cols[ACTION][a:b])  # no camera requests at all
+            start = RESET_TASKS[int(cols[RESET_TASK][a])]
+            starts.add(start)
+            assert (cols[RESET_TASK][a:b] == cols[RESET_TASK][a]).all()
+            x, y, _ = cols[PRIV_BASE_POSE][a]
+            dock = env.unwrapped.layout.dock_pose
+            near_dock = math.hypot(x - dock[0], y - dock[1]) <= math.sqrt(2) * env.unwrapped.cfg.randomization.start_xy_m + 1e-6
+            assert near_dock == (start == "full"), (start, x, y)
+            seen = replay(env, int(cols[SEED][a]), cols[ACTION][a:b], reset_task=start)  # no camera requests at all
             for k in LOW_DIM_OBS:
                 got = np.stack([o[k] for o in seen])
                 assert got.dtype == np.float32 == cols[k].dtype
                 assert np.array_equal(got, cols[k][a:b]), k
     finally:
         env.close()
+    assert starts == {"full", "nav"}  # the dock start and the aisle start both re-simulate
 
 
 def test_provenance_and_cards(reference_run):
@@ -559,7 +585,7 @@ def test_two_workers_and_smaller_shards_give_the_same_datasets(reference_run, tm
 
 def test_kill_9_then_resume_equals_an_uninterrupted_run(reference_run, tmp_path):
     out = tmp_path / reference_run.name
-    args = [PY, "-m", "hmer_data.collect.cli", f"--out={out}", f"--trajectories={N_REF}", "--shard-size=1", "--seed=0", "--no-progress"]
+    args = [PY, "-m", "hmer_data.collect.cli", f"--out={out}", f"--trajectories={N_REF}", "--shard-size=1", "--seed=0", "--nav-starts=0.5", "--no-progress"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_env(), cwd=tmp_path, start_new_session=True)
     first = out / "shards" / "shard-00000" / "shard.json"
     deadline = time.time() + 300
@@ -582,7 +608,7 @@ def test_ray_backend_local_instance(reference_run, tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / reference_run.name
     p = subprocess.run(
-        [PY, "-m", "hmer_data.collect.cli", f"--out={out}", f"--trajectories={N_REF}", "--workers=2", "--shard-size=1", "--backend=ray", "--no-progress"],
+        [PY, "-m", "hmer_data.collect.cli", f"--out={out}", f"--trajectories={N_REF}", "--workers=2", "--shard-size=1", "--nav-starts=0.5", "--backend=ray", "--no-progress"],
         capture_output=True, text=True, env=_env(RAY_ADDRESS="local"), cwd=tmp_path,
     )  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -10,6 +11,17 @@ from typing import Any, Literal
 from hmer_data.seeds import COLLECTION
 
 DEFAULT_SHARD_SIZE = 50
+DEFAULT_NAV_STARTS = 0.0
+
+
+def reset_task_of(seed: int, nav_starts: float) -> str:
+    """The env reset task of a collection seed: ``nav`` for the seeds a --nav-starts share picks, else ``full``.
+
+    Which seeds depends on the seed alone (every run that uses a seed records the same trajectory):
+    seed s starts in the aisles when floor((s + 1) * share) > floor(s * share), so any run of
+    consecutive seeds holds the share to within one trajectory.
+    """
+    return "nav" if math.floor((seed + 1) * nav_starts) > math.floor(seed * nav_starts) else "full"
 
 
 def default_shard_size(trajectories: int, workers: int) -> int:
@@ -55,6 +67,10 @@ class CollectConfig:
     """First collection seed; seeds SEED, SEED+1, ... are used in order (inside the collection range)."""
     planner: Literal["fsm", "sequential"] = "fsm"
     """fsm: rule-based-fsm (the planner with recovery, the default demonstrator); sequential: rule-based."""
+    nav_starts: float = DEFAULT_NAV_STARTS
+    """Share of trajectories that start where the nav sub-task does (anywhere in the aisles, at any
+    heading: env.reset(options={"task": "nav"})) instead of at the dock; the rest of the task is the
+    same. Which seeds: ``reset_task_of``; each frame's reset_task column says how its trajectory began."""
     keep_failures: bool = False
     """Also keep the failed trajectories among the seeds used (tagged trajectory_success=False)."""
     full_images: bool = False
@@ -90,6 +106,8 @@ class CollectConfig:
             raise ConfigError(f"--workers must be positive, got {self.workers}")
         if self.shard_size is not None and self.shard_size <= 0:
             raise ConfigError(f"--shard-size must be positive, got {self.shard_size}")
+        if not 0.0 <= self.nav_starts <= 1.0:
+            raise ConfigError(f"--nav-starts must be a share in [0, 1], got {self.nav_starts}")
         if self.max_episode_steps <= 0:
             raise ConfigError(f"--max-episode-steps must be positive, got {self.max_episode_steps}")
         if self.max_seeds is not None and self.max_seeds < self.trajectories:
@@ -138,6 +156,7 @@ class CollectConfig:
             "shard_size": self.shard_size,
             "planner": self.planner,
             "keep_failures": self.keep_failures,
+            "nav_starts": self.nav_starts,
             "full_images": self.full_images,
             "video": self.video,
             "max_episode_steps": self.max_episode_steps,

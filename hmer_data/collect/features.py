@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from hmer_data.envs.forklift_env import SUBTASKS
 from hmer_data.keys import (
     ACTION,
     ACTION_NAMES,
@@ -61,6 +62,7 @@ RECOVERY = "recovery"  # this step is a recovery motion (the planner's BACKOFF)
 ATTEMPT = "attempt"  # recoveries completed earlier in the same segment
 FSM_STATE = "fsm_state"  # planner state that produced the action, index into FSM_STATES
 TRAJECTORY_SUCCESS = "trajectory_success"  # the source trajectory ended in task success
+RESET_TASK = "reset_task"  # index into RESET_TASKS: reset(seed=seed, options={"task": RESET_TASKS[i]}) started it
 FULL_INDEX = "full_index"  # global `index` of the same step in the `full` dataset
 FULL_FRAME_INDEX = "full_frame_index"  # `frame_index` of the same step in its `full` episode
 IMAGE_RENDERED = (
@@ -80,6 +82,15 @@ the planner backed off before handing over); ``failed``: the trajectory ended wi
 OUTCOME_COMPLETED, OUTCOME_FAILED, OUTCOME_RECOVERY = range(3)
 
 FSM_STATES: tuple[str, ...] = tuple(s.value for s in FsmState)
+RESET_TASKS: tuple[str, ...] = SUBTASKS
+"""The env's reset tasks (``ForkliftWarehouseEnv.reset``): ``full`` starts at the dock, ``nav`` anywhere in
+the aisles at any heading. A collected trajectory is the whole task from either start."""
+
+
+def reset_options(reset_task: str | int) -> dict[str, str] | None:
+    """The ``options`` of the env reset that began a trajectory of ``reset_task`` (a name or a RESET_TASK code)."""
+    name = RESET_TASKS[int(reset_task)] if not isinstance(reset_task, str) else reset_task
+    return None if name == "full" else {"task": name}
 BASE_POSE_NAMES = ("x", "y", "yaw")  # world frame [m, m, rad]
 CARGO_POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")  # pallet body in the world frame [m], unit quaternion
 
@@ -134,6 +145,7 @@ TAG_FEATURES = {
     ATTEMPT: _scalar("int64"),
     FSM_STATE: _scalar("int64"),
     TRAJECTORY_SUCCESS: _scalar("bool"),
+    RESET_TASK: _scalar("int64"),
 }
 NEXT_FEATURES = {NEXT_REWARD: _scalar("float32"), NEXT_DONE: _scalar("bool"), NEXT_SUCCESS: _scalar("bool")}
 

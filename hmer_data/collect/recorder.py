@@ -20,6 +20,8 @@ from hmer_data.collect.features import (
     OUTCOME_COMPLETED,
     OUTCOME_FAILED,
     OUTCOME_RECOVERY,
+    RESET_TASKS,
+    reset_options,
 )
 from hmer_data.keys import EXPERTS, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.fsm import FsmState, SemanticTaskPlanner
@@ -67,6 +69,7 @@ class Trajectory:
     inputs: list[dict[str, np.ndarray]]  # the acting expert's record per step (planner.pipeline)
     full_images: np.ndarray | None = None  # (T, 84, 84, 3) uint8 fork camera at every step
     segments: list[Segment] = field(default_factory=list)
+    reset_task: str = "full"  # the env reset task it began with (features.RESET_TASKS)
 
     @property
     def steps(self) -> int:
@@ -78,6 +81,7 @@ class Trajectory:
             "seed": self.seed,
             "success": self.success,
             "steps": self.steps,
+            "reset_task": self.reset_task,
             "failure_reason": self.failure_reason,
             "failure_phase": self.failure_phase,
             "cycle_time_s": self.cycle_time_s,
@@ -132,7 +136,10 @@ class TrajectoryRecorder:
         self.method = PLANNER_METHODS[planner]
         self.full_images = full_images
 
-    def record(self, seed: int) -> Trajectory:
+    def record(self, seed: int, reset_task: str = "full") -> Trajectory:
+        """The demonstrator's whole task from ``reset(seed, options={"task": reset_task})`` (the dock, or a nav start)."""
+        if reset_task not in RESET_TASKS:
+            raise ValueError(f"reset_task must be one of {RESET_TASKS}, got {reset_task!r}")
         base = self.env.unwrapped
         planner: SemanticTaskPlanner = rule_based_planner(base.cfg, self.method)
         rows: list[tuple] = []
@@ -163,7 +170,7 @@ class TrajectoryRecorder:
                 )
             )
 
-        res = run_episode(self.env, planner, seed, on_step=hook)
+        res = run_episode(self.env, planner, seed, options=reset_options(reset_task), on_step=hook)
         results = self.env.results
         assert len(results) == len(rows), (len(results), len(rows))
         T = len(rows)
@@ -191,6 +198,7 @@ class TrajectoryRecorder:
             inputs=[r[9] for r in rows],
             full_images=np.stack([r[10] for r in rows]) if (self.full_images and T) else None,
         )
+        traj.reset_task = reset_task
         traj.segments = split_segments(traj.expert, traj.recovery, traj.success)
         return traj
 

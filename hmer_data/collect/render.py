@@ -19,7 +19,17 @@ import numpy as np
 from hmer_data.collect.cards import read_provenance, write_docs
 from hmer_data.collect.columns import read_columns
 from hmer_data.collect.config import CollectError, ConfigError, RenderConfig
-from hmer_data.collect.features import FPS, IMAGE_RENDERED, LOW_DIM_OBS, ROBOT_TYPE, SEED, TASKS, full_features
+from hmer_data.collect.features import (
+    FPS,
+    IMAGE_RENDERED,
+    LOW_DIM_OBS,
+    RESET_TASK,
+    ROBOT_TYPE,
+    SEED,
+    TASKS,
+    full_features,
+    reset_options,
+)
 from hmer_data.collect.upstream import fast_embed, linear_features
 from hmer_data.keys import ACTION, OBS_IMAGE_FRONT
 
@@ -30,14 +40,17 @@ def episode_ranges(meta) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(eps["dataset_from_index"], eps["dataset_to_index"], strict=True)]
 
 
-def replay(env, seed: int, actions: np.ndarray, rendered: np.ndarray | None = None, on_frame=None) -> list[dict[str, np.ndarray]]:
+def replay(
+    env, seed: int, actions: np.ndarray, rendered: np.ndarray | None = None, on_frame=None, reset_task: str | int = "full"
+) -> list[dict[str, np.ndarray]]:
     """Re-simulate one trajectory; returns the observation each recorded action was computed from.
 
     ``on_frame(t, obs)`` is called before step t (e.g. to render a camera). ``rendered`` mirrors the
-    planner's camera requests (``image_rendered`` per frame).
+    planner's camera requests (``image_rendered`` per frame). ``reset_task``: how it began (the
+    ``reset_task`` column; runs recorded before that column all began at the dock).
     """
     base = env.unwrapped
-    obs, _ = env.reset(seed=int(seed))
+    obs, _ = env.reset(seed=int(seed), options=reset_options(reset_task))
     seen = []
     for t in range(len(actions)):
         seen.append({k: obs[k].copy() for k in obs})
@@ -84,6 +97,8 @@ def render(cfg: RenderConfig) -> Path:
 
     shape = (cfg.height, cfg.width, 3)
     out_feats = full_features(images=True, video=cfg.video, image_shape=shape)
+    if RESET_TASK not in feats:  # a run recorded before that column: keep its columns
+        out_feats.pop(RESET_TASK)
     tmp = cfg.run / f".render-tmp-{cfg.name}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
@@ -110,7 +125,8 @@ def render(cfg: RenderConfig) -> Path:
                 def grab(t: int, obs: dict, images: list[np.ndarray] = images) -> None:
                     images.append(camera.render().copy())
 
-                seen = replay(env, int(rows[SEED][0]), rows[ACTION], rows.get(IMAGE_RENDERED), on_frame=grab)
+                start = int(rows[RESET_TASK][0]) if RESET_TASK in rows else "full"
+                seen = replay(env, int(rows[SEED][0]), rows[ACTION], rows.get(IMAGE_RENDERED), on_frame=grab, reset_task=start)
                 if cfg.check:
                     _check(seen, rows, e)
                 for t in range(b - a):

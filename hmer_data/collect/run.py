@@ -82,6 +82,7 @@ def worker_settings(cfg: CollectConfig) -> dict[str, Any]:
         "full_images": cfg.full_images,
         "video": cfg.video,
         "keep_failures": cfg.keep_failures,
+        "nav_starts": cfg.nav_starts,
         "max_episode_steps": cfg.max_episode_steps,
         "repo_prefix": cfg.repo_prefix,
         "fingerprint": cfg.fingerprint(),

@@ -42,7 +42,7 @@ class ShardWorker:
 
     def __init__(self, out: str | Path, settings: dict[str, Any]):
         self.out = Path(out)
-        self.settings = settings  # planner, full_images, video, keep_failures, max_episode_steps, repo_prefix, fingerprint
+        self.settings = settings  # planner, full_images, video, keep_failures, nav_starts, max_episode_steps, repo_prefix, fingerprint
         self._recorder = None
         self.held: dict[int, tuple[ShardSpec, list, list[dict[str, Any]]]] = {}
         # One writer thread, so shards are written in the order they are planned.
@@ -62,12 +62,15 @@ class ShardWorker:
     ) -> dict[str, Any]:
         """Run every seed of the block; keep the trajectories that may be written; return the outcomes."""
         rec = self._rec()
+        from hmer_data.collect.config import reset_task_of
+
         keep_failures = self.settings["keep_failures"]
+        nav_starts = self.settings.get("nav_starts", 0.0)
         outcomes, trajs = [], []
         for seed in spec.seeds:
             if alive is not None and not alive():
                 raise SystemExit("the collector that started this worker is gone")
-            traj = rec.record(seed)
+            traj = rec.record(seed, reset_task_of(seed, nav_starts))
             s = traj.summary()
             outcomes.append(s)
             if (traj.success or keep_failures) and traj.steps > 0:

@@ -27,6 +27,8 @@ from hmer_data.collect.features import (
     PRIV_BASE_POSE,
     PRIV_CARGO_POSE,
     RECOVERY,
+    RESET_TASK,
+    RESET_TASKS,
     ROBOT_TYPE,
     SEED,
     SEGMENT_INDEX,
@@ -68,6 +70,7 @@ def _tags(traj: Trajectory, t: int, trajectory_index: int, segment_index: int, o
         ATTEMPT: _i(attempt),
         FSM_STATE: _i(int(traj.fsm_state[t])),
         TRAJECTORY_SUCCESS: _b(traj.success),
+        RESET_TASK: _i(RESET_TASKS.index(traj.reset_task)),
     }
 
 

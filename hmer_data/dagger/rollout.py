@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from hmer_data.eval.subtasks import EXPERT_OF, MAX_STEPS, start_subtask, subtask_goal, subtask_outcome
+from hmer_data.eval.subtasks import EXPERT_OF, MAX_STEPS, start_subtask, starts_at_handover, subtask_goal, subtask_outcome
 from hmer_data.keys import NO_MANOEUVRE, Expert
 from hmer_data.planner.demonstrator import demonstrator_decision
 from hmer_data.planner.pipeline import stored
@@ -39,6 +39,7 @@ class DaggerEpisode:
     rewards: list[float] = field(default_factory=list)
     image_rendered: list[bool] = field(default_factory=list)
     outcome: dict[str, Any] = field(default_factory=dict)
+    reset_task: str = "full"  # the env reset it began with (a hand-over start runs the full task to its state)
 
     @property
     def expert(self) -> str:
@@ -79,7 +80,7 @@ def run_dagger_episode(env, skill, task: str, seed: int, beta: float, handover_p
     if obs is None:
         return None
     skill.reset(subtask_goal(task, info))
-    ep = DaggerEpisode(task, seed)
+    ep = DaggerEpisode(task, seed, reset_task="full" if starts_at_handover(task, seed) else task)
     for _ in range(MAX_STEPS[task]):
         proposed = skill.act(skill_obs(obs, info))
         if skill.status.done or skill.status.failed:
