@@ -393,11 +393,11 @@ def test_resimulation_reproduces_recorded_observations_bit_for_bit(reference_run
     cols = _columns(ds)
     eps = ds.meta.episodes
     env = make_env()
-    starts = set()
+    starts: list[str] = []
     try:
         for a, b in zip(eps["dataset_from_index"], eps["dataset_to_index"], strict=True):
             start = RESET_TASKS[int(cols[RESET_TASK][a])]
-            starts.add(start)
+            starts.append(start)
             assert (cols[RESET_TASK][a:b] == cols[RESET_TASK][a]).all()
             x, y, _ = cols[PRIV_BASE_POSE][a]
             dock = env.unwrapped.layout.dock_pose
@@ -410,7 +410,9 @@ def test_resimulation_reproduces_recorded_observations_bit_for_bit(reference_run
                 assert np.array_equal(got, cols[k][a:b]), k
     finally:
         env.close()
-    assert starts == {"full", "nav"}  # the dock start and the aisle start both re-simulate
+    assert sorted(starts) == ["full", "nav"]  # the dock start and the aisle start both re-simulate
+    summary = json.loads((reference_run / "collect.json").read_text())["summary"]
+    assert {k: v["kept"] for k, v in summary["reset_tasks"].items()} == {"full": 1, "nav": 1}
 
 
 def test_provenance_and_cards(reference_run):

@@ -234,7 +234,9 @@ WHAT = {
     "place": "Placing-expert demonstrations. One episode per placing segment; the record: the perceived pose error of "
     "the load to the slot (raw and filtered), ego state, distance backed out since the release.",
     "full": "Whole task trajectories, one episode per trajectory: every step with all low-dimensional observations, "
-    "the action, all three experts' rewards, the acting expert and ground-truth poses for replay.",
+    "the action, all three experts' rewards, the acting expert and ground-truth poses for replay. A trajectory begins "
+    "at the dock or, for the share of seeds hmer-collect --nav-starts picks, anywhere in the aisles at any heading "
+    "(the reset_task column).",
     "full_images": "Whole task trajectories with camera images added by re-simulation from seed and recorded actions.",
 }
 

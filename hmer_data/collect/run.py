@@ -311,6 +311,7 @@ def run_summary(cfg: CollectConfig, sel, counts: dict[str, dict[str, int]]) -> d
         "failures_kept": sum(1 for o in sel.kept if not o["success"]),
         "kept_seeds": [o["seed"] for o in sel.kept],
         "retries": _sum_retries(sel.kept),
+        "reset_tasks": _by_reset_task(used, sel.kept),
         "datasets": counts,
         "shards": [_shard_entry(cfg, i) for i in sorted(sel.plans)],
     }
@@ -319,6 +320,18 @@ def run_summary(cfg: CollectConfig, sel, counts: dict[str, dict[str, int]]) -> d
 def _shard_entry(cfg: CollectConfig, i: int) -> dict[str, Any]:
     spec = shard_spec(cfg.seed, cfg.shard_size, i, cfg.seed_limit)
     return {"index": i, "name": spec.name, "seeds": [spec.seed_start, spec.seed_stop]}
+
+
+def _by_reset_task(used: list[dict[str, Any]], kept: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """Per reset task (the dock or a nav start): seeds used, successes among them, trajectories kept."""
+    out: dict[str, dict[str, int]] = {}
+    for o in used:
+        d = out.setdefault(o.get("reset_task", "full"), {"seeds": 0, "successes": 0, "kept": 0})
+        d["seeds"] += 1
+        d["successes"] += int(bool(o["success"]))
+    for o in kept:
+        out[o.get("reset_task", "full")]["kept"] += 1
+    return out
 
 
 def _sum_retries(kept: list[dict[str, Any]]) -> dict[str, int]:
