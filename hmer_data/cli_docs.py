@@ -70,6 +70,20 @@ COMMANDS: tuple[Command, ...] = (
         "hmer_data.collect.cli",
         "add `observation.environment_state` to an older run's phase datasets",
     ),
+    Command(
+        "hmer-collect verify",
+        "hmer_data.collect.verify",
+        "VerifyConfig",
+        "hmer_data.collect.cli",
+        "check a run, or a copy of one, against its record: counts, stats, checksums, re-simulation",
+    ),
+    Command(
+        "hmer-collect manifest",
+        "hmer_data.collect.verify",
+        "ManifestConfig",
+        "hmer_data.collect.cli",
+        "write a run's SHA256SUMS (runs collected before it was written)",
+    ),
     Command("hmer-collect push", "hmer_data.collect.config", "PushConfig", "hmer_data.collect.cli", "upload a run's datasets to the Hub"),
     Command("hmer-train-bc", "hmer_data.train.bc", "BCConfig", "hmer_data.train.cli", "behavioural cloning of one expert"),
     Command(
@@ -127,7 +141,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("python -m hmer_data.cli_docs", "hmer_data.cli_docs", "CliDocsConfig", "hmer_data.cli_docs", "write or check this reference"),
 )
 BY_NAME = {c.name: c for c in COMMANDS}
-SUBCOMMANDS = {"hmer-collect": ("render", "env-state", "push")}
+SUBCOMMANDS = {"hmer-collect": ("render", "env-state", "verify", "manifest", "push")}
 """First arguments that select another parser (``hmer_data.collect.cli.main``); ``run`` is the collection itself."""
 
 

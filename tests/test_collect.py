@@ -615,3 +615,67 @@ def test_ray_backend_local_instance(reference_run, tmp_path):
     )  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
     _assert_same_datasets(out, reference_run)
+
+
+def _verify(run: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [PY, "-m", "hmer_data.collect.cli", "verify", f"--run={run}", *extra], capture_output=True, text=True, env=_env(), cwd=run.parent
+    )
+
+
+def test_verify_passes_on_a_copy_of_a_run_and_names_the_damaged_file(reference_run, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(reference_run, copy, ignore=shutil.ignore_patterns("shards"))  # what another lab receives
+    p = _verify(copy, "--resimulate=2")
+    assert p.returncode == 0, p.stdout + p.stderr
+    lines = p.stdout.splitlines()
+    names = [ln.split()[1].rstrip(":") for ln in lines if ln.startswith(("ok", "FAIL"))]
+    assert names == ["record", "checksums", "counts", "stats", "images", "partition", "resimulation"]
+    assert all(ln.startswith("ok") for ln in lines[:-1])
+
+    target = sorted((copy / "nav" / "data").glob("*/*.parquet"))[0]
+    blob = bytearray(target.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF  # one flipped byte
+    target.write_bytes(bytes(blob))
+    p = _verify(copy, "--resimulate=0")
+    assert p.returncode == 1
+    assert f"FAIL checksums: {target.relative_to(copy)} differs from SHA256SUMS" in p.stdout
+
+    picks = sorted((copy / "pick" / "data").glob("*/*.parquet"))[0]
+    picks.unlink()
+    p = _verify(copy, "--resimulate=0")
+    assert p.returncode == 1 and f"{picks.relative_to(copy)} is listed but missing" in p.stdout
+
+
+def test_verify_checks_the_data_itself_without_checksums(reference_run, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(reference_run, copy, ignore=shutil.ignore_patterns("shards"))
+    stats_file = copy / "place" / "meta" / "stats.json"
+    stats = json.loads(stats_file.read_text())
+    stats[ACTION]["max"][0] += 0.01  # a statistic that no longer describes the data
+    stats_file.write_text(json.dumps(stats))
+    # a damaged image: the PNG's bytes change but the parquet file still reads
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    f = sorted((copy / "pick" / "data").glob("*/*.parquet"))[0]
+    table = pq.read_table(f)
+    col = table[OBS_IMAGE_FRONT].combine_chunks()
+    blobs = col.field("bytes").to_pylist()
+    blobs[3] = blobs[3][:-20] + bytes(20)
+    fixed = pa.StructArray.from_arrays([pa.array(blobs, pa.binary()), col.field("path")], fields=list(col.type))
+    pq.write_table(table.set_column(table.schema.get_field_index(OBS_IMAGE_FRONT), OBS_IMAGE_FRONT, fixed), f)
+    p = _verify(copy, "--no-checksums", "--resimulate=0")
+    assert p.returncode == 1
+    assert "FAIL stats: place/meta/stats.json: action max differs from the data" in p.stdout
+    assert f"FAIL images: {f.relative_to(copy)}: {OBS_IMAGE_FRONT} of 1 frames damaged" in p.stdout
+    assert "ok   partition" in p.stdout and "ok   counts" in p.stdout
+
+
+def test_verify_refuses_a_folder_that_is_not_a_run(tmp_path):
+    p = _verify(tmp_path)
+    assert p.returncode == 2 and "holds no dataset folders" in p.stderr

@@ -5,9 +5,11 @@
     hmer-collect render --run=DIR [--name=full_images] [--height=84 --width=84] [--camera=fork_cam]
     hmer-collect push --run=DIR --namespace=USER [--datasets nav pick place full]
     hmer-collect env-state --run=DIR --out=DIR [--datasets nav pick place]
+    hmer-collect verify --run=DIR [--resimulate=3] [--no-checksums]
+    hmer-collect manifest --run=DIR [--force]
 
 Bad input gets a one-line error and exit status 2; a failed collection exits 1 and keeps its
-committed shards for ``--resume``.
+committed shards for ``--resume``; ``verify`` exits 1 when any of its checks fails.
 """
 
 from __future__ import annotations
@@ -45,6 +47,23 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             ecfg = tyro.cli(EnvStateConfig, args=args[1:], prog=f"{PROG} env-state")
             print(f"{PROG}: wrote {', '.join(str(p) for p in add_environment_state_run(ecfg))}")
+        elif args and args[0] == "verify":
+            from hmer_data.collect.verify import VerifyConfig, verify
+
+            vcfg = tyro.cli(VerifyConfig, args=args[1:], prog=f"{PROG} verify")
+            checks = verify(vcfg, report=lambda c: print(c.line(), flush=True))
+            failed = [c.name for c in checks if not c.ok]
+            print(f"{PROG} verify: {len(checks) - len(failed)} of {len(checks)} checks passed" + (f"; failed: {', '.join(failed)}" if failed else ""))
+            return 1 if failed else 0
+        elif args and args[0] == "manifest":
+            from hmer_data.collect.verify import MANIFEST, ManifestConfig, write_manifest
+
+            mcfg = tyro.cli(ManifestConfig, args=args[1:], prog=f"{PROG} manifest")
+            if (mcfg.run / MANIFEST).exists() and not mcfg.force:
+                raise ConfigError(f"{mcfg.run / MANIFEST} exists; --force replaces it")
+            if not mcfg.run.is_dir():
+                raise ConfigError(f"--run {mcfg.run} is not a folder")
+            print(f"{PROG}: wrote {write_manifest(mcfg.run)}")
         elif args and args[0] == "push":
             from hmer_data.collect.push import push
 

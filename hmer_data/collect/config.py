@@ -54,6 +54,7 @@ class CollectConfig:
     uncommitted shards. The shards are merged with LeRobot's aggregate_datasets.
 
     Sub-commands: "hmer-collect render --run=OUT" adds camera images to full by re-simulation;
+    "hmer-collect verify --run=OUT" checks the run (or a copy) against its record and SHA256SUMS;
     "hmer-collect push --run=OUT --namespace=USER" uploads the datasets to the Hugging Face Hub.
     """
 

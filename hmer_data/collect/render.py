@@ -162,6 +162,9 @@ def render(cfg: RenderConfig) -> Path:
     write_docs(tmp / "ds", "full_images", f"{prefix}_{cfg.name}", rprov)
     os.rename(tmp / "ds", dst)
     shutil.rmtree(tmp, ignore_errors=True)
+    from hmer_data.collect.verify import add_to_manifest
+
+    add_to_manifest(cfg.run, dst)
     return dst
 
 

@@ -246,7 +246,7 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
     """Aggregate the planned shards into OUT/{nav,pick,place,full} (replacing an earlier merge)."""
     from lerobot.datasets.aggregate import aggregate_datasets
 
-    from hmer_data.collect.upstream import datasets_cache_in, fast_embed, linear_features
+    from hmer_data.collect.upstream import datasets_cache_in, fast_embed, linear_features, restate_index_stats
     from hmer_data.progress import quiet_library_bars
 
     quiet_library_bars()
@@ -269,6 +269,7 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
                 continue
             repo_id = f"{cfg.repo_prefix}_{name}"
             aggregate_datasets(repo_ids=[repo_id] * len(roots), aggr_repo_id=repo_id, roots=roots, aggr_root=tmp / name)
+            restate_index_stats(tmp / name)
     shutil.rmtree(tmp / ".hf-cache", ignore_errors=True)
     return counts
 
@@ -376,4 +377,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     write_dataset_docs(cfg, summary, cfg.out / ".merge-tmp")
     install_merged(cfg.out)
     _write_json(cfg.out / RUN_FILE, {"status": "complete", "config": cfg.resolved(), "fingerprint": cfg.fingerprint(), "summary": summary})
+    from hmer_data.collect.verify import write_manifest
+
+    write_manifest(cfg.out)  # what `hmer-collect verify` checks a copy against
     return summary

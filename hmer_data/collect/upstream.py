@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-__all__ = ["datasets_cache_in", "fast_embed", "linear_features"]
+__all__ = ["datasets_cache_in", "fast_embed", "linear_features", "restate_index_stats"]
 
 
 def _embed_images_batched(dataset):
@@ -104,3 +104,29 @@ def linear_features() -> Iterator[None]:
         yield
     finally:
         Features.__init__ = original
+
+
+# LeRobot computes the stats of ``index`` and ``episode_index`` in each shard, before aggregation
+# shifts them, and aggregate_datasets combines those shard-local stats: after a merge of 100
+# trajectories in two shards, full's episode_index had max 49 of 99. Both columns are known exactly.
+GLOBAL_INDEX_COLUMNS = ("index", "episode_index")
+
+
+def restate_index_stats(root: Path) -> None:
+    """Recompute the stats of ``GLOBAL_INDEX_COLUMNS`` in ``root/meta/stats.json`` from the merged data."""
+    import json
+
+    import numpy as np
+
+    from hmer_data.collect.columns import read_columns
+
+    path = Path(root) / "meta" / "stats.json"
+    stats = json.loads(path.read_text())
+    cols = read_columns(root, GLOBAL_INDEX_COLUMNS)
+    for k in GLOBAL_INDEX_COLUMNS:
+        x = cols[k].astype(np.float64)
+        entry = {"min": [x.min()], "max": [x.max()], "mean": [x.mean()], "std": [x.std()], "count": [len(x)]}
+        for q in (k2 for k2 in stats.get(k, {}) if k2.startswith("q") and k2[1:].isdigit()):
+            entry[q] = [float(np.quantile(x, int(q[1:]) / 100))]
+        stats[k] = {s: [float(v) if s != "count" else int(v) for v in vals] for s, vals in entry.items()}
+    path.write_text(json.dumps(stats, indent=4))
