@@ -679,3 +679,43 @@ def test_verify_checks_the_data_itself_without_checksums(reference_run, tmp_path
 def test_verify_refuses_a_folder_that_is_not_a_run(tmp_path):
     p = _verify(tmp_path)
     assert p.returncode == 2 and "holds no dataset folders" in p.stderr
+
+
+def test_push_dry_run_writes_what_a_push_uploads_and_loads_back(reference_run, tmp_path, monkeypatch):
+    import huggingface_hub.constants as hc
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.datasets.utils import create_lerobot_dataset_card
+
+    from hmer_data.collect.cards import CITATION_BIBTEX
+    from hmer_data.collect.push import push, upload_files
+
+    out = tmp_path / "hub"
+    names = ("nav", "pick", "place", "full")
+    assert push(PushConfig(run=reference_run, namespace="someone", dry_run=True, out=out)) == [f"someone/{reference_run.name}_{n}" for n in names]
+    doc = json.loads((out / "upload.json").read_text())
+    for n, repo in zip(names, doc["repos"], strict=True):
+        folder = out / f"{reference_run.name}_{n}"
+        assert [f["path"] for f in repo["files"]] == upload_files(reference_run / n)  # the same files, README replaced by the card
+        assert repo["problems"] == [] and repo["total_bytes"] == sum((folder / f["path"]).stat().st_size for f in repo["files"])
+        ds = LeRobotDataset(repo["repo_id"], root=folder, video_backend="pyav")
+        assert (ds.num_episodes, ds.num_frames) == (repo["episodes"], repo["frames"]) == (
+            json.loads((reference_run / n / "meta" / "info.json").read_text())["total_episodes"],
+            json.loads((reference_run / n / "meta" / "info.json").read_text())["total_frames"],
+        )
+        card = (folder / "README.md").read_text()
+        assert CITATION_BIBTEX in card and "## Contents" in card and "license: apache-2.0" in card
+    assert "| 0 | `drive` |" in (out / f"{reference_run.name}_nav" / "README.md").read_text()  # the manoeuvre classes, counted
+
+    # The card a real push writes is the dry run's, byte for byte.
+    monkeypatch.setattr(hc, "HF_HUB_OFFLINE", True)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    seen = {}
+
+    def capture(self, tags=None, license=None, private=None, **card_kwargs):
+        seen["card"] = create_lerobot_dataset_card(tags=tags, dataset_info=self.meta.info, license=license, repo_id=self.repo_id, **card_kwargs)
+
+    monkeypatch.setattr(LeRobotDataset, "push_to_hub", capture)
+    push(PushConfig(run=reference_run, namespace="someone", datasets=("nav",)))
+    assert str(seen["card"]) == (out / f"{reference_run.name}_nav" / "README.md").read_text()
+    with pytest.raises(ConfigError, match="nothing is overwritten"):
+        push(PushConfig(run=reference_run, namespace="someone", dry_run=True, out=out))

@@ -70,6 +70,16 @@ from hmer_data.keys import (
 )
 
 PROVENANCE_FILE = "hmer_provenance.json"
+LICENSE = "apache-2.0"
+PAPER = (
+    "Y. Chen, B. Huang, F. Guo and K. Song, \"Heterogeneous Multi-Expert Reinforcement Learning for Long-Horizon "
+    "Multi-Goal Tasks in Autonomous Forklifts\" (the method these demonstrations reproduce)"
+)
+CITATION_BIBTEX = """@misc{chen_hmer_forklifts,
+  title  = {Heterogeneous Multi-Expert Reinforcement Learning for Long-Horizon Multi-Goal Tasks in Autonomous Forklifts},
+  author = {Chen, Yun and Huang, Bowei and Guo, Fan and Song, Kang},
+  note   = {IEEE journal manuscript}
+}"""
 
 # Units and meanings of the named indices of hmer_data.keys (the card's feature table).
 NAME_UNITS: dict[str, dict[str, str]] = {
@@ -339,18 +349,75 @@ def card_body(name: str, repo_id: str, features: dict[str, dict[str, Any]], prov
     return "\n".join(lines)
 
 
-def write_docs(root: Path, name: str, repo_id: str, prov: dict[str, Any]) -> None:
-    """Write meta/hmer_provenance.json and a README.md dataset card into a finished dataset."""
+def data_figures(root: Path, name: str) -> str:
+    """A "Contents" section computed from the dataset's own columns: sizes, starts, recoveries, manoeuvre classes."""
+    import numpy as np
+
+    from hmer_data.collect.columns import read_columns
+    from hmer_data.keys import MANOEUVRE
+
+    info = json.loads((Path(root) / "meta" / "info.json").read_text())
+    feats = info["features"]
+    keys = [k for k in (TRAJECTORY_INDEX, RECOVERY, RESET_TASK, MANOEUVRE) if k in feats]
+    cols = read_columns(root, keys)
+    n = int(info["total_frames"])
+    files = sorted((Path(root)).rglob("*"))
+    size = sum(f.stat().st_size for f in files if f.is_file() and f.name != "README.md")
+    out = [
+        "## Contents",
+        "",
+        f"Computed from the data: {info['total_episodes']:,} episodes, {n:,} frames ({n / FPS / 3600:.2f} h at {FPS} Hz), "
+        f"from {len(np.unique(cols[TRAJECTORY_INDEX])) if n else 0:,} trajectories; {size / 2**20:,.1f} MiB on disk.",
+    ]
+    if RECOVERY in cols and n:
+        out.append(f"Recovery frames (the planner's back-offs): {int(cols[RECOVERY].sum()):,} ({cols[RECOVERY].mean():.2%}).")
+    if RESET_TASK in cols and n:
+        traj, first = np.unique(cols[TRAJECTORY_INDEX], return_index=True)
+        starts = np.bincount(cols[RESET_TASK][first].astype(int), minlength=len(RESET_TASKS))
+        out.append("Trajectories by start (`reset_task`): " + ", ".join(f"{RESET_TASKS[i]} {int(c):,}" for i, c in enumerate(starts) if c) + ".")
+    if MANOEUVRE in cols and n:
+        names = feats[MANOEUVRE]["names"]
+        counts = np.bincount(cols[MANOEUVRE].astype(int).reshape(-1), minlength=len(names))
+        out += [
+            "",
+            "The `manoeuvre` column is the demonstrator's discrete decision at each frame (a class index; "
+            "`meta/info.json` names the classes): what a learned expert must choose itself, beside the continuous action. "
+            "Frames per class:",
+            "",
+            "| class | name | frames | share |",
+            "| --- | --- | --- | --- |",
+            *(f"| {i} | `{nm}` | {int(c):,} | {c / n:.1%} |" for i, (nm, c) in enumerate(zip(names, counts, strict=False))),
+        ]
+    return "\n".join(out)
+
+
+def card_kwargs(root: Path, name: str, repo_id: str, prov: dict[str, Any]) -> dict[str, str]:
+    """The card fields of a dataset, as ``LeRobotDataset.push_to_hub(**card_kwargs)`` takes them."""
+    from lerobot.datasets.io_utils import load_info
+
+    info = load_info(root)  # meta/info.json only (loading the whole metadata costs seconds)
+    body = card_body(name, repo_id, info.features, prov) + "\n\n" + data_figures(root, name)
+    return {"dataset_description": body, "paper": PAPER, "citation_bibtex": CITATION_BIBTEX}
+
+
+def card_tags(name: str) -> list[str]:
+    return ["hmer", "forklift", "mujoco", name]
+
+
+def hub_card(root: Path, name: str, repo_id: str, prov: dict[str, Any], license: str = LICENSE):
+    """The dataset card (a ``huggingface_hub.DatasetCard``) that README.md holds, built as a push builds it."""
     from lerobot.datasets.io_utils import load_info
     from lerobot.datasets.utils import create_lerobot_dataset_card
 
-    (root / "meta" / PROVENANCE_FILE).write_text(json.dumps(prov, indent=1, default=str))
-    info = load_info(root)  # meta/info.json only (loading the whole metadata costs seconds)
-    body = card_body(name, repo_id, info.features, prov)
-    card = create_lerobot_dataset_card(
-        tags=["hmer", "forklift", "mujoco", name], dataset_info=info, license="apache-2.0", repo_id=repo_id, dataset_description=body
+    return create_lerobot_dataset_card(
+        tags=card_tags(name), dataset_info=load_info(root), license=license, repo_id=repo_id, **card_kwargs(root, name, repo_id, prov)
     )
-    card.save(str(root / "README.md"))
+
+
+def write_docs(root: Path, name: str, repo_id: str, prov: dict[str, Any]) -> None:
+    """Write meta/hmer_provenance.json and a README.md dataset card into a finished dataset."""
+    (root / "meta" / PROVENANCE_FILE).write_text(json.dumps(prov, indent=1, default=str))
+    hub_card(root, name, repo_id, prov).save(str(root / "README.md"))
 
 
 def write_dataset_docs(cfg, summary: dict[str, Any], merged: Path) -> None:

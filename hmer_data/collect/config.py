@@ -256,3 +256,9 @@ class PushConfig:
     private: bool = False
     """Create private repositories."""
     license: str = "apache-2.0"
+    """Licence of the datasets on the Hub (a Hub licence identifier)."""
+    dry_run: bool = False
+    """Upload nothing: write the exact files and cards a push would upload into OUT/<repo name>/, check
+    them against the Hub's limits and load each back with LeRobotDataset (OUT/upload.json lists them)."""
+    out: Path | None = None
+    """Where --dry-run writes (default: a folder <run>-hub beside the run); nothing there is overwritten."""
