@@ -11,7 +11,7 @@ from typing import Any, Literal
 from hmer_data.seeds import COLLECTION
 
 DEFAULT_SHARD_SIZE = 50
-DEFAULT_NAV_STARTS = 0.0
+DEFAULT_NAV_STARTS = 0.25
 
 
 def reset_task_of(seed: int, nav_starts: float) -> str:
