@@ -719,3 +719,11 @@ def test_push_dry_run_writes_what_a_push_uploads_and_loads_back(reference_run, t
     assert str(seen["card"]) == (out / f"{reference_run.name}_nav" / "README.md").read_text()
     with pytest.raises(ConfigError, match="nothing is overwritten"):
         push(PushConfig(run=reference_run, namespace="someone", dry_run=True, out=out))
+
+
+def test_a_reused_shard_with_a_failure_matches_its_re_simulation():
+    from hmer_data.collect.run import same_outcomes
+
+    failed = {"seed": 102, "success": False, "cycle_time_s": float("nan"), "retries": {"replan": 1}}
+    assert same_outcomes([failed], [dict(failed)])  # NaN cycle times: the same outcome
+    assert not same_outcomes([failed], [{**failed, "retries": {}}])

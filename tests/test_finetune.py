@@ -390,3 +390,36 @@ def test_a_run_saved_before_newer_settings_resumes_at_their_defaults_and_refuses
     assert changed_settings(before, at_lr, RESUMABLE_CHANGES, PREDATES) == []
     own = FinetuneConfig(checkpoints=Path("bc"), out=Path("ft"), ppo=PPOConfig(actor_lr=1e-5))
     assert changed_settings(before, own, RESUMABLE_CHANGES, PREDATES) == ["ppo.actor_lr"]
+
+
+def test_from_scratch_needs_no_checkpoints_its_inputs_normalised_by_the_collection(bc_run, tmp_path):
+    from hmer_data.finetune.cli import main
+    from hmer_data.policies.skill import load_policy
+
+    out = tmp_path / "hrl"
+    args = [x for x in _args(None, out, steps=256, **{"eval-every": 256, "eval-episodes": 2}) if x not in ("--checkpoints", "None")]
+    assert main([*args, "--from-scratch", "--stats-from", str(bc_run)]) == 0
+    assert sorted(p.name for p in (out / "step-00000000").iterdir()) == ["place"]  # only the expert that acts
+    fresh = load_policy(out / "step-00000000", "place")
+    stats = json.loads((bc_run / "place" / "meta" / "stats.json").read_text())
+    for k, v in fresh.normalisation().items():
+        np.testing.assert_allclose(v["mean"], np.asarray(stats[k]["mean"], np.float32).reshape(-1), rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        ([], "--checkpoints is needed for the start of PPO from BC"),
+        (["--from-scratch", "--tasks", "full", "--experts", "place"], "the experts that act untrained (nav, pick)"),
+        (["--from-scratch"], "needs --stats-from"),
+    ],
+)
+def test_finetune_without_checkpoints_says_what_needs_them(tmp_path, capsys, extra, message):
+    from hmer_data.finetune.cli import main
+
+    argv = ["--out", str(tmp_path / "x"), "--experts", "place", "--tasks", "place"]
+    with pytest.raises(SystemExit) as e:
+        main([*argv, *extra])
+    err = " ".join(w for w in capsys.readouterr().err.split() if w not in "│╭╮╰╯─")  # tyro boxes and wraps it
+    assert e.value.code == 2 and message in err, err
+    assert not (tmp_path / "x").exists()

@@ -226,7 +226,7 @@ class Scheduler:
         elif kind == "summary":
             i = int(data["index"])
             self.simulating.pop(w, None)
-            if i in self.outcomes and self.outcomes[i] != data["outcomes"]:
+            if i in self.outcomes and not same_outcomes(self.outcomes[i], data["outcomes"]):
                 raise CollectError(f"shard {i} re-simulated differently from its committed record: the run is not reproducible here")
             self.outcomes[i] = data["outcomes"]
             self.held[i] = w
@@ -291,6 +291,11 @@ def install_merged(out: Path) -> None:
         else:
             os.rename(src, dst)
     shutil.rmtree(tmp, ignore_errors=True)
+
+
+def same_outcomes(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> bool:
+    """Whether two simulations of a shard had the same outcomes (a failure's cycle time is NaN, which != itself)."""
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
 def run_summary(cfg: CollectConfig, sel, counts: dict[str, dict[str, int]]) -> dict[str, Any]:

@@ -49,7 +49,7 @@ tuning or evaluation seed."""
 RESUMABLE_CHANGES = ("steps", "resume", "progress", "force", "threads", "update_threads", "device", "eval_workers")
 """Settings a ``--resume`` may change: the length, and where and how fast it runs."""
 
-PREDATES = {"ppo.actor_lr": None}
+PREDATES = {"ppo.actor_lr": None, "stats_from": None}
 """What a run saved before an option ran with, where that is not the option's default: the actor
 learned at ``lr`` before ``ppo.actor_lr`` existed."""
 
@@ -65,11 +65,17 @@ class FinetuneError(ValueError):
 class FinetuneConfig:
     """PPO on the experts, warm-started from BC (HMER) or from scratch (HRL)."""
 
-    checkpoints: Path
-    """BC experts (``hmer-train-bc`` outputs: DIR/nav, DIR/pick, DIR/place) or a step folder of an
-    earlier hmer-finetune run. From scratch, only their observation statistics are used."""
     out: Path
     """Output folder; refused if it exists and is not empty, unless --force or --resume."""
+    checkpoints: Path | None = None
+    """BC experts (``hmer-train-bc`` outputs: DIR/nav, DIR/pick, DIR/place) or a step folder of an
+    earlier hmer-finetune run: the start of the experts PPO trains, and the experts that act in
+    --tasks without being trained. Only the experts that act in --tasks are loaded. Not needed
+    --from-scratch when PPO trains every expert that acts (then --stats-from normalises the inputs)."""
+    stats_from: Path | None = None
+    """From scratch: an hmer-collect run (or a folder of nav/, pick/, place/ datasets) whose
+    meta/stats.json normalise the fresh networks' inputs, as hmer-train-bc's would. Default: the
+    normalisation of the --checkpoints experts."""
     experts: tuple[str, ...] = EXPERTS
     """The experts PPO trains; the others act by their mode."""
     tasks: tuple[str, ...] = ("full",)
@@ -112,10 +118,15 @@ class FinetuneConfig:
         bad = [t for t in self.tasks if t not in TASKS]
         if bad or not self.tasks:
             raise FinetuneError(f"--tasks must be some of {', '.join(TASKS)}, got {list(self.tasks)}")
-        acting = {"nav": {"nav"}, "pick": {"pick"}, "place": {"place"}, "full": set(EXPERTS)}
-        idle = set(self.experts) - set().union(*(acting[t] for t in self.tasks))
+        idle = set(self.experts) - set(self.acting)
         if idle:
             raise FinetuneError(f"--experts {sorted(idle)} never act in --tasks {list(self.tasks)}")
+        untrained = [e for e in self.acting if e not in self.experts]
+        if self.checkpoints is None and (not self.from_scratch or untrained):
+            why = "the start of PPO from BC" if not self.from_scratch else f"the experts that act untrained ({', '.join(untrained)})"
+            raise FinetuneError(f"--checkpoints is needed for {why}")
+        if self.from_scratch and self.checkpoints is None and self.stats_from is None:
+            raise FinetuneError("--from-scratch without --checkpoints needs --stats-from RUN (the inputs' normalisation)")
         if self.update_threads < 0:
             raise FinetuneError("--update-threads must be 0 (one per sub-environment) or positive")
         if min(self.steps, self.envs, self.rollout_steps, self.eval_every, self.eval_episodes) <= 0:
@@ -138,6 +149,13 @@ class FinetuneConfig:
             raise FinetuneError(f"--ppo.actor-lr must be >= 0 (or None: --ppo.lr), got {self.ppo.actor_lr}")
 
     @property
+    def acting(self) -> tuple[str, ...]:
+        """The experts that act in --tasks, in EXPERTS order."""
+        acts = {"nav": {"nav"}, "pick": {"pick"}, "place": {"place"}, "full": set(EXPERTS)}
+        used = set().union(*(acts[t] for t in self.tasks))
+        return tuple(e for e in EXPERTS if e in used)
+
+    @property
     def updates_per_eval(self) -> int:
         return max(1, math.ceil(self.eval_every / self.rollout_steps))
 
@@ -147,29 +165,39 @@ class FinetuneConfig:
 
 
 def load_start(cfg: FinetuneConfig) -> dict[str, ExpertPolicy]:
-    """The three experts to start from: the BC checkpoints, or fresh networks with their statistics."""
+    """The experts that act in --tasks, as PPO starts: the BC checkpoints, or fresh networks with their statistics."""
     from hmer_data.policies.skill import load_policy
 
+    fresh = set(cfg.experts) if cfg.from_scratch else set()
     try:
-        bc = {e: load_policy(cfg.checkpoints, e) for e in EXPERTS}
+        loaded = {e: load_policy(cfg.checkpoints, e) for e in cfg.acting if cfg.checkpoints is not None and (e not in fresh or cfg.stats_from is None)}
     except FileNotFoundError as e:
         raise FinetuneError(str(e)) from None
     if not cfg.from_scratch:
         for e in cfg.experts:
-            set_std(bc[e], cfg.ppo.init_std, cfg.ppo.min_std)
-        return bc
+            set_std(loaded[e], cfg.ppo.init_std, cfg.ppo.min_std)
+        return loaded
     torch.manual_seed(cfg.seed)
     out = {}
-    for e in EXPERTS:
-        if e not in cfg.experts:
-            out[e] = bc[e]
+    for e in cfg.acting:
+        if e not in fresh:
+            out[e] = loaded[e]
             continue
-        p = ExpertPolicy(policy_config(e, vector_embed=bc[e].config.get("vector_embed")))
-        p.set_normalisation(bc[e].normalisation())
+        source = loaded.get(e)
+        p = ExpertPolicy(policy_config(e, vector_embed=source.config.get("vector_embed") if source is not None else None))
+        p.set_normalisation(source.normalisation() if source is not None else dataset_stats(cfg.stats_from, e))
         set_std(p, None, cfg.ppo.min_std)
         p.eval()
         out[e] = p
     return out
+
+
+def dataset_stats(root: Path, expert: str) -> dict[str, Any]:
+    """``ROOT/<expert>/meta/stats.json`` (or ``ROOT/meta/stats.json`` when ROOT is that dataset): what BC normalises by."""
+    for path in (Path(root) / expert / "meta" / "stats.json", Path(root) / "meta" / "stats.json"):
+        if path.is_file():
+            return json.loads(path.read_text())
+    raise FinetuneError(f"--stats-from {root}: no {expert}/meta/stats.json")
 
 
 def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
