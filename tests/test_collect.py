@@ -55,7 +55,7 @@ from hmer_data.collect.features import (
 )
 from hmer_data.collect.recorder import split_segments
 from hmer_data.collect.shards import select
-from hmer_data.keys import ACTION, EXPERTS, OBS_IMAGE_FRONT, OBS_STATE
+from hmer_data.keys import ACTION, EXPERTS, OBS_ENV_STATE, OBS_IMAGE_FRONT, OBS_STATE, Expert
 
 ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
@@ -727,3 +727,24 @@ def test_a_reused_shard_with_a_failure_matches_its_re_simulation():
     failed = {"seed": 102, "success": False, "cycle_time_s": float("nan"), "retries": {"replan": 1}}
     assert same_outcomes([failed], [dict(failed)])  # NaN cycle times: the same outcome
     assert not same_outcomes([failed], [{**failed, "retries": {}}])
+
+
+def test_phase_datasets_store_each_record_field_once_and_readers_cut_it_back(reference_run):
+    import pyarrow.parquet as pq
+
+    from hmer_data.collect.columns import packed_keys, read_record_table
+    from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS, environment_state
+
+    for expert in PHASES:
+        root = reference_run / expert
+        feats = json.loads((root / "meta" / "info.json").read_text())["features"]
+        files = sorted((root / "data").glob("*/*.parquet"))
+        stored = set(pq.read_schema(files[0]).names)
+        assert not stored & set(ENV_STATE_KEYS[Expert(expert)])  # no field in its own column as well
+        assert set(packed_keys(feats)) == set(ENV_STATE_KEYS[Expert(expert)])
+        keys = [k for k in RECORD_KEYS[Expert(expert)] if k != OBS_IMAGE_FRONT]
+        table = read_record_table(files, keys, feats)
+        rows = {k: np.asarray(table[k].to_pylist(), np.float32) for k in keys}
+        env = np.asarray(pq.read_table(files, columns=[OBS_ENV_STATE])[OBS_ENV_STATE].to_pylist(), np.float32)
+        for t in (0, len(env) // 2, len(env) - 1):  # the concatenation of the cut fields is the stored vector, bit for bit
+            assert np.array_equal(environment_state(Expert(expert), {k: rows[k][t] for k in keys}), env[t])

@@ -53,8 +53,9 @@ def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from hmer_data.dagger.writer import EXECUTED_ACTION, EXECUTED_BY
+    from hmer_data.keys import OBS_ENV_STATE
     from hmer_data.planner.demonstrator import demonstrator_action
-    from hmer_data.planner.pipeline import RECORD_KEYS
+    from hmer_data.planner.pipeline import RECORD_KEYS, split_environment_state
 
     root = dagger_run / "round-1" / "data" / "place"
     ds = LeRobotDataset("local/dagger_round1_place", root=root)
@@ -62,7 +63,9 @@ def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
     executed_by = []
     for i in range(len(ds)):
         f = ds[i]
-        rec = {k: f[k].numpy().astype(np.float32) for k in RECORD_KEYS[Expert.PLACE]}
+        # LeRobot's own loader gives the environment state; the record's other fields are cut from it
+        parts = split_environment_state(Expert.PLACE, f[OBS_ENV_STATE].numpy())
+        rec = {k: parts[k] if k in parts else f[k].numpy().astype(np.float32) for k in RECORD_KEYS[Expert.PLACE]}
         label = f[ACTION].numpy()
         assert np.array_equal(label, demonstrator_action("place", rec)), i
         by = int(f[EXECUTED_BY])

@@ -31,14 +31,21 @@ def _columns(root: Path, keys) -> dict[str, np.ndarray]:
 # -- the export: what ACT and Diffusion read holds what the expert sees -------------------------------
 @pytest.mark.parametrize("expert", ["nav", "pick", "place"])
 def test_environment_state_is_the_rest_of_the_record(bc_run, expert):
+    """The record's other fields are stored once, inside the environment state, in ENV_STATE_KEYS' order."""
+    from hmer_data.collect.columns import read_record_table
+    from hmer_data.collect.features import record_feature
+
     info = json.loads((bc_run / expert / "meta" / "info.json").read_text())
     feature = info["features"][OBS_ENV_STATE]
     parts = ENV_STATE_KEYS[Expert(expert)]
-    cols = _columns(bc_run / expert, [OBS_ENV_STATE, *parts])
-    expected = np.concatenate([cols[k] for k in parts], axis=1)
-    assert cols[OBS_ENV_STATE].shape == expected.shape == (info["total_frames"], feature["shape"][0])
-    np.testing.assert_array_equal(cols[OBS_ENV_STATE], expected)
-    assert len(feature["names"]) == feature["shape"][0] and feature["names"][0].startswith(parts[0].removeprefix("observation."))
+    assert not set(parts) & set(info["features"])  # no part in a column of its own as well
+    names = [f"{k.removeprefix('observation.')}.{n}" for k in parts for n in record_feature(expert, k)["names"]]
+    assert feature["names"] == names and feature["shape"][0] == len(names)
+    files = sorted((bc_run / expert / "data").glob("*/*.parquet"))
+    table = read_record_table(files, [OBS_ENV_STATE, *parts], info["features"])
+    cols = {k: np.asarray(table[k].to_pylist(), np.float32).reshape(table.num_rows, -1) for k in [OBS_ENV_STATE, *parts]}
+    np.testing.assert_array_equal(cols[OBS_ENV_STATE], np.concatenate([cols[k] for k in parts], axis=1))
+    assert [cols[k].shape[1] for k in parts] == [int(np.prod(RECORD_KEYS[Expert(expert)][k])) for k in parts]
 
 
 @pytest.mark.parametrize("policy_type", ["act", "diffusion"])
@@ -64,12 +71,22 @@ def test_lerobot_policies_read_every_input_of_the_expert(bc_run, expert, policy_
 
 
 def test_env_state_copy_of_an_older_dataset_equals_the_export(bc_run, tmp_path):
-    """hmer-collect env-state on a dataset without the column gives back the column the collector writes."""
-    from lerobot.datasets.dataset_tools import remove_feature
+    """hmer-collect env-state on a dataset of the older layout (each record field in its own column, no
+    environment state) gives back the column the collector writes."""
+    from lerobot.datasets.dataset_tools import add_features, remove_feature
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from hmer_data.collect.columns import read_record_table
+    from hmer_data.collect.features import record_feature
+
+    info = json.loads((bc_run / "place" / "meta" / "info.json").read_text())
+    parts = ENV_STATE_KEYS[Expert.PLACE]
+    table = read_record_table(sorted((bc_run / "place" / "data").glob("*/*.parquet")), list(parts), info["features"])
+    fields = {k: (np.asarray(table[k].to_pylist(), np.float32), record_feature("place", k)) for k in parts}
+    split = tmp_path / "split"
+    add_features(LeRobotDataset("local/bc_run_place", root=bc_run / "place"), fields, output_dir=split / "place", repo_id="local/split_place")
     old = tmp_path / "old"
-    remove_feature(LeRobotDataset("local/bc_run_place", root=bc_run / "place"), OBS_ENV_STATE, output_dir=old / "place", repo_id="local/old_place")
+    remove_feature(LeRobotDataset("local/split_place", root=split / "place"), OBS_ENV_STATE, output_dir=old / "place", repo_id="local/old_place")
     out = subprocess.run([BIN / "hmer-collect", "env-state", "--run", old, "--out", tmp_path / "new", "--datasets", "place"], env=ENV, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
     new = tmp_path / "new" / "place"
@@ -208,7 +225,8 @@ def _check_trained(run: subprocess.CompletedProcess, out: Path, expert: str) -> 
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file()
     inputs = json.loads((ckpt / "config.json").read_text())["input_features"]
-    assert set(inputs) >= {*RECORD_KEYS[Expert(expert)], OBS_ENV_STATE}
+    # the dataset's record: its own columns, and the rest once inside the environment state
+    assert set(inputs) >= {*(k for k in RECORD_KEYS[Expert(expert)] if k not in ENV_STATE_KEYS[Expert(expert)]), OBS_ENV_STATE}
     assert PROBE not in run.stdout + run.stderr
     return ckpt
 

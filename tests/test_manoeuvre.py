@@ -173,6 +173,32 @@ def test_frames_with_another_previous_manoeuvre_carry_the_demonstrators_labels(b
     assert same is data
 
 
+def test_speed_copies_differ_in_the_speed_alone_and_carry_the_demonstrators_labels(bc_run):
+    from hmer_data.keys import OBS_STATE
+    from hmer_data.planner.demonstrator import demonstrator_decision
+    from hmer_data.train.augment import with_other_speed
+    from hmer_data.train.data import load_bc_data
+
+    data = load_bc_data(bc_run, "nav")
+    train_idx, val_idx = data.split(0.25, seed=0)
+    grown, grown_idx = with_other_speed(data, train_idx, 0.5, seed=0)
+    n, added = len(data), len(grown) - len(data)
+    assert added == round(0.5 * len(train_idx)) == grown.added["other_speed"] and not set(grown_idx) & set(val_idx)
+    v_max = data.inputs[OBS_STATE][train_idx, 0].max()
+    speeds = grown.inputs[OBS_STATE][n:, 0]
+    assert speeds.min() >= 0.0 and speeds.max() <= v_max and len(np.unique(speeds)) > added // 2  # drawn, not copied
+    for j in range(n, min(len(grown), n + 40)):
+        i = int(grown.copy_of[j])
+        for k, v in grown.inputs.items():
+            same = v[j] == v[i]
+            assert same.all() if k != OBS_STATE else same[1:].all(), k  # the speed, and nothing else, differs
+        action, manoeuvre = demonstrator_decision("nav", {k: v[j] for k, v in grown.inputs.items()})
+        assert np.array_equal(grown.actions[j], action) and grown.manoeuvres[j] == manoeuvre
+    assert with_other_speed(data, train_idx, 0.0, seed=0)[0] is data
+    picker = load_bc_data(bc_run, "pick")
+    assert with_other_speed(picker, np.arange(len(picker)), 0.5, seed=0)[0] is picker  # a nav record's augmentation only
+
+
 @pytest.mark.parametrize("kind", ["nav", "pick", "place"])
 def test_copies_and_change_weight_default_to_the_kinds_and_explicit_values_are_kept(bc_run, kind, tmp_path):
     """The resolved values are what the saved config records; ``--other-previous-share 0 --change-weight 1`` stay so."""

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from hmer_data.collect.columns import packed_keys, with_packed_features
 from hmer_data.collect.features import (
     ATTEMPT,
     BASE_POSE_NAMES,
@@ -208,8 +209,8 @@ FEATURE_DOCS = {
     OBS_POSE_ERROR_FILTERED: "the pose error low-pass filtered while the load is on the forks (zeros otherwise)",
     OBS_PLACE_MEMORY: "what the placer remembers: distance backed out since the release",
     OBS_TARGET: "the perceived pallet (camera bearing + LiDAR face fit, averaged on the map) relative to the seated pose",
-    OBS_ENV_STATE: "the record's other fields (neither ego state nor image) concatenated, each entry named `<field>.<name>`: "
-    "what LeRobot's ACT and Diffusion read besides observation.state and the images",
+    OBS_ENV_STATE: "the record's other fields (neither ego state nor image nor previous manoeuvre) concatenated, each entry "
+    "named `<field>.<name>`, stored only here: what LeRobot's ACT and Diffusion read besides observation.state and the images",
     ACTION: "normalised action the env executed",
     NEXT_REWARD: "reward of this step's result",
     NEXT_EXPERT_REWARDS: "all three experts' rewards of this step's result (info['rewards'])",
@@ -271,6 +272,20 @@ def feature_table(features: dict[str, dict[str, Any]]) -> str:
         if key == OBS_STATE and ft.get("names") and len(ft["names"]) != len(STATE_NAMES):
             doc = "ego entries the pick expert sees"
         rows.append(f"| `{key}` | {ft['dtype']} | {tuple(ft['shape'])} | {doc} | {_names_doc(key, ft.get('names'))} |")
+    packed = packed_keys(features)
+    if packed:
+        full = with_packed_features(features)
+        rows += [
+            "",
+            "`observation.environment_state` holds these record fields, each once, in this order (its `names` are "
+            "`<field>.<name>`; `hmer_data.collect.columns.unpack_record_fields` cuts them apart):",
+            "",
+            "| field | dtype | shape | meaning | named indices (units) |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for key in packed:
+            ft = full[key]
+            rows.append(f"| `{key}` | {ft['dtype']} | {tuple(ft['shape'])} | {FEATURE_DOCS.get(key, '')} | {_names_doc(key, ft.get('names'))} |")
     return "\n".join(rows)
 
 

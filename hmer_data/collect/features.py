@@ -173,7 +173,12 @@ def phase_features(expert: str, video: bool = False) -> dict[str, dict[str, Any]
     """Features of one phase dataset: the expert's record (``planner.pipeline``), action, next.*, tags."""
     if expert not in PHASES:
         raise KeyError(f"{expert!r} is not one of {PHASES}")
-    inputs = {k: image_feature(video=video) if k == OBS_IMAGE_FRONT else record_feature(expert, k) for k in RECORD_KEYS[Expert(expert)]}
+    # The fields of ENV_STATE_KEYS are stored once, inside observation.environment_state (where
+    # LeRobot's policies read them); collect.columns cuts them apart for our readers.
+    packed = ENV_STATE_KEYS[Expert(expert)]
+    inputs = {
+        k: image_feature(video=video) if k == OBS_IMAGE_FRONT else record_feature(expert, k) for k in RECORD_KEYS[Expert(expert)] if k not in packed
+    }
     inputs[OBS_ENV_STATE] = env_state_feature(expert)
     if expert == Expert.PICK:
         inputs[IMAGE_RENDERED] = _scalar("bool")

@@ -41,7 +41,7 @@ from hmer_data.collect.features import (
 from hmer_data.collect.recorder import Trajectory
 from hmer_data.collect.upstream import fast_embed
 from hmer_data.keys import ACTION, EXPERTS, MANOEUVRE, MANOEUVRES, OBS_ENV_STATE, OBS_IMAGE_FRONT, Expert
-from hmer_data.planner.pipeline import environment_state
+from hmer_data.planner.pipeline import ENV_STATE_KEYS, environment_state
 from hmer_data.progress import quiet_library_bars
 
 logger = logging.getLogger(__name__)
@@ -128,6 +128,8 @@ def phase_episodes(traj: Trajectory, trajectory_index: int, frame_offset: int):
             last = t == seg.stop - 1
             frame: dict[str, Any] = dict(traj.inputs[t])
             frame[OBS_ENV_STATE] = environment_state(seg.expert, frame)
+            for k in ENV_STATE_KEYS[Expert(seg.expert)]:  # stored once, inside the environment state
+                del frame[k]
             if seg.expert == Expert.PICK:
                 frame[IMAGE_RENDERED] = _b(traj.image_rendered[t])
             if MANOEUVRES[Expert(seg.expert)]:

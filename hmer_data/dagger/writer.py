@@ -45,7 +45,7 @@ from hmer_data.collect.features import (
 from hmer_data.collect.upstream import fast_embed
 from hmer_data.dagger.rollout import DaggerEpisode
 from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, MANOEUVRE, MANOEUVRES, OBS_ENV_STATE, Expert
-from hmer_data.planner.pipeline import environment_state
+from hmer_data.planner.pipeline import ENV_STATE_KEYS, environment_state
 
 DAGGER_ROUND = "dagger_round"
 EXECUTED_BY = "executed_by"
@@ -76,6 +76,8 @@ def episode_frames(ep: DaggerEpisode, round_index: int, trajectory_index: int):
         last = t == ep.steps - 1
         frame: dict[str, Any] = dict(ep.records[t])
         frame[OBS_ENV_STATE] = environment_state(expert, frame)
+        for k in ENV_STATE_KEYS[Expert(expert)]:  # stored once, inside the environment state
+            del frame[k]
         if expert == Expert.PICK:
             frame[IMAGE_RENDERED] = np.array([ep.image_rendered[t]])
         if MANOEUVRES[Expert(expert)]:

@@ -194,9 +194,12 @@ def load_start(cfg: FinetuneConfig) -> dict[str, ExpertPolicy]:
 
 def dataset_stats(root: Path, expert: str) -> dict[str, Any]:
     """``ROOT/<expert>/meta/stats.json`` (or ``ROOT/meta/stats.json`` when ROOT is that dataset): what BC normalises by."""
+    from hmer_data.collect.columns import unpack_stats
+
     for path in (Path(root) / expert / "meta" / "stats.json", Path(root) / "meta" / "stats.json"):
         if path.is_file():
-            return json.loads(path.read_text())
+            features = json.loads((path.parent / "info.json").read_text())["features"]
+            return unpack_stats(json.loads(path.read_text()), features)
     raise FinetuneError(f"--stats-from {root}: no {expert}/meta/stats.json")
 
 

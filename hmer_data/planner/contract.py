@@ -21,6 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import tyro
 
+from hmer_data.collect.columns import unpack_record_fields
 from hmer_data.collect.features import RECOVERY
 from hmer_data.keys import ACTION, MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.demonstrator import demonstrator_decision
@@ -35,7 +36,8 @@ def check_expert(dataset: Path, expert: Expert) -> dict[str, float]:
     files = sorted(dataset.glob("data/*/*.parquet"))
     if not files:
         raise FileNotFoundError(f"{dataset} holds no data files")
-    tab = pa.concat_tables([pq.read_table(f) for f in files])
+    features = json.loads((dataset / "meta" / "info.json").read_text())["features"]
+    tab = unpack_record_fields(pa.concat_tables([pq.read_table(f) for f in files]), features)
     recovery = np.asarray(tab[RECOVERY].to_pylist(), dtype=bool)
     actions = np.asarray(tab[ACTION].to_pylist(), dtype=np.float32)
     if MANOEUVRES[expert] and MANOEUVRE not in tab.column_names:

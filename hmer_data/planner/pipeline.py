@@ -366,7 +366,8 @@ def make_pipeline(expert: Expert, env_cfg: EnvConfig) -> Pipeline:
 
 # LeRobot's policies read the ego state, the images and one flat vector of the environment's state
 # and ignore every other key; so that they see what the expert perceives, the rest of the record
-# (in this order) is also stored concatenated as OBS_ENV_STATE. Our own policies read the parts.
+# (in this order) is stored concatenated as OBS_ENV_STATE, and only there: a phase dataset holds
+# these fields once, inside it, and our readers cut them apart (``split_environment_state``).
 # The previous manoeuvre is left out: it is a controller's own output fed back, and a LeRobot
 # policy predicts no manoeuvre to feed back (in our LeRobot env it would stay at its reset value).
 ENV_STATE_KEYS: dict[Expert, tuple[str, ...]] = {
@@ -377,6 +378,20 @@ ENV_STATE_KEYS: dict[Expert, tuple[str, ...]] = {
 def environment_state(expert: Expert, record: dict[str, np.ndarray]) -> np.ndarray:
     """The record's fields other than the ego state and the image, concatenated (``ENV_STATE_KEYS``), float32."""
     return np.concatenate([np.asarray(record[k], dtype=np.float32).reshape(-1) for k in ENV_STATE_KEYS[Expert(expert)]])
+
+
+def split_environment_state(expert: Expert, env_state: np.ndarray) -> dict[str, np.ndarray]:
+    """The fields ``environment_state`` concatenates, cut apart again, bit for bit: ``[..., D]`` -> ``{key: [..., *shape]}``."""
+    es = np.asarray(env_state, dtype=np.float32)
+    out, start = {}, 0
+    for k in ENV_STATE_KEYS[Expert(expert)]:
+        shape = RECORD_KEYS[Expert(expert)][k]
+        n = int(np.prod(shape))
+        out[k] = es[..., start : start + n].reshape(*es.shape[:-1], *shape)
+        start += n
+    if start != es.shape[-1]:
+        raise ValueError(f"an environment state of the {Expert(expert).value} expert has {start} entries, got {es.shape[-1]}")
+    return out
 
 
 def stored(expert: Expert, record: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -32,6 +32,43 @@ _NOT_READ = (OBS_IMAGE_FRONT, OBS_LIDAR, OBS_LIDAR_DYNAMIC)  # what no decision 
 # it its pick (timeouts in 52 of 100 tuning scenarios, v5), so it has none.
 OTHER_PREVIOUS_SHARE = {"nav": 0.5, "pick": 0.0}
 
+# hmer-train-bc's default ``--speed-share`` per kind (``with_other_speed``).
+SPEED_SHARE = {"nav": 0.0}
+_V = 0  # index of the forward speed in OBS_STATE (keys.STATE_NAMES)
+
+
+def _relabelled_copies(
+    data: BCData, train_idx: np.ndarray, expert: Expert, picked: np.ndarray, key: str, values: np.ndarray, added: tuple[str, str]
+) -> tuple[BCData, np.ndarray]:
+    """``data`` with relabelled copies of the frames ``picked`` appended, and the grown training indices.
+
+    Each copy's field ``key`` is its row of ``values``; its action and manoeuvre are
+    ``demonstrator_decision`` on the copy. ``added`` names the counts of copies and of copies whose
+    manoeuvre label changed.
+    """
+    actions = np.empty((len(picked), data.actions.shape[1]), np.float32)
+    manoeuvres = np.empty(len(picked), np.int64)
+    keys = [k for k in data.inputs if k not in _NOT_READ]
+    for j, i in enumerate(picked):
+        record = {k: data.inputs[k][i] for k in keys}
+        record[key] = values[j]
+        actions[j], manoeuvres[j] = demonstrator_decision(expert, record)
+    inputs = {k: np.concatenate([v, values if k == key else v[picked]]) for k, v in data.inputs.items()}
+    grown = BCData(
+        kind=data.kind,
+        source=data.source,
+        inputs=inputs,
+        actions=np.concatenate([data.actions, actions]),
+        trajectory=np.concatenate([data.trajectory, data.trajectory[picked]]),
+        manoeuvres=np.concatenate([data.manoeuvres, manoeuvres]),
+        stats=data.stats,
+        info=data.info,
+        dropped=dict(data.dropped),
+        copy_of=np.concatenate([np.full(len(data), -1) if data.copy_of is None else data.copy_of, picked]).astype(np.int64),
+    )
+    grown.added = {**data.added, added[0]: len(picked), added[1]: int((manoeuvres != data.manoeuvres[picked]).sum())}
+    return grown, np.concatenate([train_idx, len(data) + np.arange(len(picked))])
+
 
 def with_other_previous(data: BCData, train_idx: np.ndarray, share: float, seed: int) -> tuple[BCData, np.ndarray]:
     """``data`` with relabelled copies of ``share`` of ``train_idx`` appended, and the grown training indices.
@@ -48,28 +85,28 @@ def with_other_previous(data: BCData, train_idx: np.ndarray, share: float, seed:
     prev = data.inputs[OBS_PREV_MANOEUVRE][picked].argmax(1)
     other = (prev + rng.integers(1, n_classes, size=len(picked))) % n_classes  # any class but the recorded one
     new_prev = np.eye(n_classes, dtype=np.float32)[other]
-    actions = np.empty((len(picked), data.actions.shape[1]), np.float32)
-    manoeuvres = np.empty(len(picked), np.int64)
-    keys = [k for k in data.inputs if k not in _NOT_READ]
-    for j, i in enumerate(picked):
-        record = {k: data.inputs[k][i] for k in keys}
-        record[OBS_PREV_MANOEUVRE] = new_prev[j]
-        actions[j], manoeuvres[j] = demonstrator_decision(expert, record)
-    inputs = {k: np.concatenate([v, new_prev if k == OBS_PREV_MANOEUVRE else v[picked]]) for k, v in data.inputs.items()}
-    grown = BCData(
-        kind=data.kind,
-        source=data.source,
-        inputs=inputs,
-        actions=np.concatenate([data.actions, actions]),
-        trajectory=np.concatenate([data.trajectory, data.trajectory[picked]]),
-        manoeuvres=np.concatenate([data.manoeuvres, manoeuvres]),
-        stats=data.stats,
-        info=data.info,
-        dropped=dict(data.dropped),
-        copy_of=np.concatenate([np.full(len(data), -1) if data.copy_of is None else data.copy_of, picked]).astype(np.int64),
+    return _relabelled_copies(
+        data, train_idx, expert, picked, OBS_PREV_MANOEUVRE, new_prev, ("other_previous_manoeuvre", "manoeuvre_label_changed")
     )
-    grown.added = {
-        "other_previous_manoeuvre": len(picked),
-        "manoeuvre_label_changed": int((manoeuvres != data.manoeuvres[picked]).sum()),
-    }
-    return grown, np.concatenate([train_idx, len(data) + np.arange(len(picked))])
+
+
+def with_other_speed(data: BCData, train_idx: np.ndarray, share: float, seed: int) -> tuple[BCData, np.ndarray]:
+    """``data`` with copies of ``share`` of ``train_idx`` at another speed, relabelled, appended; and the grown training indices.
+
+    The navigator's wait depends on the speed (its stop distance grows with v squared), but in the
+    demonstrations the truck reaches an obstacle at speed only on the one frame a wait begins: the
+    frames past the stop distance at speed, where a learner that waits late finds itself, are never
+    shown. A copy keeps every field of its record but the forward speed in ``observation.state``,
+    drawn uniformly between 0 and the fastest training frame's; no other field of a nav record
+    depends on the speed, so the copy is a state the truck can be in, and ``demonstrator_decision``
+    labels it exactly (its manoeuvre and action). Validation frames are never copied.
+    """
+    from hmer_data.keys import OBS_STATE
+
+    if share <= 0 or data.kind != Expert.NAV.value or data.manoeuvres is None or len(train_idx) == 0:
+        return data, train_idx
+    rng = np.random.default_rng(seed + 1)  # not the other-previous copies' draws
+    picked = np.sort(rng.choice(train_idx, size=max(1, round(share * len(train_idx))), replace=share > 1.0))
+    state = data.inputs[OBS_STATE][picked].copy()
+    state[:, _V] = rng.uniform(0.0, float(data.inputs[OBS_STATE][train_idx, _V].max()), size=len(picked)).astype(np.float32)
+    return _relabelled_copies(data, train_idx, Expert.NAV, picked, OBS_STATE, state, ("other_speed", "other_speed_label_changed"))

@@ -44,7 +44,7 @@ from hmer_data.policies.bins import kmeans
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
-from hmer_data.train.augment import OTHER_PREVIOUS_SHARE, with_other_previous
+from hmer_data.train.augment import OTHER_PREVIOUS_SHARE, SPEED_SHARE, with_other_previous, with_other_speed
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
 
 # hmer-train-bc's default change weight per kind. The navigator's (with its other-previous copies):
@@ -97,6 +97,11 @@ class BCConfig:
     labelled by the demonstrator (``train.augment``), so that the manoeuvre head cannot score by
     copying its previous-manoeuvre input. 0 adds none; validation frames are never copied. Default:
     the kind's (``train.augment.OTHER_PREVIOUS_SHARE``: nav 0.5, the others 0)."""
+    speed_share: float | None = None
+    """Nav: add this share of the training frames again at another forward speed (drawn uniformly
+    up to the fastest training frame's), labelled by the demonstrator (``train.augment.with_other_speed``):
+    the states past the stop distance at speed that a late wait leads to. Default: the kind's
+    (``train.augment.SPEED_SHARE``: nav 0)."""
     change_weight: float | None = None
     """Nav and pick: weight of the manoeuvre's cross-entropy on the frames where the demonstrated
     manoeuvre differs from the previous one, relative to the others (keyframe weighting, against the
@@ -135,6 +140,10 @@ class BCConfig:
             self.change_weight = CHANGE_WEIGHT.get(self.expert, 1.0)
         if self.change_weight <= 0:
             raise BCDataError("--change-weight must be > 0")
+        if self.speed_share is None:
+            self.speed_share = SPEED_SHARE.get(self.expert, 0.0)
+        if self.speed_share < 0:
+            raise BCDataError("--speed-share must be >= 0")
         if self.other_previous_share is None:
             self.other_previous_share = OTHER_PREVIOUS_SHARE.get(self.expert, 0.0)
         if self.other_previous_share < 0:
@@ -304,6 +313,8 @@ def plot_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 
 
 # Settings a resumed run may change: they do not alter what it computes.
+PREDATES = {"speed_share": 0.0}
+"""What a run saved before an option existed ran with (``provenance.changed_settings``)."""
 RESUMABLE_CHANGES = ("epochs", "resume", "force", "progress", "threads", "device", "image_cache_gb", "deploy")
 RESUME_FILE = "resume.pt"
 
@@ -314,7 +325,7 @@ def _check_resumable(out: Path, cfg: BCConfig) -> dict[str, Any]:
     if not state_file.is_file() or not cfg_file.is_file():
         raise BCDataError(f"--resume: {out} holds no {RESUME_FILE} and config.json of an hmer-train-bc run")
     before = json.loads(cfg_file.read_text())["config"]
-    diff = changed_settings(before, cfg, RESUMABLE_CHANGES)
+    diff = changed_settings(before, cfg, RESUMABLE_CHANGES, PREDATES)
     if cfg.lr_schedule != "constant" and before.get("epochs") != cfg.epochs:
         diff.append("epochs (the --lr-schedule depends on them)")
     if diff:
@@ -352,6 +363,7 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     t_load = time.perf_counter() - t_load
     train_idx, val_idx = data.split(cfg.val_fraction, cfg.seed)
     data, train_idx = with_other_previous(data, train_idx, cfg.other_previous_share, cfg.seed)
+    data, train_idx = with_other_speed(data, train_idx, cfg.speed_share, cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
 
     if cfg.threads > 0:

@@ -31,9 +31,9 @@ from typing import Any
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
+from hmer_data.collect.columns import packed_keys, read_record_table, unpack_stats
 from hmer_data.collect.features import RECOVERY, TRAJECTORY_INDEX
 from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, OBS_IMAGE_FRONT
 from hmer_data.policies.policy import FLAT, INPUTS, POLICY_KINDS, policy_config
@@ -106,6 +106,7 @@ def has_manoeuvre(kind: str) -> bool:
 
 def check_features(info: dict[str, Any], kind: str, where: Path) -> None:
     feats = info.get("features", {})
+    packed = packed_keys(feats)  # stored inside observation.environment_state, in their own shapes
     labels = {ACTION: (len(ACTION_NAMES),), **({MANOEUVRE: (1,)} if has_manoeuvre(kind) else {})}
     for key, shape in {**INPUTS[kind], **labels}.items():
         if key == MANOEUVRE and key not in feats:
@@ -113,6 +114,8 @@ def check_features(info: dict[str, Any], kind: str, where: Path) -> None:
                 f"{where} lacks {key!r}: it was collected before the {kind} expert's manoeuvre was its own action "
                 "(re-collect it with this version of hmer-collect)"
             )
+        if key in packed:
+            continue
         if key not in feats:
             hint = " (collect with --full-images, or add images with `hmer-collect render`)" if key == OBS_IMAGE_FRONT else ""
             raise BCDataError(f"{where} lacks {key!r}, which the {kind} expert needs{hint}")
@@ -217,7 +220,7 @@ def load_bc_data(
             raise BCDataError(f"{where} has no data files")
         labels = [ACTION, MANOEUVRE] if has_manoeuvre(kind) else [ACTION]
         cols = [*keys, *labels, TRAJECTORY_INDEX, RECOVERY]
-        table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
+        table = pa.concat_tables([read_record_table([f], cols, _features_of(f, roots)) for f in files])
         keep = np.ones(table.num_rows, bool)
         trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
         is_round = all("dagger_round" in json.loads((r / "meta" / "info.json").read_text())["features"] for r in roots)
@@ -244,7 +247,12 @@ def load_bc_data(
         keeps.append(keep)
     root = all_roots[0] if len(all_roots) == 1 else (sources[0] if len(sources) == 1 else Path(", ".join(str(s) for s in sources)))
     stats = pooled_stats(
-        [json.loads((r / "meta" / "stats.json").read_text()) if (r / "meta" / "stats.json").is_file() else {} for r in all_roots]
+        [
+            unpack_stats(json.loads((r / "meta" / "stats.json").read_text()), json.loads((r / "meta" / "info.json").read_text())["features"])
+            if (r / "meta" / "stats.json").is_file()
+            else {}
+            for r in all_roots
+        ]
     )
     trajectory = np.concatenate(trajectories)
     idx = np.flatnonzero(np.concatenate(keeps))
@@ -270,6 +278,12 @@ def load_bc_data(
         info=info,
         dropped=dropped,
     )
+
+
+def _features_of(file: Path, roots: list[Path]) -> dict[str, Any]:
+    """The features of the dataset (one of ``roots``) that holds parquet ``file``."""
+    root = next(r for r in roots if r in file.parents)
+    return json.loads((root / "meta" / "info.json").read_text())["features"]
 
 
 def _blobs(col: pa.ChunkedArray) -> np.ndarray:

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from hmer_data.collect.columns import unpack_record_fields, with_packed_features
 from hmer_data.collect.features import (
     EXPERT_INDEX,
     FSM_STATE,
@@ -128,7 +129,8 @@ def load_episode(root: Path, episode: int) -> Episode:
         raise VizError(f"data file {data_file} of episode {episode} is missing")
     table = pq.read_table(data_file)
     table = table.filter(pc.equal(table["episode_index"], episode)).sort_by("frame_index")
-    features = info["features"]
+    table = unpack_record_fields(table, info["features"])  # the scans etc. a phase dataset keeps inside its environment state
+    features = with_packed_features(info["features"])
     ep = Episode(root=root, name=root.name, index=episode, fps=float(info.get("fps", 10)), features=features)
     for key in table.column_names:
         if features.get(key, {}).get("dtype") in ("image", "video"):
