@@ -748,3 +748,25 @@ def test_phase_datasets_store_each_record_field_once_and_readers_cut_it_back(ref
         env = np.asarray(pq.read_table(files, columns=[OBS_ENV_STATE])[OBS_ENV_STATE].to_pylist(), np.float32)
         for t in (0, len(env) // 2, len(env) - 1):  # the concatenation of the cut fields is the stored vector, bit for bit
             assert np.array_equal(environment_state(Expert(expert), {k: rows[k][t] for k in keys}), env[t])
+
+
+def test_the_cards_contents_count_the_frames_no_expert_decided(tmp_path):
+    """A recovery frame's manoeuvre is NO_MANOEUVRE (-1): counted on its own line, not as a class."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from hmer_data.collect.cards import data_figures
+    from hmer_data.keys import MANOEUVRE, NO_MANOEUVRE
+
+    root = tmp_path / "nav"
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "meta").mkdir()
+    names = ["drive", "wait"]
+    feats = {TRAJECTORY_INDEX: {}, RECOVERY: {}, RESET_TASK: {}, MANOEUVRE: {"names": names}}
+    (root / "meta" / "info.json").write_text(json.dumps({"features": feats, "total_frames": 5, "total_episodes": 2}))
+    table = {TRAJECTORY_INDEX: [0, 0, 0, 1, 1], RECOVERY: [False, True, False, False, False], RESET_TASK: [0, 0, 0, 1, 1], MANOEUVRE: [0, NO_MANOEUVRE, 1, 1, 1]}
+    pq.write_table(pa.table(table), root / "data" / "chunk-000" / "file-000.parquet")
+    text = data_figures(root, "nav")
+    assert "| 0 | `drive` | 1 | 20.0% |" in text and "| 1 | `wait` | 3 | 60.0% |" in text
+    assert f"| {NO_MANOEUVRE} | none (the planner's recovery motion) | 1 | 20.0% |" in text
+    assert "full 1, nav 1" in text and "2 episodes, 5 frames" in text

@@ -369,7 +369,7 @@ def data_figures(root: Path, name: str) -> str:
     import numpy as np
 
     from hmer_data.collect.columns import read_columns
-    from hmer_data.keys import MANOEUVRE
+    from hmer_data.keys import MANOEUVRE, NO_MANOEUVRE
 
     info = json.loads((Path(root) / "meta" / "info.json").read_text())
     feats = info["features"]
@@ -392,7 +392,9 @@ def data_figures(root: Path, name: str) -> str:
         out.append("Trajectories by start (`reset_task`): " + ", ".join(f"{RESET_TASKS[i]} {int(c):,}" for i, c in enumerate(starts) if c) + ".")
     if MANOEUVRE in cols and n:
         names = feats[MANOEUVRE]["names"]
-        counts = np.bincount(cols[MANOEUVRE].astype(int).reshape(-1), minlength=len(names))
+        m = cols[MANOEUVRE].astype(int).reshape(-1)
+        counts = np.bincount(m[m >= 0], minlength=len(names))
+        none = int((m < 0).sum())  # NO_MANOEUVRE: the planner's recovery motions, which no expert decided
         out += [
             "",
             "The `manoeuvre` column is the demonstrator's discrete decision at each frame (a class index; "
@@ -402,6 +404,7 @@ def data_figures(root: Path, name: str) -> str:
             "| class | name | frames | share |",
             "| --- | --- | --- | --- |",
             *(f"| {i} | `{nm}` | {int(c):,} | {c / n:.1%} |" for i, (nm, c) in enumerate(zip(names, counts, strict=False))),
+            *([f"| {NO_MANOEUVRE} | none (the planner's recovery motion) | {none:,} | {none / n:.1%} |"] if none else []),
         ]
     return "\n".join(out)
 
