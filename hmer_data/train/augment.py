@@ -32,8 +32,10 @@ _NOT_READ = (OBS_IMAGE_FRONT, OBS_LIDAR, OBS_LIDAR_DYNAMIC)  # what no decision 
 # it its pick (timeouts in 52 of 100 tuning scenarios, v5), so it has none.
 OTHER_PREVIOUS_SHARE = {"nav": 0.5, "pick": 0.0}
 
-# hmer-train-bc's default ``--speed-share`` per kind (``with_other_speed``).
-SPEED_SHARE = {"nav": 0.0}
+# hmer-train-bc's default ``--speed-share`` per kind (``with_other_speed``). The navigator's 0.5, by a
+# rule fixed before its figures (higher HBC success on 100 tuning scenarios, ties to 0): 86% against
+# 84%, 14 collisions against 16 (p = 0.73; docs/results.md, v9).
+SPEED_SHARE = {"nav": 0.5}
 _V = 0  # index of the forward speed in OBS_STATE (keys.STATE_NAMES)
 
 

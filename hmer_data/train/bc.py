@@ -101,7 +101,7 @@ class BCConfig:
     """Nav: add this share of the training frames again at another forward speed (drawn uniformly
     up to the fastest training frame's), labelled by the demonstrator (``train.augment.with_other_speed``):
     the states past the stop distance at speed that a late wait leads to. Default: the kind's
-    (``train.augment.SPEED_SHARE``: nav 0)."""
+    (``train.augment.SPEED_SHARE``: nav 0.5)."""
     change_weight: float | None = None
     """Nav and pick: weight of the manoeuvre's cross-entropy on the frames where the demonstrated
     manoeuvre differs from the previous one, relative to the others (keyframe weighting, against the
