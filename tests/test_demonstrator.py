@@ -8,6 +8,7 @@ demonstrator does exactly that.
 from __future__ import annotations
 
 import glob
+import json
 
 import gymnasium as gym
 import numpy as np
@@ -16,6 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from hmer_data.collect.columns import unpack_record_fields
 from hmer_data.collect.features import RECOVERY
 from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_IMAGE_FRONT, OBS_STATE, STATE_NAMES, Expert
 from hmer_data.planner import demonstrator_action, demonstrator_decision
@@ -31,7 +33,8 @@ _CLAMP_STATE = STATE_NAMES.index("clamp")
 
 def _frames(run, expert: Expert) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """A phase dataset's records, actions and recovery tags, as stored (``_manoeuvres``: its manoeuvre column)."""
-    tab = pa.concat_tables([pq.read_table(f) for f in sorted(glob.glob(f"{run}/{expert.value}/data/*/*.parquet"))])
+    features = json.loads((run / expert.value / "meta" / "info.json").read_text())["features"]
+    tab = unpack_record_fields(pa.concat_tables([pq.read_table(f) for f in sorted(glob.glob(f"{run}/{expert.value}/data/*/*.parquet"))]), features)
     obs = {}
     for k, shape in RECORD_KEYS[expert].items():
         col = tab[k].to_pylist()

@@ -401,7 +401,10 @@ def test_from_scratch_needs_no_checkpoints_its_inputs_normalised_by_the_collecti
     assert main([*args, "--from-scratch", "--stats-from", str(bc_run)]) == 0
     assert sorted(p.name for p in (out / "step-00000000").iterdir()) == ["place"]  # only the expert that acts
     fresh = load_policy(out / "step-00000000", "place")
-    stats = json.loads((bc_run / "place" / "meta" / "stats.json").read_text())
+    from hmer_data.collect.columns import unpack_stats
+
+    features = json.loads((bc_run / "place" / "meta" / "info.json").read_text())["features"]
+    stats = unpack_stats(json.loads((bc_run / "place" / "meta" / "stats.json").read_text()), features)
     for k, v in fresh.normalisation().items():
         np.testing.assert_allclose(v["mean"], np.asarray(stats[k]["mean"], np.float32).reshape(-1), rtol=1e-6)
 

@@ -3,7 +3,9 @@ rule-based skill alone on its sub-task."""
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -550,14 +552,13 @@ def test_the_obstacle_gaps_are_measured_from_the_forks_the_axle_and_behind():
 def _manoeuvre_frames(run, expert: Expert, keys: list[str]):
     import glob
 
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
+    from hmer_data.collect.columns import read_record_table
     from hmer_data.collect.features import RECOVERY
     from hmer_data.keys import MANOEUVRE
 
     cols = [*keys, MANOEUVRE, RECOVERY, "episode_index"]
-    tab = pa.concat_tables([pq.read_table(f, columns=cols) for f in sorted(glob.glob(f"{run}/{expert.value}/data/*/*.parquet"))])
+    features = json.loads((Path(run) / expert.value / "meta" / "info.json").read_text())["features"]
+    tab = read_record_table(sorted(glob.glob(f"{run}/{expert.value}/data/*/*.parquet")), cols, features)
     data = {k: np.asarray(tab[k].to_pylist(), dtype=np.float32) for k in keys}
     return (
         data,

@@ -14,7 +14,6 @@ import numpy as np
 
 def read_columns(root: str | Path, keys: Iterable[str]) -> dict[str, np.ndarray]:
     """``{key: array}`` with one row per frame; vector features come out as (frames, dim)."""
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     keys = list(keys)
@@ -22,15 +21,18 @@ def read_columns(root: str | Path, keys: Iterable[str]) -> dict[str, np.ndarray]
     if not files:
         raise FileNotFoundError(f"no data files under {Path(root) / 'data'}")
     table = pq.read_table([str(f) for f in files], columns=keys)
-    out: dict[str, np.ndarray] = {}
-    for k in keys:
-        col = table[k].combine_chunks()
-        if pa.types.is_list(col.type) or pa.types.is_large_list(col.type) or pa.types.is_fixed_size_list(col.type):
-            flat = col.flatten().to_numpy(zero_copy_only=False)
-            out[k] = flat.reshape(len(col), -1) if len(col) else flat.reshape(0, 0)
-        else:
-            out[k] = col.to_numpy(zero_copy_only=False)
-    return out
+    return {k: column_array(table[k]) for k in keys}
+
+
+def column_array(column) -> np.ndarray:
+    """One pyarrow column as a numpy array in one go: (rows, dim) for a list column, (rows,) otherwise."""
+    import pyarrow as pa
+
+    col = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    if pa.types.is_list(col.type) or pa.types.is_large_list(col.type) or pa.types.is_fixed_size_list(col.type):
+        flat = col.flatten().to_numpy(zero_copy_only=False)
+        return flat.reshape(len(col), -1) if len(col) else flat.reshape(0, 0)
+    return col.to_numpy(zero_copy_only=False)
 
 
 def packed_keys(features: dict) -> dict[str, str]:

@@ -21,7 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import tyro
 
-from hmer_data.collect.columns import unpack_record_fields
+from hmer_data.collect.columns import column_array, unpack_record_fields
 from hmer_data.collect.features import RECOVERY
 from hmer_data.keys import ACTION, MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.demonstrator import demonstrator_decision
@@ -38,19 +38,20 @@ def check_expert(dataset: Path, expert: Expert) -> dict[str, float]:
         raise FileNotFoundError(f"{dataset} holds no data files")
     features = json.loads((dataset / "meta" / "info.json").read_text())["features"]
     tab = unpack_record_fields(pa.concat_tables([pq.read_table(f) for f in files]), features)
-    recovery = np.asarray(tab[RECOVERY].to_pylist(), dtype=bool)
-    actions = np.asarray(tab[ACTION].to_pylist(), dtype=np.float32)
+    # Whole columns at once: to_pylist makes a Python float of every value (tens of GB for 1,000 trajectories' scans).
+    recovery = column_array(tab[RECOVERY]).astype(bool).reshape(-1)
+    actions = column_array(tab[ACTION]).astype(np.float32)
     if MANOEUVRES[expert] and MANOEUVRE not in tab.column_names:
         raise KeyError(f"{dataset} has no {MANOEUVRE!r} column: it was collected before the manoeuvre was the expert's action")
     manoeuvres = (
-        np.asarray(tab[MANOEUVRE].to_pylist(), dtype=np.int64).reshape(-1) if MANOEUVRES[expert] else np.full(len(tab), NO_MANOEUVRE)
+        column_array(tab[MANOEUVRE]).astype(np.int64).reshape(-1) if MANOEUVRES[expert] else np.full(len(tab), NO_MANOEUVRE)
     )
     cols = {}
     for k, shape in RECORD_KEYS[expert].items():
         if k == OBS_IMAGE_FRONT:  # decoded frame by frame: a run's images need not fit in memory
             cols[k] = tab[k].combine_chunks().field("bytes").to_numpy(zero_copy_only=False)
         else:  # a feature of shape (1,) is stored as a plain column
-            cols[k] = np.asarray(tab[k].to_pylist(), dtype=np.float32).reshape(len(tab), *shape)
+            cols[k] = column_array(tab[k]).astype(np.float32).reshape(len(tab), *shape)
     rows = np.flatnonzero(~recovery)
     same = same_action = same_manoeuvre = 0
     with progress(len(rows), desc=f"contract {expert.value}", unit="frame") as bar:
