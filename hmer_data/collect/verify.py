@@ -209,12 +209,12 @@ def check_stats(run: Path) -> Check:
         stats_file = d / "meta" / "stats.json"
         stats = json.loads(stats_file.read_text())
         feats = _numeric_features(d)
-        cols = read_columns(d, list(feats))
         for key in feats:
             if key not in stats:
                 problems.append(f"{stats_file.relative_to(run)}: no entry for {key}")
                 continue
-            mine = _stats_of(cols[key])
+            # one column at a time: all of a 1,000-trajectory nav dataset's at once is more memory than the scans' own size
+            mine = _stats_of(read_columns(d, [key])[key])
             for stat, value in mine.items():
                 stored = np.asarray(stats[key][stat], dtype=np.float64).reshape(-1)
                 if stat in ("min", "max") and feats[key]["dtype"] == "float32":  # written from float32 values
