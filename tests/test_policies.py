@@ -459,6 +459,31 @@ def test_cosine_schedule_decays_within_the_run_and_binds_its_epochs(bc_run, tmp_
         train(cfg(tmp_path / "cos", 2, lr_schedule="cosine", resume=True))
 
 
+def test_default_epochs_pass_at_most_the_sample_budget_and_resume_as_resolved(bc_run, tmp_path, monkeypatch):
+    from hmer_data.train import bc
+    from hmer_data.train.bc import EPOCHS, SAMPLE_BUDGET, BCConfig, default_epochs, train
+
+    for n in (1, 1000, 89_901, SAMPLE_BUDGET // EPOCHS, SAMPLE_BUDGET // EPOCHS + 1, 938_521, SAMPLE_BUDGET, 10 * SAMPLE_BUDGET):
+        e = default_epochs(n)
+        assert 1 <= e <= EPOCHS
+        # within the budget, or one epoch over it at most (an epoch is not cut short)
+        assert e == 1 or (e - 1) * n < SAMPLE_BUDGET
+        assert e == EPOCHS or e * n >= SAMPLE_BUDGET
+    # a small budget on a real run: its epochs follow it, are saved resolved, and a resume keeps them
+    monkeypatch.setattr(bc, "SAMPLE_BUDGET", 1)
+    cfg = BCConfig(dataset=bc_run, expert="place", out=tmp_path / "b", batch_size=64, threads=1, progress=False)
+    assert cfg.epochs is None
+    summary = train(cfg)
+    assert summary["epochs"] == 1
+    saved = json.loads((tmp_path / "b" / "config.json").read_text())["config"]
+    assert saved["epochs"] == 1
+    monkeypatch.setattr(bc, "SAMPLE_BUDGET", 3 * summary["train_frames"])
+    again = BCConfig(dataset=bc_run, expert="place", out=tmp_path / "b", batch_size=64, threads=1, progress=False, resume=True)
+    assert train(again)["epochs"] == 1  # resolved as when the run started, not under today's budget
+    fresh = BCConfig(dataset=bc_run, expert="place", out=tmp_path / "c", batch_size=64, threads=1, progress=False)
+    assert train(fresh)["epochs"] == 3
+
+
 def test_streamed_images_equal_decoded_images(bc_run):
     from hmer_data.train.data import batches
 

@@ -6,7 +6,8 @@ the training actions by k-means first) plus the
 class-weighted cross-entropy of its discrete ones (the lift's lower / hold / raise, the clamp's
 level) and, for nav and pick, of its manoeuvre (the dataset's ``manoeuvre`` column; each
 manoeuvre's action head learns on the frames where the demonstrator chose that manoeuvre). Adam,
-lr 1e-3 with a cosine decay, 50 epochs by default. Validation frames come from held-out source
+lr 1e-3 with a cosine decay, 50 epochs by default, or fewer where 50 would pass more than
+``SAMPLE_BUDGET`` training samples (``default_epochs``). Validation frames come from held-out source
 trajectories, so no frame of a validation trajectory is ever trained on. The policy is judged by the
 error of its mode on the validation frames: the continuous actions' MSE against the best constant
 predictor (the training actions' mean), since the NLL alone rewards a shrinking std as much as a
@@ -53,6 +54,19 @@ from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
 # (docs/results.md, v8). The picker's is not measured.
 CHANGE_WEIGHT = {"nav": 10.0, "pick": 1.0}
 
+EPOCHS = 50
+SAMPLE_BUDGET = 10_000_000
+"""The most training samples (frames seen, copies included) the default epochs pass. The recipes were
+tuned on 100 demonstrations (the navigator's 50 epochs: 4.5M samples); on 1,000 the same 50 epochs
+would be 47M samples, about 6 h a run on one core, with ten times the data to fit. The cap, about
+twice the tuned run's steps, was fixed before any run trained under it; 100 demonstrations (every
+expert) and 1,000 (pick, place) keep their 50 epochs."""
+
+
+def default_epochs(train_samples: int) -> int:
+    """hmer-train-bc's default --epochs for a run of ``train_samples`` per epoch: EPOCHS, capped by SAMPLE_BUDGET."""
+    return max(1, min(EPOCHS, math.ceil(SAMPLE_BUDGET / max(1, train_samples))))
+
 
 @dataclass
 class BCConfig:
@@ -65,7 +79,9 @@ class BCConfig:
     """nav, pick or place (their phase datasets), or flat (the monolithic policy, on full; needs images)."""
     out: Path
     """Output folder; refused if it exists and is not empty, unless --force."""
-    epochs: int = 50
+    epochs: int | None = None
+    """Default: 50, or as many as pass ``SAMPLE_BUDGET`` (10M) training samples where 50 would pass
+    more (1,000 trajectories of nav: 11); the resolved number is saved in config.json."""
     lr: float = 1e-3
     lr_schedule: Literal["constant", "cosine"] = "cosine"
     """``cosine`` decays the learning rate from --lr to 0 over --epochs (set at each epoch's start),
@@ -132,7 +148,7 @@ class BCConfig:
             raise BCDataError("--dataset: give one or more run or dataset folders")
         if self.expert not in POLICY_KINDS:
             raise BCDataError(f"--expert must be one of {', '.join(POLICY_KINDS)}, got {self.expert!r}")
-        if self.epochs <= 0 or self.batch_size <= 0 or self.lr <= 0:
+        if (self.epochs is not None and self.epochs <= 0) or self.batch_size <= 0 or self.lr <= 0:
             raise BCDataError("--epochs, --batch-size and --lr must be positive")
         if not 0.0 <= self.val_fraction < 1.0:
             raise BCDataError("--val-fraction must be in [0, 1)")
@@ -325,6 +341,8 @@ def _check_resumable(out: Path, cfg: BCConfig) -> dict[str, Any]:
     if not state_file.is_file() or not cfg_file.is_file():
         raise BCDataError(f"--resume: {out} holds no {RESUME_FILE} and config.json of an hmer-train-bc run")
     before = json.loads(cfg_file.read_text())["config"]
+    if cfg.epochs is None:  # the default resolves as it did when the run started (the data are checked below)
+        cfg.epochs = before.get("epochs")
     diff = changed_settings(before, cfg, RESUMABLE_CHANGES, PREDATES)
     if cfg.lr_schedule != "constant" and before.get("epochs") != cfg.epochs:
         diff.append("epochs (the --lr-schedule depends on them)")
@@ -349,6 +367,17 @@ def _save_state(out: Path, state: dict[str, Any]) -> None:
     os.replace(tmp, out / RESUME_FILE)
 
 
+def _training_data(cfg: BCConfig) -> tuple[BCData, np.ndarray, np.ndarray]:
+    """The data with its copies, the train and validation frames; resolves the default --epochs from them."""
+    data = load_bc_data(cfg.dataset, cfg.expert, cfg.include_recovery, cfg.image_cache_gb, cfg.max_trajectories)
+    train_idx, val_idx = data.split(cfg.val_fraction, cfg.seed)
+    data, train_idx = with_other_previous(data, train_idx, cfg.other_previous_share, cfg.seed)
+    data, train_idx = with_other_speed(data, train_idx, cfg.speed_share, cfg.seed)
+    if cfg.epochs is None:
+        cfg.epochs = default_epochs(len(train_idx))
+    return data, train_idx, val_idx
+
+
 def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run BC; returns the summary (also written to ``OUT/summary.json``).
 
@@ -359,11 +388,8 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     if state is None:
         refuse_nonempty(out, cfg.force)
     t_load = time.perf_counter()
-    data = load_bc_data(cfg.dataset, cfg.expert, cfg.include_recovery, cfg.image_cache_gb, cfg.max_trajectories)
+    data, train_idx, val_idx = _training_data(cfg)
     t_load = time.perf_counter() - t_load
-    train_idx, val_idx = data.split(cfg.val_fraction, cfg.seed)
-    data, train_idx = with_other_previous(data, train_idx, cfg.other_previous_share, cfg.seed)
-    data, train_idx = with_other_speed(data, train_idx, cfg.speed_share, cfg.seed)
     out.mkdir(parents=True, exist_ok=True)
 
     if cfg.threads > 0:
