@@ -12,15 +12,20 @@ from pathlib import Path
 import numpy as np
 
 
-def read_columns(root: str | Path, keys: Iterable[str]) -> dict[str, np.ndarray]:
-    """``{key: array}`` with one row per frame; vector features come out as (frames, dim)."""
+def read_columns(root: str | Path, keys: Iterable[str], episodes: Iterable[int] | None = None) -> dict[str, np.ndarray]:
+    """``{key: array}`` with one row per frame; vector features come out as (frames, dim).
+
+    ``episodes``: only the rows of these episode indices (row groups of other episodes are skipped,
+    so a few episodes of a large dataset are read without reading it all).
+    """
     import pyarrow.parquet as pq
 
     keys = list(keys)
     files = sorted((Path(root) / "data").glob("*/*.parquet"))
     if not files:
         raise FileNotFoundError(f"no data files under {Path(root) / 'data'}")
-    table = pq.read_table([str(f) for f in files], columns=keys)
+    filters = None if episodes is None else [("episode_index", "in", sorted({int(e) for e in episodes}))]
+    table = pq.read_table([str(f) for f in files], columns=keys, filters=filters)
     return {k: column_array(table[k]) for k in keys}
 
 

@@ -326,15 +326,17 @@ def check_resimulation(run: Path, episodes: int) -> Check:
     full = run / "full"
     feats = _info(full)["features"]
     keys = [ACTION, SEED, "episode_index", *LOW_DIM_OBS] + ([RESET_TASK] if RESET_TASK in feats else [])
-    cols = read_columns(full, keys)
-    ep = cols["episode_index"]
-    n_eps = int(ep.max()) + 1 if len(ep) else 0
+    n_eps = int(_info(full).get("total_episodes", 0))
     chosen = sorted({int(round(x)) for x in np.linspace(0, n_eps - 1, min(episodes, n_eps))}) if n_eps else []
+    cols = read_columns(full, keys, episodes=chosen)  # only their rows: the full dataset's observations are GBs
+    ep = cols["episode_index"]
     record = json.loads((run / RECORD).read_text()).get("config", {}) if (run / RECORD).is_file() else {}
     env = make_env(record.get("max_episode_steps"))
     try:
         for e in chosen:
             rows = np.flatnonzero(ep == e)
+            if len(rows) == 0:
+                return Check("resimulation", False, f"full/data holds no rows of episode {e} (meta/info.json counts {n_eps})")
             start = int(cols[RESET_TASK][rows[0]]) if RESET_TASK in cols else "full"
             seed = int(cols[SEED][rows[0]])
             try:
