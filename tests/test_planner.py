@@ -487,6 +487,29 @@ def test_the_navigators_turn_keeps_its_direction_while_the_point_is_behind():
     assert mode == nav.WAIT and not action.any()
 
 
+def test_the_navigators_obstacle_slowdown_caps_the_drive_speed_by_the_gap_ahead():
+    """With ``obstacle_gain`` the drive's speed falls continuously as the gap ahead closes (and not
+    at all without an obstacle); off (0), the gap changes nothing until the wait."""
+    from dataclasses import replace
+
+    from hmer_data.planner import nav
+
+    cfg = EnvConfig()
+    slow = replace(nav.NAV, obstacle_gain=0.6)
+    free = float(nav.nav_law(nav.DRIVE, _nav_record(0.0, nav.DRIVE, dist=20.0), cfg, slow)[0])
+    assert free == float(nav.nav_law(nav.DRIVE, _nav_record(0.0, nav.DRIVE, dist=20.0), cfg, nav.NAV)[0]) > 0.3
+    speeds = []
+    for gap in np.linspace(slow.stop_margin, 6.0, 40):
+        rec = _nav_record(0.0, nav.DRIVE, dist=20.0)
+        rec[OBS_OBSTACLES_KEY][0] = gap
+        v_off = float(nav.nav_law(nav.DRIVE, rec, cfg, nav.NAV)[0])
+        speeds.append(float(nav.nav_law(nav.DRIVE, rec, cfg, slow)[0]))
+        assert v_off == free  # the default demonstrator: unchanged
+        # the env action is normalised: its speed in m/s is at most the gain times the gap's excess
+        assert speeds[-1] * cfg.v_max <= slow.obstacle_gain * (gap - slow.stop_margin) + 1e-5
+    assert speeds[0] < 1e-6 and bool(np.all(np.diff(speeds) >= 0)) and speeds[-1] == free
+
+
 def test_the_navigators_wait_lasts_while_the_obstacle_is_there_and_then_the_motion_is_chosen_afresh():
     """WAIT is decided from the gaps alone, whatever the previous manoeuvre; once the gap has opened,
     the previous WAIT counts as DRIVE (a wait keeps no memory of the motion it interrupted)."""

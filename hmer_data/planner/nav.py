@@ -67,6 +67,9 @@ class NavConfig:
     align_gain: float = 0.8  # [1/s] while aligning, speed along the heading per metre the goal lies ahead or behind
     align_speed: float = 0.1  # [m/s] and at most this
     stop_margin: float = 0.8  # beyond the braking distance [m]
+    # Driving, at most this speed per metre of the gap ahead beyond stop_margin [1/s]; 0: off. With it
+    # the speed falls smoothly as a moving obstacle nears, so the stop is made from a crawl.
+    obstacle_gain: float = 0.0
     wait_release_m: float = 0.5  # a wait ends once each gap it reads is this much wider than what started it [m]
 
 
@@ -244,6 +247,8 @@ def nav_law(mode: int, rec: dict[str, np.ndarray], env_cfg: EnvConfig, c: NavCon
     v_max = c.loaded_speed if loaded else c.cruise_speed
     # Slow down in proportion to the distance left, so the stop at the goal is no step a learner must time.
     v = min(v_max * max(0.2, 1.0 - abs(alpha) / math.radians(70)), c.stop_gain * dist + c.stop_speed)
+    if c.obstacle_gain > 0.0:
+        v = min(v, c.obstacle_gain * max(0.0, float(rec[OBS_OBSTACLES][_AHEAD_GAP]) - c.stop_margin))
     omega = 2.0 * v * math.sin(alpha) / max(math.hypot(lx, ly), 0.3)
     return motion.action(env_cfg, v=v, omega=omega)
 
