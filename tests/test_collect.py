@@ -131,6 +131,8 @@ def _assert_same_datasets(a: Path, b: Path) -> None:
         eb = pq.read_table(sorted((b / name / "meta" / "episodes").glob("*/*.parquet")))
         assert ea.column_names == eb.column_names, name
         for c in ea.column_names:
+            if c in ("data/chunk_index", "data/file_index"):
+                continue  # one data file per shard: the grouping follows the shard size, the rows do not
             if c.startswith("stats/index/"):
                 # LeRobot's merge shifts the per-episode stats of `index` (the global frame counter) by
                 # each shard's offset: the same numbers up to rounding when the shards are cut

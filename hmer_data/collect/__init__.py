@@ -2,7 +2,7 @@
 
 Workers record trajectories (:mod:`.recorder`), write them as shards of LeRobot datasets that are
 committed atomically (:mod:`.shards`, :mod:`.writer`, :mod:`.worker`), and the shards are merged
-with LeRobot's ``aggregate_datasets`` (:mod:`.run`: ``collect(cfg)``). :mod:`.render` adds images
+(:mod:`.merge`, by :mod:`.run`: ``collect(cfg)``). :mod:`.render` adds images
 by re-simulation (``render(cfg)``), :mod:`.push` uploads to the Hub (``push(cfg)``). Feature
 schemas and tag codes: :mod:`.features`.
 """

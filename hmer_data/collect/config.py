@@ -51,7 +51,7 @@ class CollectConfig:
     hmer/ForkliftWarehouse-v0 on collection seeds SEED, SEED+1, ... until TRAJECTORIES trajectories
     succeeded: the first ones in seed order are kept, whatever the number of workers. Workers write
     shards of SHARD_SIZE seeds under OUT/shards/, each committed atomically; --resume re-collects only
-    uncommitted shards. The shards are merged with LeRobot's aggregate_datasets.
+    uncommitted shards. The shards are then merged into one dataset per phase (each file read and written once).
 
     Sub-commands: "hmer-collect render --run=OUT" adds camera images to full by re-simulation;
     "hmer-collect verify --run=OUT" checks the run (or a copy) against its record and SHA256SUMS;

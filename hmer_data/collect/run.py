@@ -2,9 +2,9 @@
 
 The scheduler hands blocks of seeds (shards) to idle workers, learns each block's outcomes, and as
 soon as the outcomes of every earlier block are known tells the worker holding a block what to
-write (its plan, see :mod:`hmer_data.collect.shards`). Committed shards are merged with LeRobot's
-``aggregate_datasets`` into OUT/{nav,pick,place,full}, each with a provenance record in ``meta/``
-and a dataset card.
+write (its plan, see :mod:`hmer_data.collect.shards`). Committed shards are merged
+(:mod:`hmer_data.collect.merge`) into OUT/{nav,pick,place,full}, each with a provenance record in
+``meta/`` and a dataset card.
 """
 
 from __future__ import annotations
@@ -243,13 +243,8 @@ class Scheduler:
 
 # -- merge ----------------------------------------------------------------------------------------------
 def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict[str, dict[str, int]]:
-    """Aggregate the planned shards into OUT/{nav,pick,place,full} (replacing an earlier merge)."""
-    from lerobot.datasets.aggregate import aggregate_datasets
-
-    from hmer_data.collect.upstream import datasets_cache_in, fast_embed, linear_features, restate_index_stats
-    from hmer_data.progress import quiet_library_bars
-
-    quiet_library_bars()
+    """Concatenate the planned shards into OUT/.merge-tmp/{nav,pick,place,full} (``merge.merge_datasets``)."""
+    from hmer_data.collect.merge import has_videos, merge_datasets
 
     out = cfg.out
     tmp = out / ".merge-tmp"
@@ -257,21 +252,35 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
     tmp.mkdir()
     counts: dict[str, dict[str, int]] = {}
     order = sorted(sel.plans)
-    with fast_embed(), linear_features(), datasets_cache_in(tmp / ".hf-cache"):
-        for name in DATASETS:
-            roots = [shards_root(out) / f"shard-{i:05d}" / name for i in order if committed[i]["datasets"][name]["episodes"] > 0]
-            counts[name] = {
-                "episodes": sum(committed[i]["datasets"][name]["episodes"] for i in order),
-                "frames": sum(committed[i]["datasets"][name]["frames"] for i in order),
-            }
-            if not roots:
-                logger.warning("no %s episodes in this run: %s is not written", name, out / name)
-                continue
-            repo_id = f"{cfg.repo_prefix}_{name}"
-            aggregate_datasets(repo_ids=[repo_id] * len(roots), aggr_repo_id=repo_id, roots=roots, aggr_root=tmp / name)
-            restate_index_stats(tmp / name)
+    for name in DATASETS:
+        roots = [shards_root(out) / f"shard-{i:05d}" / name for i in order if committed[i]["datasets"][name]["episodes"] > 0]
+        counts[name] = {
+            "episodes": sum(committed[i]["datasets"][name]["episodes"] for i in order),
+            "frames": sum(committed[i]["datasets"][name]["frames"] for i in order),
+        }
+        if not roots:
+            logger.warning("no %s episodes in this run: %s is not written", name, out / name)
+            continue
+        if has_videos(roots[0]):
+            _aggregate(cfg, name, roots, tmp)
+        else:
+            merge_datasets(roots, tmp / name, threads=cfg.workers)
     shutil.rmtree(tmp / ".hf-cache", ignore_errors=True)
     return counts
+
+
+def _aggregate(cfg: CollectConfig, name: str, roots: list[Path], tmp: Path) -> None:
+    """LeRobot's ``aggregate_datasets`` for a dataset with videos (``--video``), which concatenates the mp4s too."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    from hmer_data.collect.upstream import datasets_cache_in, fast_embed, linear_features, restate_index_stats
+    from hmer_data.progress import quiet_library_bars
+
+    quiet_library_bars()
+    repo_id = f"{cfg.repo_prefix}_{name}"
+    with fast_embed(), linear_features(), datasets_cache_in(tmp / ".hf-cache"):
+        aggregate_datasets(repo_ids=[repo_id] * len(roots), aggr_repo_id=repo_id, roots=roots, aggr_root=tmp / name)
+    restate_index_stats(tmp / name)
 
 
 def install_merged(out: Path) -> None:

@@ -106,9 +106,10 @@ def linear_features() -> Iterator[None]:
         Features.__init__ = original
 
 
-# LeRobot computes the stats of ``index`` and ``episode_index`` in each shard, before aggregation
-# shifts them, and aggregate_datasets combines those shard-local stats: after a merge of 100
-# trajectories in two shards, full's episode_index had max 49 of 99. Both columns are known exactly.
+# LeRobot computes the stats of ``index`` and ``episode_index`` in each shard, before a merge
+# shifts them, and combining those shard-local stats (``aggregate_stats``) leaves them wrong: after
+# a merge of 100 trajectories in two shards, full's episode_index had max 49 of 99. Both columns
+# are known exactly.
 GLOBAL_INDEX_COLUMNS = ("index", "episode_index")
 
 
