@@ -235,3 +235,33 @@ def test_the_change_weight_scales_the_manoeuvre_loss_on_change_frames_only():
         loss = [float(bc_loss(policy, batch, weights, change_weight=c)[0]) for c in (1.0, 2.0, 3.0)]
     assert loss[1] > loss[0]
     assert loss[2] - loss[0] == pytest.approx(2 * (loss[1] - loss[0]), rel=1e-4)
+
+
+def test_gap_copies_differ_in_the_obstacle_gaps_alone_and_carry_the_demonstrators_labels(bc_run):
+    from hmer_data.keys import OBS_OBSTACLES, OBSTACLE_NAMES
+    from hmer_data.planner.demonstrator import demonstrator_decision
+    from hmer_data.planner.nav import NAV
+    from hmer_data.train.augment import GAP_RANGE_M, with_other_gap
+    from hmer_data.train.data import load_bc_data
+
+    data = load_bc_data(bc_run, "nav")
+    train_idx, val_idx = data.split(0.25, seed=0)
+    grown, grown_idx = with_other_gap(data, train_idx, 0.5, seed=0)
+    n, added = len(data), len(grown) - len(data)
+    assert added == round(0.5 * len(train_idx)) == grown.added["other_gap"] and not set(grown_idx) & set(val_idx)
+    ahead, sweep = OBSTACLE_NAMES.index("ahead_m"), OBSTACLE_NAMES.index("sweep_m")
+    gaps = grown.inputs[OBS_OBSTACLES][n:]
+    assert gaps[:, ahead].min() >= 0.0 and gaps[:, ahead].max() <= GAP_RANGE_M and len(np.unique(gaps[:, ahead])) > added // 2
+    original = data.inputs[OBS_OBSTACLES][grown.copy_of[n:]]
+    # the sweep gap: never wider than the original's, nor than an obstacle straight ahead at the new gap
+    assert (gaps[:, sweep] <= original[:, sweep]).all() and (gaps[:, sweep] <= gaps[:, ahead] + NAV.front_extent + 1e-5).all()
+    for j in range(n, min(len(grown), n + 60)):
+        i = int(grown.copy_of[j])
+        for k, v in grown.inputs.items():
+            assert k == OBS_OBSTACLES or (v[j] == v[i]).all(), k  # the gaps, and nothing else, differ
+        action, manoeuvre = demonstrator_decision("nav", {k: v[j] for k, v in grown.inputs.items()})
+        assert np.array_equal(grown.actions[j], action) and grown.manoeuvres[j] == manoeuvre
+    assert grown.added["other_gap_label_changed"] > 0  # the near gaps make waits of drives
+    assert with_other_gap(data, train_idx, 0.0, seed=0)[0] is data
+    picker = load_bc_data(bc_run, "pick")
+    assert with_other_gap(picker, np.arange(len(picker)), 0.5, seed=0)[0] is picker

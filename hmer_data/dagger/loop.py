@@ -87,6 +87,8 @@ class DaggerConfig:
     """hmer-train-bc's --change-weight for each round (default: the kind's)."""
     speed_share: float | None = None
     """hmer-train-bc's --speed-share for each round (default: the kind's)."""
+    gap_share: float | None = None
+    """hmer-train-bc's --gap-share for each round (default: the kind's)."""
     max_trajectories: int | None = None
     """Use only the first N trajectories of each --dataset (e.g. 100 demonstrations)."""
     eval_episodes: int = 20
@@ -301,6 +303,7 @@ def _train_round(cfg: DaggerConfig, k: int, prev: Path, prov: dict[str, Any]) ->
             other_previous_share=cfg.other_previous_share,
             change_weight=cfg.change_weight,
             speed_share=cfg.speed_share,
+            gap_share=cfg.gap_share,
             max_trajectories=cfg.max_trajectories,
             seed=cfg.seed,
             threads=cfg.threads,
@@ -393,7 +396,7 @@ def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
             before,
             cfg,
             ("rounds", "resume", "force", "progress", "workers", "threads", "device"),
-            predates={"other_previous_share": 0.0, "change_weight": 1.0, "speed_share": 0.0},
+            predates={"other_previous_share": 0.0, "change_weight": 1.0, "speed_share": 0.0, "gap_share": 0.0},
         )
         if diff:
             raise DaggerError(f"--resume with settings that differ from the run in {out}: {', '.join(diff)}")

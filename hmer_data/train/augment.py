@@ -38,6 +38,11 @@ OTHER_PREVIOUS_SHARE = {"nav": 0.5, "pick": 0.0}
 SPEED_SHARE = {"nav": 0.5}
 _V = 0  # index of the forward speed in OBS_STATE (keys.STATE_NAMES)
 
+# hmer-train-bc's default ``--gap-share`` per kind (``with_other_gap``): none until a rule fixed
+# before its figures chooses one.
+GAP_SHARE: dict[str, float] = {}
+GAP_RANGE_M = 4.0  # the copies' gap ahead is drawn in [0, GAP_RANGE_M] m: where the waits of every speed begin
+
 
 def _relabelled_copies(
     data: BCData, train_idx: np.ndarray, expert: Expert, picked: np.ndarray, key: str, values: np.ndarray, added: tuple[str, str]
@@ -112,3 +117,31 @@ def with_other_speed(data: BCData, train_idx: np.ndarray, share: float, seed: in
     state = data.inputs[OBS_STATE][picked].copy()
     state[:, _V] = rng.uniform(0.0, float(data.inputs[OBS_STATE][train_idx, _V].max()), size=len(picked)).astype(np.float32)
     return _relabelled_copies(data, train_idx, Expert.NAV, picked, OBS_STATE, state, ("other_speed", "other_speed_label_changed"))
+
+
+def with_other_gap(data: BCData, train_idx: np.ndarray, share: float, seed: int) -> tuple[BCData, np.ndarray]:
+    """``data`` with copies of ``share`` of ``train_idx`` with a moving obstacle ahead at another gap, relabelled, appended.
+
+    The wait's boundary is a curve in (gap ahead, speed): the stop distance v^2 / (2 a_max) plus a
+    margin. The demonstrations cross it once per wait, at the speed the truck had, so the learner
+    sees a handful of frames on each side of it and learns it blurred (a wait about 0.3 m late in
+    the v9 diagnosis, docs/results.md). A copy keeps every field of its record but
+    ``observation.obstacles``: the gap ahead drawn uniformly in [0, ``GAP_RANGE_M``] m and the gap
+    from the axle in any direction (the turns' sweep) no wider than an obstacle straight ahead at that
+    gap would leave it, so the copy is a reading the truck can have, and
+    ``demonstrator_decision``, which reads the gaps and not the scans, labels it exactly. The scans
+    are the original's: the copies ask the learner to read the gaps, which are what the waits
+    follow. Validation frames are never copied.
+    """
+    from hmer_data.keys import OBS_OBSTACLES, OBSTACLE_NAMES
+    from hmer_data.planner.nav import NAV
+
+    if share <= 0 or data.kind != Expert.NAV.value or data.manoeuvres is None or len(train_idx) == 0:
+        return data, train_idx
+    ahead, sweep = OBSTACLE_NAMES.index("ahead_m"), OBSTACLE_NAMES.index("sweep_m")
+    rng = np.random.default_rng(seed + 2)  # not the other copies' draws
+    picked = np.sort(rng.choice(train_idx, size=max(1, round(share * len(train_idx))), replace=share > 1.0))
+    gaps = data.inputs[OBS_OBSTACLES][picked].copy()
+    gaps[:, ahead] = rng.uniform(0.0, GAP_RANGE_M, size=len(picked)).astype(np.float32)
+    gaps[:, sweep] = np.minimum(gaps[:, sweep], gaps[:, ahead] + np.float32(NAV.front_extent))
+    return _relabelled_copies(data, train_idx, Expert.NAV, picked, OBS_OBSTACLES, gaps, ("other_gap", "other_gap_label_changed"))

@@ -45,7 +45,7 @@ from hmer_data.policies.bins import kmeans
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
-from hmer_data.train.augment import OTHER_PREVIOUS_SHARE, SPEED_SHARE, with_other_previous, with_other_speed
+from hmer_data.train.augment import GAP_SHARE, OTHER_PREVIOUS_SHARE, SPEED_SHARE, with_other_gap, with_other_previous, with_other_speed
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
 
 # hmer-train-bc's default change weight per kind. The navigator's (with its other-previous copies):
@@ -118,6 +118,11 @@ class BCConfig:
     up to the fastest training frame's), labelled by the demonstrator (``train.augment.with_other_speed``):
     the states past the stop distance at speed that a late wait leads to. Default: the kind's
     (``train.augment.SPEED_SHARE``: nav 0.5)."""
+    gap_share: float | None = None
+    """Nav: add this share of the training frames again with a moving obstacle ahead at another gap
+    (drawn uniformly in [0, 4] m), labelled by the demonstrator (``train.augment.with_other_gap``):
+    both sides of the wait's boundary at every speed the data holds. Default: the kind's
+    (``train.augment.GAP_SHARE``: none)."""
     change_weight: float | None = None
     """Nav and pick: weight of the manoeuvre's cross-entropy on the frames where the demonstrated
     manoeuvre differs from the previous one, relative to the others (keyframe weighting, against the
@@ -160,6 +165,10 @@ class BCConfig:
             self.speed_share = SPEED_SHARE.get(self.expert, 0.0)
         if self.speed_share < 0:
             raise BCDataError("--speed-share must be >= 0")
+        if self.gap_share is None:
+            self.gap_share = GAP_SHARE.get(self.expert, 0.0)
+        if self.gap_share < 0:
+            raise BCDataError("--gap-share must be >= 0")
         if self.other_previous_share is None:
             self.other_previous_share = OTHER_PREVIOUS_SHARE.get(self.expert, 0.0)
         if self.other_previous_share < 0:
@@ -329,7 +338,7 @@ def plot_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 
 
 # Settings a resumed run may change: they do not alter what it computes.
-PREDATES = {"speed_share": 0.0}
+PREDATES = {"speed_share": 0.0, "gap_share": 0.0}
 """What a run saved before an option existed ran with (``provenance.changed_settings``)."""
 RESUMABLE_CHANGES = ("epochs", "resume", "force", "progress", "threads", "device", "image_cache_gb", "deploy")
 RESUME_FILE = "resume.pt"
@@ -373,6 +382,7 @@ def _training_data(cfg: BCConfig) -> tuple[BCData, np.ndarray, np.ndarray]:
     train_idx, val_idx = data.split(cfg.val_fraction, cfg.seed)
     data, train_idx = with_other_previous(data, train_idx, cfg.other_previous_share, cfg.seed)
     data, train_idx = with_other_speed(data, train_idx, cfg.speed_share, cfg.seed)
+    data, train_idx = with_other_gap(data, train_idx, cfg.gap_share, cfg.seed)
     if cfg.epochs is None:
         cfg.epochs = default_epochs(len(train_idx))
     return data, train_idx, val_idx
