@@ -69,7 +69,7 @@ class NavConfig:
     stop_margin: float = 0.8  # beyond the braking distance [m]
     # Driving, at most this speed per metre of the gap ahead beyond stop_margin [1/s]; 0: off. With it
     # the speed falls smoothly as a moving obstacle nears, so the stop is made from a crawl.
-    obstacle_gain: float = 0.0
+    obstacle_gain: float = 0.6
     wait_release_m: float = 0.5  # a wait ends once each gap it reads is this much wider than what started it [m]
 
 
