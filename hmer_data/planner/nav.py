@@ -68,8 +68,9 @@ class NavConfig:
     align_speed: float = 0.1  # [m/s] and at most this
     stop_margin: float = 0.8  # beyond the braking distance [m]
     # Driving, at most this speed per metre of the gap ahead beyond stop_margin [1/s]; 0: off. With it
-    # the speed falls smoothly as a moving obstacle nears, so the stop is made from a crawl.
-    obstacle_gain: float = 0.6
+    # the speed falls smoothly as a moving obstacle nears, so the stop is made from a crawl. Off: at 0.6
+    # the demonstrator collided with moving obstacles in 2 of 100 tuning scenarios against 0 (results.md).
+    obstacle_gain: float = 0.0
     wait_release_m: float = 0.5  # a wait ends once each gap it reads is this much wider than what started it [m]
 
 
