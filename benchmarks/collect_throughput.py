@@ -4,7 +4,7 @@ One run measures, in this order and in this process:
 
 1. **collection**: ``hmer_data.collect.run.collect`` (the code path of ``hmer-collect``) for
    ``trajectories`` successes with ``workers`` workers into a temporary run folder: simulation,
-   shard writing, the final ``aggregate_datasets`` merge and the dataset cards, timed as one wall
+   shard writing, the final merge (``collect.merge``) and the dataset cards, timed as one wall
    time; twice, with ``overlap_writes`` (the default: a worker writes a finished shard in a thread
    while it simulates the next) and without (write, then simulate on);
 2. **simulation alone**: ``TrajectoryRecorder.record`` (the recorder the workers use, same env
@@ -232,7 +232,8 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
         f"| collection / writing alone | {ratio_w:.2f} | collection frames/s / writing-alone frames/s "
         f"(spec target >= {TARGET_RATIO}: {'met' if ratio_w >= TARGET_RATIO else 'not met'}) |",
         f"| collection / writing alone, `--no-overlap-writes` | {fps_c0 / fps_w:.2f} | the same without the writer thread |",
-        f"| collection / simulation alone | {ratio_s:.2f} | collection frames/s / simulation-alone frames/s |",
+        f"| collection / simulation alone | {ratio_s:.2f} | collection frames/s / simulation-alone frames/s, per worker "
+        f"{ratio_s / cfg.workers:.2f} (target >= 0.8 per worker: the simulator sets the pace) |",
         f"| collection / (simulation + writing) | {(m['t_sim'] + m['t_write']) / m['t_collect']:.2f} "
         f"| (sim-alone s + write-alone s) / collection s: 1.0 means no cost beyond the two parts |",
         "",
@@ -251,8 +252,8 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
         f"{hours:.1f} h from the collection's {coll_per_traj:.2f} s per trajectory with {cfg.workers} worker(s), "
         f"x {cfg.workers} / {cfg.project_workers} ({hours_sum:.1f} h from simulation + writing alone, / {cfg.project_workers}), "
         f"assuming linear scaling over workers (one core each) and the success rate of this sample; the final merge of "
-        f"{-(-PROJECT_TRAJECTORIES // 50)} shards of hmer-collect's default 50 seeds is not included (it grows faster than "
-        f"the run: LeRobot's appends rewrite files of up to 100 MB).",
+        f"{-(-PROJECT_TRAJECTORIES // 50)} shards of hmer-collect's default 50 seeds is not included (a concatenation of "
+        f"the shards' files, linear in the run: `benchmarks/merge_throughput.py`).",
         "",
     ]
     return "\n".join(lines)
