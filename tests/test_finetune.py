@@ -426,3 +426,69 @@ def test_finetune_without_checkpoints_says_what_needs_them(tmp_path, capsys, ext
     err = " ".join(w for w in capsys.readouterr().err.split() if w not in "│╭╮╰╯─")  # tyro boxes and wraps it
     assert e.value.code == 2 and message in err, err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("kind", ["nav", "pick"])
+def test_batched_decisions_are_the_batch_of_one_decisions_drawn_in_slot_order(trained, bc_run, kind):
+    """Three threads' skills decide through one broker: each decision is the one its skill makes
+    alone (the mode), and sampled ones are the batch-of-one draws made in slot order."""
+    from hmer_data.envs.forklift_env import EnvConfig
+    from hmer_data.finetune.broker import DecisionBroker, SubEnvThread
+    from hmer_data.finetune.rollout import SampledSkill
+    from hmer_data.keys import Expert
+    from hmer_data.policies.skill import load_policy
+    from hmer_data.train.data import load_bc_data
+
+    policy = load_policy(trained, kind)
+    data = load_bc_data(bc_run, kind)
+    records = [{k: data.inputs[k][i] for k in policy.inputs} for i in range(0, 60, 4)]  # 15 records, 5 per thread
+    for sample in (False, True):
+        broker = DecisionBroker()
+        skills = [SampledSkill(Expert(kind), policy, EnvConfig(), sample, broker=(broker, j)) for j in range(3)]
+        skills = [s for s in skills if not s._finished(records[0])] or pytest.skip("a finished record")
+        alone = SampledSkill(Expert(kind), policy, EnvConfig(), sample)
+        threads = [SubEnvThread(f"t{j}") for j in range(3)]
+
+        def task(j, skills=skills):
+            return [(skills[j].decide(records[j + 3 * n]), skills[j].decision) for n in range(5)]
+
+        torch.manual_seed(7)
+        got = broker.run(threads, [lambda j=j: task(j) for j in range(3)])
+        for t in threads:
+            t.stop()
+        torch.manual_seed(7)
+        for n in range(5):  # batch n holds the n-th decision of every thread, drawn in slot order
+            for j in range(3):
+                alone.decide(records[j + 3 * n])
+                want, (_, d) = alone.decision, got[j][n]
+                np.testing.assert_allclose(d.action, want.action, atol=1e-4)
+                assert d.manoeuvre == want.manoeuvre and abs(d.log_prob - want.log_prob) < 1e-3
+                assert abs(d.value - want.value) < 1e-4
+        assert broker.batches == 5 and broker.decisions == 15
+
+
+def test_sub_environments_sharing_a_process_collect_the_same_run_whatever_the_thread_timing(trained, tmp_path):
+    """Four sub-environments in two processes: the run is the same twice over (the batches do not
+    depend on how the threads were scheduled), and every sub-environment contributed transitions."""
+    from hmer_data.finetune.cli import main
+
+    kw = {"envs": 4, "envs-per-process": 2, "steps": 512, "eval-every": 512, "eval-episodes": 1}
+    runs = [tmp_path / "a", tmp_path / "b"]
+    for out in runs:
+        assert main(_args(trained, out, **kw)) == 0
+    drop = ("rollout_s", "update_s")
+    a, b = ([{k: v for k, v in r.items() if k not in drop} for r in _rows(out / "updates.csv")] for out in runs)
+    assert a == b and len(a) == 2
+    assert all(float(r["place_transitions"]) > 0 for r in a)
+    cfg = json.loads((runs[0] / "config.json").read_text())["config"]
+    assert cfg["envs"] == 4 and cfg["envs_per_process"] == 2
+
+
+def test_envs_must_fill_whole_processes(trained, tmp_path, capsys):
+    from hmer_data.finetune.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(_args(trained, tmp_path / "x", **{"envs": 3, "envs-per-process": 2, "rollout-steps": 258}))
+    err = " ".join(w for w in capsys.readouterr().err.split() if w not in "│╭╮╰╯─")  # tyro boxes and wraps it
+    assert e.value.code == 2 and "must be a multiple of --envs-per-process (2)" in err, err
+    assert not (tmp_path / "x").exists()

@@ -9,20 +9,23 @@ controller (planner, pipelines, a copy of every policy) and its
 0 in its own process while the workers run theirs) to collect a rollout, and sends the updated
 weights back once per update.
 
-Each actor has its own seed stream (seeds ``index, index + n, index + 2n, ...`` of the run's
-range), its own torch random state for sampling, and its own reward scalers, so what it collects
-does not depend on how fast the other actors are; ``state``/``set_state`` carry all of it for
-``--resume``.
+A process may hold several sub-environments (``--envs-per-process``), whose decisions are then
+made in one forward pass per expert (``finetune.broker``). Each sub-environment has its own seed
+stream (seeds ``i, i + n, i + 2n, ...`` of the run's range) and its own reward scalers, each
+process its own torch random state for sampling, so what a process collects does not depend on
+how fast the others are; ``resume_state`` carries all of it for ``--resume``.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 
+from hmer_data.finetune.broker import DecisionBroker, SubEnvThread
 from hmer_data.finetune.rollout import Rollout, RolloutRunner, make_env
 from hmer_data.policies.policy import ExpertPolicy
 
@@ -52,7 +55,12 @@ class SeedStream:
 
 
 class RolloutActor(gym.Env):
-    """One sub-environment and its controller; driven only through ``call`` (never ``step``)."""
+    """One process's sub-environments and their controllers; driven only through ``call`` (never ``step``).
+
+    It holds ``per_process`` sub-environments, indices ``index * per_process + j``. One is stepped
+    in the process's own thread, as before there were several; more are stepped each by its own
+    thread, their decisions batched by a :class:`~hmer_data.finetune.broker.DecisionBroker`.
+    """
 
     observation_space = gym.spaces.Box(0.0, 1.0, (1,), np.float32)
     action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
@@ -61,13 +69,14 @@ class RolloutActor(gym.Env):
         self,
         index: int,
         num_envs: int,
-        task: str,
+        task: str | tuple[str, ...],
         policies: PolicySpec,
         trained: tuple[str, ...],
         seeds: tuple[int, int],
         torch_seed: int,
         gamma: float,
         keep_features: bool = False,
+        per_process: int = 1,
     ):
         import hmer_data.envs  # noqa: F401 - registers the env (in a spawned worker)
         from hmer_data.envs.forklift_env import EnvConfig
@@ -75,16 +84,32 @@ class RolloutActor(gym.Env):
         if index > 0:  # a worker process: one core, one thread
             torch.set_num_threads(1)
         self.index = index
+        tasks = (task,) * per_process if isinstance(task, str) else tuple(task)
+        if len(tasks) != per_process:
+            raise ValueError(f"{per_process} sub-environments in this process, {len(tasks)} tasks")
+        self.subenvs = tuple(range(index * per_process, (index + 1) * per_process))
         self.policies = {}
         for e, (config, state) in policies.items():
             p = ExpertPolicy(config)
             p.load_state_dict(state)
             self.policies[e] = p.eval()
-        self.env = make_env(task)
-        self.seeds = SeedStream(seeds[0], seeds[1], offset=index, stride=num_envs)
-        self.runner = RolloutRunner(self.env, task, self.policies, trained, EnvConfig(), self.seeds, gamma, keep_features)
+        self.broker = DecisionBroker() if per_process > 1 else None
+        self.threads = [SubEnvThread(f"subenv-{i}") for i in self.subenvs] if self.broker is not None else []
+
+        def build(j: int, i: int, t: str) -> RolloutRunner:
+            stream = SeedStream(seeds[0], seeds[1], offset=i, stride=num_envs)
+            broker = (self.broker, j) if self.broker is not None else None
+            return RolloutRunner(make_env(t), t, self.policies, trained, EnvConfig(), stream, gamma, keep_features, broker)
+
+        jobs = [functools.partial(build, j, i, t) for j, (i, t) in enumerate(zip(self.subenvs, tasks, strict=True))]
+        self.runners = [th.run(job) for th, job in zip(self.threads, jobs, strict=True)] if self.threads else [jobs[0]()]
         g = torch.Generator().manual_seed(torch_seed + index)
         self.rng = g.get_state()
+
+    @property
+    def runner(self) -> RolloutRunner:
+        """The first sub-environment's runner (the only one at one sub-environment per process)."""
+        return self.runners[0]
 
     # gymnasium's interface, unused: the learner drives actors by ``call``.
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -100,18 +125,26 @@ class RolloutActor(gym.Env):
             self.rng = torch.get_rng_state()
         return out
 
+    def _each(self, method: str, *args) -> list[Any]:
+        """``runner.method(*args)`` of every sub-environment: in this thread, or in their threads with the broker serving."""
+        if self.broker is None:
+            return [getattr(self.runners[0], method)(*args)]
+        return self.broker.run(self.threads, [functools.partial(getattr(r, method), *args) for r in self.runners])
+
     def start(self) -> None:
-        """Start a fresh episode (the run's start, and after every checkpoint)."""
-        self._sampling(self.runner.start)
+        """Start a fresh episode in every sub-environment (the run's start, and after every checkpoint)."""
+        self._sampling(self._each, "start")
 
     def collect(self, steps: int) -> Rollout:
-        """``steps`` env steps; every open segment is cut at the end (``RolloutRunner.collect``)."""
-        r = self._sampling(self.runner.collect, steps)
-        for ts in r.transitions.values():
-            for t in ts:
-                t.env = self.index
-        r.transitions = dict(r.transitions)
-        return r
+        """``steps`` env steps in each sub-environment; every open segment is cut at the end (``RolloutRunner.collect``)."""
+        rollouts = self._sampling(self._each, "collect", steps)
+        for i, r in zip(self.subenvs, rollouts, strict=True):
+            for ts in r.transitions.values():
+                for t in ts:
+                    t.env = i
+        out = merge(rollouts)
+        out.transitions = dict(out.transitions)
+        return out
 
     def load_policies(self, states: dict[str, dict[str, torch.Tensor]]) -> None:
         for e, s in states.items():
@@ -119,22 +152,30 @@ class RolloutActor(gym.Env):
 
     @property
     def resume_state(self) -> dict[str, Any]:
-        """What ``--resume`` needs of this actor (read with ``get_attr``, set per actor with ``set_attr``)."""
-        return {
-            "seed_position": self.seeds.position,
-            "rng": self.rng,
-            "scalers": {e: s.state_dict() for e, s in self.runner.scalers.items()},
-        }
+        """What ``--resume`` needs of this process (read with ``get_attr``, set per process with ``set_attr``)."""
+        subenvs = [{"seed_position": r.seeds.position, "scalers": {e: s.state_dict() for e, s in r.scalers.items()}} for r in self.runners]
+        if len(subenvs) == 1:  # the layout of runs with one sub-environment per process
+            return {**subenvs[0], "rng": self.rng}
+        return {"rng": self.rng, "subenvs": subenvs}
 
     @resume_state.setter
     def resume_state(self, state: dict[str, Any]) -> None:
-        self.seeds.position = int(state["seed_position"])
         self.rng = state["rng"]
-        for e, s in state["scalers"].items():
-            self.runner.scalers[e].load_state_dict(s)
+        subenvs = state.get("subenvs", [state])
+        if len(subenvs) != len(self.runners):
+            raise ValueError(f"a resume state of {len(subenvs)} sub-environments for a process of {len(self.runners)}")
+        for r, sub in zip(self.runners, subenvs, strict=True):
+            r.seeds.position = int(sub["seed_position"])
+            for e, s in sub["scalers"].items():
+                r.scalers[e].load_state_dict(s)
 
     def close(self) -> None:
-        self.env.close()
+        if not self.threads:
+            self.runners[0].env.close()
+            return
+        for th, r in zip(self.threads, self.runners, strict=True):
+            th.run(r.env.close)
+            th.stop()
 
 
 def merge(rollouts: list[Rollout]) -> Rollout:

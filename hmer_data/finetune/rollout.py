@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -37,6 +37,9 @@ from hmer_data.planner.runner import skill_obs
 from hmer_data.planner.skill import SkillStatus
 from hmer_data.policies.policy import ExpertPolicy
 from hmer_data.policies.skill import LearnedSkill, LearnedSkillConfig
+
+if TYPE_CHECKING:
+    from hmer_data.finetune.broker import DecisionBroker
 
 ENV_ID = "hmer/ForkliftWarehouse-v0"
 TASKS = ("full", "nav", "pick", "place")
@@ -70,9 +73,11 @@ class SampledSkill(LearnedSkill):
         sample: bool,
         cfg: LearnedSkillConfig | None = None,
         keep_features: bool = False,
+        broker: tuple[DecisionBroker, int] | None = None,
     ):
         self.sample = sample
         self.keep_features = keep_features  # the encoder is frozen: PPO needs its features, not the record
+        self.broker = broker  # (broker, this sub-environment's slot): decisions batched with other sub-environments'
         self.decision: Decision | None = None
         self.decisions = 0
         super().__init__(expert, policy, env_cfg, cfg)
@@ -81,25 +86,37 @@ class SampledSkill(LearnedSkill):
     def decide(self, record: dict[str, np.ndarray]) -> tuple[np.ndarray, int, SkillStatus]:
         if self._finished(record):
             return np.zeros(4, np.float32), NO_MANOEUVRE, SkillStatus(done=True)
-        f = self.policy.features(self.policy.batch_of_one(record))
+        if self.broker is not None:
+            broker, slot = self.broker
+            self.decision = broker.decide(slot, self, record)
+        else:
+            f = self.policy.features(self.policy.batch_of_one(record))
+            self.decision = self.decision_from(record, f, self.policy.actor(f), float(self.policy.critic(f)[0, 0]))
+        self.decisions += 1
+        return np.clip(self.decision.action, -1.0, 1.0).astype(np.float32), self.decision.manoeuvre, SkillStatus()
+
+    def decision_from(self, record: dict[str, np.ndarray], f: torch.Tensor, head: torch.Tensor, value: float) -> Decision:
+        """The decision on ``record`` from its encoder features ``f`` ``[1, F]``, actor output ``head`` ``[1, D]`` and value.
+
+        Samples (or takes the mode) from torch's global generator; ``DecisionBroker`` calls it for
+        the records it batched.
+        """
         if self.policy.n_bins:
-            dist = self.policy.distribution_from_features(f)
+            dist = self.policy.distribution_from_output(head)
             a, k = dist.sample_decision() if self.sample else dist.mode_decision()
             action, manoeuvre, log_prob = a[0].numpy().astype(np.float32), int(k[0]), float(dist.log_prob(a, k)[0])
         else:
-            action, manoeuvre, log_prob = self.policy.sample_one(self.policy.actor(f), self.sample)
+            action, manoeuvre, log_prob = self.policy.sample_one(head, self.sample)
         keep = self.keep_features
-        self.decision = Decision(
+        return Decision(
             self.expert.value,
             None if keep else {k: np.array(record[k], copy=True) for k in self.policy.inputs},
             action,
             log_prob,
-            float(self.policy.critic(f)[0, 0]),
+            value,
             f[0].numpy().copy() if keep else None,
             manoeuvre,
         )
-        self.decisions += 1
-        return np.clip(self.decision.action, -1.0, 1.0).astype(np.float32), manoeuvre, SkillStatus()
 
 
 class SubtaskController:
@@ -120,10 +137,18 @@ class SubtaskController:
 
 
 def make_controller(
-    task: str, policies: dict[str, ExpertPolicy], trained: tuple[str, ...], env_cfg: EnvConfig, keep_features: bool = False
+    task: str,
+    policies: dict[str, ExpertPolicy],
+    trained: tuple[str, ...],
+    env_cfg: EnvConfig,
+    keep_features: bool = False,
+    broker: tuple[DecisionBroker, int] | None = None,
 ):
     """The controller of one sub-environment; the experts in ``trained`` sample, the others act by their mode."""
-    skills = {Expert(e): SampledSkill(Expert(e), p, env_cfg, sample=e in trained, keep_features=keep_features) for e, p in policies.items()}
+    skills = {
+        Expert(e): SampledSkill(Expert(e), p, env_cfg, sample=e in trained, keep_features=keep_features, broker=broker)
+        for e, p in policies.items()
+    }
     if task == "full":
         return SemanticTaskPlanner(skills, env_cfg, PlannerConfig(mode="fsm"))  # type: ignore[arg-type]
     return SubtaskController(task, skills[Expert("nav" if task == "nav" else task)])
@@ -211,10 +236,11 @@ class RolloutRunner:
         seeds: Any,
         gamma: float,
         keep_features: bool = False,
+        broker: tuple[DecisionBroker, int] | None = None,
     ):
         self.env, self.task, self.trained = env, task, trained
         self.base = env.unwrapped
-        self.controller = make_controller(task, policies, trained, env_cfg, keep_features)
+        self.controller = make_controller(task, policies, trained, env_cfg, keep_features, broker)
         self.seeds = seeds  # an iterator of scenario seeds, drawn in the order episodes start
         self.scalers = {e: ReturnScaler(1, gamma) for e in trained}
         self.limit = MAX_STEPS.get(task, FULL_MAX_STEPS)

@@ -49,7 +49,7 @@ tuning or evaluation seed."""
 RESUMABLE_CHANGES = ("steps", "resume", "progress", "force", "threads", "update_threads", "device", "eval_workers")
 """Settings a ``--resume`` may change: the length, and where and how fast it runs."""
 
-PREDATES = {"ppo.actor_lr": None, "stats_from": None}
+PREDATES = {"ppo.actor_lr": None, "stats_from": None, "envs_per_process": 1}
 """What a run saved before an option ran with, where that is not the option's default: the actor
 learned at ``lr`` before ``ppo.actor_lr`` existed."""
 
@@ -84,7 +84,11 @@ class FinetuneConfig:
     steps: int = 200_000
     """Environment steps in all (every sub-environment's steps count)."""
     envs: int = 2
-    """Sub-environments (one process each; the paper used 32)."""
+    """Sub-environments in all (the paper used 32)."""
+    envs_per_process: int = 1
+    """Sub-environments each rollout process holds (--envs / this many processes): more than one
+    batches their experts' decisions into one forward pass per expert (``finetune.broker``), so
+    many sub-environments fit on few cores."""
     rollout_steps: int = 2048
     """Environment steps per update, all sub-environments together (paper Table I: batch 2048)."""
     from_scratch: bool = False
@@ -100,7 +104,7 @@ class FinetuneConfig:
     """Torch CPU threads of the learner while it also steps sub-environment 0 (as hmer-train-bc:
     one by default on a small shared machine)."""
     update_threads: int = 0
-    """Torch CPU threads for the PPO updates; 0: one per sub-environment (at most the machine's
+    """Torch CPU threads for the PPO updates; 0: one per rollout process (at most the machine's
     cores), the cores the rollout workers hold and leave idle while the learner updates."""
     device: str = "auto"
     """Where the PPO updates run: auto (cuda if available), cpu or cuda. Rollouts run on the CPU."""
@@ -131,6 +135,8 @@ class FinetuneConfig:
             raise FinetuneError("--update-threads must be 0 (one per sub-environment) or positive")
         if min(self.steps, self.envs, self.rollout_steps, self.eval_every, self.eval_episodes) <= 0:
             raise FinetuneError("--steps, --envs, --rollout-steps, --eval-every and --eval-episodes must be positive")
+        if self.envs_per_process <= 0 or self.envs % self.envs_per_process:
+            raise FinetuneError(f"--envs ({self.envs}) must be a multiple of --envs-per-process ({self.envs_per_process})")
         if self.rollout_steps % self.envs:
             raise FinetuneError(f"--rollout-steps ({self.rollout_steps}) must be a multiple of --envs ({self.envs})")
         if self.from_scratch:
@@ -359,15 +365,26 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
     else:
         (out / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
 
-    update_threads = cfg.update_threads or min(cfg.envs, os.cpu_count() or 1)
+    update_threads = cfg.update_threads or min(cfg.envs // cfg.envs_per_process, os.cpu_count() or 1)
     tasks = [cfg.tasks[i % len(cfg.tasks)] for i in range(cfg.envs)]
     spec = policy_spec(policies)
     seed_range = (TRAINING_SEEDS_START + 100_000 * cfg.seed, COLLECTION.stop)
+    k = cfg.envs_per_process
     actors = [
         functools.partial(
-            RolloutActor, i, cfg.envs, t, spec, cfg.experts, seed_range, 1000 * cfg.seed, cfg.ppo.gamma, not cfg.ppo.train_encoder
+            RolloutActor,
+            p,
+            cfg.envs,
+            tuple(tasks[p * k : (p + 1) * k]),
+            spec,
+            cfg.experts,
+            seed_range,
+            1000 * cfg.seed,
+            cfg.ppo.gamma,
+            not cfg.ppo.train_encoder,
+            k,
         )
-        for i, t in enumerate(tasks)
+        for p in range(cfg.envs // k)
     ]
     envs = SharedMemoryVectorEnv(actors, autoreset_mode=AutoresetMode.DISABLED)
     try:
