@@ -1,10 +1,12 @@
-"""PPO training throughput end to end, against the same vector env stepping random actions.
+"""PPO training throughput end to end, against the same vector env driven by the demonstrator and stepping random actions.
 
 Both on one task (the place sub-task by default) and ``--envs`` sub-environments of
 ``SharedMemoryVectorEnv``, reset the way ``hmer-finetune`` resets them (one at a time, with the
 sub-task's options). PPO's figure comes from a real ``hmer-finetune`` run's ``updates.csv``:
 environment steps over the time spent in rollouts plus updates (the evaluations at its start and
-end are left out). Prints a table; the ratio is what the issue's gate is about (>= 0.6).
+end are left out). The demonstrator-driven figure runs the same vector env of rollout actors,
+planner and pipelines with the rule-based skills deciding (camera rendered where the planner asks);
+end to end / demonstrator-driven is the ratio the target is about (>= 0.6).
 
 Run: ``MUJOCO_GL=egl .venv/bin/python benchmarks/ppo_throughput.py --checkpoints BC_DIR [--task place] [--steps 4096]``
 """
@@ -75,6 +77,32 @@ def random_steps_per_s(task: str, envs: int, steps: int) -> float:
         v.close()
 
 
+def demonstrator_steps_per_s(task: str, envs: int, steps: int) -> float:
+    """The same vector env of rollout actors, planner and pipelines, driven by the demonstrator's rule-based skills.
+
+    What PPO's rollouts would cost if the decisions were free of networks: the camera rendered where
+    the planner asks for it, the episodes reset by the actors as in ``hmer-finetune``.
+    """
+    from gymnasium.vector import AutoresetMode
+
+    import hmer_data.envs  # noqa: F401
+    from hmer_data.envs.vector import SharedMemoryVectorEnv
+    from hmer_data.finetune.actor import RolloutActor
+    from hmer_data.finetune.run import TRAINING_SEEDS_START
+
+    seeds = (TRAINING_SEEDS_START, TRAINING_SEEDS_START + 100_000)
+    actors = [functools.partial(RolloutActor, i, envs, task, {}, (), seeds, 0, 0.99, False, 1, True) for i in range(envs)]
+    v = SharedMemoryVectorEnv(actors, autoreset_mode=AutoresetMode.DISABLED)
+    try:
+        v.call("start")
+        v.call("collect", 50)  # past first-use costs (renderers, caches)
+        t = time.perf_counter()
+        n = sum(r.env_steps for r in v.call("collect", steps // envs))
+        return n / (time.perf_counter() - t)
+    finally:
+        v.close()
+
+
 def ppo_steps_per_s(cfg: Config, ppo: PPOConfig) -> dict[str, float]:
     """Rollout-only and end-to-end steps/s of a real ``hmer-finetune`` run, over all its updates and
     over those after the warm-up and the ramp (the steady state)."""
@@ -114,20 +142,28 @@ def ppo_steps_per_s(cfg: Config, ppo: PPOConfig) -> dict[str, float]:
 
 def main(cfg: Config) -> None:
     rand = random_steps_per_s(cfg.task, cfg.envs, min(cfg.steps, 8192))
+    demo = demonstrator_steps_per_s(cfg.task, cfg.envs, min(cfg.steps, 8192))
     rows = []
     for enc in cfg.encoders:
         if enc not in ("trained", "frozen"):
             raise SystemExit(f"--encoders: trained and/or frozen, got {enc!r}")
         rows.append((enc, ppo_steps_per_s(cfg, replace(cfg.ppo, train_encoder=enc == "trained"))))
     print(f"PPO throughput, task {cfg.task}, {cfg.envs} envs, updates of {cfg.rollout_steps} steps ({os.cpu_count()} CPUs)\n")
-    print("| measurement | env steps/s | end to end / random |")
-    print("|---|---:|---:|")
-    print(f"| vector env, random actions | {rand:.0f} | |")
+    print("| measurement | env steps/s | end to end / random | end to end / demonstrator-driven (target 0.6) |")
+    print("|---|---:|---:|---:|")
+    print(f"| vector env, random actions | {rand:.0f} | | |")
+    print(f"| the same vector env of rollout actors, planner and pipelines, driven by the demonstrator | {demo:.0f} | | |")
     for enc, m in rows:
         n = f"{m['steady']:.0f} of {m['updates']:.0f} updates"
-        print(f"| encoders {enc}: rollouts only (sampling, planner, pipelines), steady state ({n}) | {m['rollouts']:.0f} | |")
-        print(f"| encoders {enc}: end to end, steady state ({m['update_s']:.2f} s per update) | {m['e2e']:.0f} | **{m['e2e'] / rand:.2f}x** |")
-        print(f"| encoders {enc}: end to end, whole run (warm-up and ramp included) | {m['e2e_all']:.0f} | {m['e2e_all'] / rand:.2f}x |")
+        print(f"| encoders {enc}: rollouts only (sampling, planner, pipelines), steady state ({n}) | {m['rollouts']:.0f} | | |")
+        print(
+            f"| encoders {enc}: end to end, steady state ({m['update_s']:.2f} s per update) | {m['e2e']:.0f} | {m['e2e'] / rand:.2f}x "
+            f"| **{m['e2e'] / demo:.2f}x** |"
+        )
+        print(
+            f"| encoders {enc}: end to end, whole run (warm-up and ramp included) | {m['e2e_all']:.0f} | {m['e2e_all'] / rand:.2f}x "
+            f"| {m['e2e_all'] / demo:.2f}x |"
+        )
 
 
 if __name__ == "__main__":

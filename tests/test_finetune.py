@@ -492,3 +492,19 @@ def test_envs_must_fill_whole_processes(trained, tmp_path, capsys):
     err = " ".join(w for w in capsys.readouterr().err.split() if w not in "│╭╮╰╯─")  # tyro boxes and wraps it
     assert e.value.code == 2 and "must be a multiple of --envs-per-process (2)" in err, err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_demonstrator_driven_actor_steps_the_rollout_machinery_and_collects_no_transitions():
+    """The throughput baseline of PPO (benchmarks/ppo_throughput.py): the same actor, runner and
+    planner with the rule-based skills deciding; on the place sub-task its episodes succeed."""
+    from hmer_data.finetune.actor import RolloutActor
+    from hmer_data.finetune.run import TRAINING_SEEDS_START
+
+    actor = RolloutActor(0, 1, "place", {}, (), (TRAINING_SEEDS_START, TRAINING_SEEDS_START + 100), 0, 0.99, demonstrator=True)
+    try:
+        actor.start()
+        r = actor.collect(600)
+    finally:
+        actor.close()
+    assert r.env_steps == 600 and not r.transitions
+    assert r.episodes and all(ep.success for ep in r.episodes), [(ep.seed, ep.failure_reason) for ep in r.episodes]

@@ -57,7 +57,8 @@ class SeedStream:
 class RolloutActor(gym.Env):
     """One process's sub-environments and their controllers; driven only through ``call`` (never ``step``).
 
-    It holds ``per_process`` sub-environments, indices ``index * per_process + j``. One is stepped
+    It holds ``per_process`` sub-environments, indices ``index * per_process + j``; with
+    ``demonstrator`` their controllers are the rule-based skills (no policies, no transitions). One is stepped
     in the process's own thread, as before there were several; more are stepped each by its own
     thread, their decisions batched by a :class:`~hmer_data.finetune.broker.DecisionBroker`.
     """
@@ -77,6 +78,7 @@ class RolloutActor(gym.Env):
         gamma: float,
         keep_features: bool = False,
         per_process: int = 1,
+        demonstrator: bool = False,
     ):
         import hmer_data.envs  # noqa: F401 - registers the env (in a spawned worker)
         from hmer_data.envs.forklift_env import EnvConfig
@@ -99,7 +101,7 @@ class RolloutActor(gym.Env):
         def build(j: int, i: int, t: str) -> RolloutRunner:
             stream = SeedStream(seeds[0], seeds[1], offset=i, stride=num_envs)
             broker = (self.broker, j) if self.broker is not None else None
-            return RolloutRunner(make_env(t), t, self.policies, trained, EnvConfig(), stream, gamma, keep_features, broker)
+            return RolloutRunner(make_env(t), t, self.policies, trained, EnvConfig(), stream, gamma, keep_features, broker, demonstrator)
 
         jobs = [functools.partial(build, j, i, t) for j, (i, t) in enumerate(zip(self.subenvs, tasks, strict=True))]
         self.runners = [th.run(job) for th, job in zip(self.threads, jobs, strict=True)] if self.threads else [jobs[0]()]

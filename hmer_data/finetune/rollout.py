@@ -143,12 +143,22 @@ def make_controller(
     env_cfg: EnvConfig,
     keep_features: bool = False,
     broker: tuple[DecisionBroker, int] | None = None,
+    demonstrator: bool = False,
 ):
-    """The controller of one sub-environment; the experts in ``trained`` sample, the others act by their mode."""
-    skills = {
-        Expert(e): SampledSkill(Expert(e), p, env_cfg, sample=e in trained, keep_features=keep_features, broker=broker)
-        for e, p in policies.items()
-    }
+    """The controller of one sub-environment; the experts in ``trained`` sample, the others act by their mode.
+
+    ``demonstrator``: the rule-based skills instead of ``policies`` (a vector env driven by the
+    demonstrator, the throughput PPO is measured against; it collects no transitions).
+    """
+    if demonstrator:
+        from hmer_data.planner.rule_based import rule_based_skills
+
+        skills = rule_based_skills(env_cfg)
+    else:
+        skills = {
+            Expert(e): SampledSkill(Expert(e), p, env_cfg, sample=e in trained, keep_features=keep_features, broker=broker)
+            for e, p in policies.items()
+        }
     if task == "full":
         return SemanticTaskPlanner(skills, env_cfg, PlannerConfig(mode="fsm"))  # type: ignore[arg-type]
     return SubtaskController(task, skills[Expert("nav" if task == "nav" else task)])
@@ -237,10 +247,11 @@ class RolloutRunner:
         gamma: float,
         keep_features: bool = False,
         broker: tuple[DecisionBroker, int] | None = None,
+        demonstrator: bool = False,
     ):
         self.env, self.task, self.trained = env, task, trained
         self.base = env.unwrapped
-        self.controller = make_controller(task, policies, trained, env_cfg, keep_features, broker)
+        self.controller = make_controller(task, policies, trained, env_cfg, keep_features, broker, demonstrator)
         self.seeds = seeds  # an iterator of scenario seeds, drawn in the order episodes start
         self.scalers = {e: ReturnScaler(1, gamma) for e in trained}
         self.limit = MAX_STEPS.get(task, FULL_MAX_STEPS)
@@ -279,7 +290,7 @@ class RolloutRunner:
     def _decide(self) -> bool:
         """The controller's next action; False when the controller ends the episode."""
         ctrl = self.controller
-        before = {e: s.decisions for e, s in ctrl.skills.items()}
+        before = {e: getattr(s, "decisions", 0) for e, s in ctrl.skills.items()}  # a rule-based skill makes none
         self.camera = bool(ctrl.wants_camera)  # as the evaluation runner asks: before the planner acts
         action, expert = ctrl.act(skill_obs(self.obs, self.info), self.info)
         self.action = action
