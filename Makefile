@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml plugins/lerobot_env_hmer/pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 12), f"Python >= 3.12 required, found {sys.version.split()[0]}: make PYTHON=/path/to/python3.12"'
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev,ray]' -e plugins/lerobot_env_hmer
+	$(BIN)/pip install --quiet -e '.[dev,ray,sb3]' -e plugins/lerobot_env_hmer
 	touch $@
 
 demo: setup

@@ -49,6 +49,10 @@ class Config:
     """PPO settings of the measured runs: hmer-finetune's defaults (the anchored warm start)."""
     encoders: tuple[str, ...] = ("trained", "frozen")
     """Measure PPO with the encoders trained (``--ppo.train-encoder``) and/or frozen."""
+    sb3: bool = False
+    """Also Stable-Baselines3's PPO on the same sub-task and sub-environment count (``pip install -e .[sb3]``):
+    ``MultiInputPolicy`` on the env's observations (``finetune.sb3.SB3SubtaskEnv``), a ``SubprocVecEnv``,
+    rollouts of --rollout-steps, the same epochs and minibatch size."""
 
 
 def random_steps_per_s(task: str, envs: int, steps: int) -> float:
@@ -101,6 +105,39 @@ def demonstrator_steps_per_s(task: str, envs: int, steps: int) -> float:
         return n / (time.perf_counter() - t)
     finally:
         v.close()
+
+
+def sb3_steps_per_s(cfg: Config) -> float:
+    """Env steps/s of Stable-Baselines3's PPO learning on the sub-task for --steps steps (one torch thread in the learner)."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    from hmer_data.finetune.sb3 import SB3SubtaskEnv
+
+    if cfg.task == "full":
+        raise SystemExit("--sb3: a sub-task (nav, pick or place); SB3 has no planner to run the full task under")
+    torch.set_num_threads(1)
+    makers = [functools.partial(SB3SubtaskEnv, cfg.task, 1_500_000, cfg.envs, i) for i in range(cfg.envs)]
+    vec = SubprocVecEnv(makers, start_method="spawn")
+    try:
+        model = PPO(
+            "MultiInputPolicy",
+            vec,
+            n_steps=cfg.rollout_steps // cfg.envs,
+            batch_size=cfg.ppo.minibatch_size,
+            n_epochs=cfg.ppo.epochs,
+            learning_rate=cfg.ppo.lr,
+            gamma=cfg.ppo.gamma,
+            device="cpu",
+            seed=0,
+            verbose=0,
+        )
+        t = time.perf_counter()
+        model.learn(total_timesteps=cfg.steps)
+        return model.num_timesteps / (time.perf_counter() - t)
+    finally:
+        vec.close()
 
 
 def ppo_steps_per_s(cfg: Config, ppo: PPOConfig) -> dict[str, float]:
@@ -164,6 +201,11 @@ def main(cfg: Config) -> None:
             f"| encoders {enc}: end to end, whole run (warm-up and ramp included) | {m['e2e_all']:.0f} | {m['e2e_all'] / rand:.2f}x "
             f"| {m['e2e_all'] / demo:.2f}x |"
         )
+    if cfg.sb3:
+        sb3 = sb3_steps_per_s(cfg)
+        print(f"| Stable-Baselines3 PPO, `MultiInputPolicy`, same sub-environments and rollout size | {sb3:.0f} | | |")
+        for enc, m in rows:
+            print(f"| encoders {enc}: hmer-finetune end to end (whole run) / Stable-Baselines3 (target 1.5) | **{m['e2e_all'] / sb3:.2f}x** | | |")
 
 
 if __name__ == "__main__":

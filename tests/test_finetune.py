@@ -508,3 +508,23 @@ def test_a_demonstrator_driven_actor_steps_the_rollout_machinery_and_collects_no
         actor.close()
     assert r.env_steps == 600 and not r.transitions
     assert r.episodes and all(ep.success for ep in r.episodes), [(ep.seed, ep.failure_reason) for ep in r.episodes]
+
+
+def test_the_sb3_view_renames_the_keys_rewards_the_expert_and_trains_under_multi_input_policy():
+    from hmer_data.finetune.sb3 import SB3SubtaskEnv
+
+    env = SB3SubtaskEnv("place", seed_start=1_500_000)
+    try:
+        assert env.observation_space.spaces and not any("." in k for k in env.observation_space.spaces)
+        obs, _ = env.reset(seed=123)  # a VecEnv's seed is ignored: the view's own stream
+        assert set(obs) == set(env.observation_space.spaces) and env.observation_space.contains(obs)
+        _, reward, _, _, info = env.step(env.action_space.sample())
+        assert reward == info["rewards"]["place"]
+    finally:
+        env.close()
+    sb3 = pytest.importorskip("stable_baselines3")
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    model = sb3.PPO("MultiInputPolicy", DummyVecEnv([lambda: SB3SubtaskEnv("place")]), n_steps=32, batch_size=32, n_epochs=1, device="cpu")
+    model.learn(total_timesteps=64)
+    assert model.num_timesteps == 64
