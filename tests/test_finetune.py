@@ -300,6 +300,8 @@ def test_resume_after_kill_equals_an_uninterrupted_run(trained, tmp_path):
     drop = ("rollout_s", "update_s")  # wall-clock
     strip = lambda rows: [{k: v for k, v in r.items() if k not in drop} for r in rows]  # noqa: E731
     assert strip(_rows(whole / "updates.csv")) == strip(_rows(parts / "updates.csv"))
+    chosen = json.loads((parts / "selected.json").read_text())
+    assert chosen == json.loads((whole / "selected.json").read_text()) and (parts / chosen["dir"]).is_dir()
 
 
 def test_experts_that_never_act_in_the_tasks_are_refused(trained, tmp_path, capsys):
@@ -528,3 +530,19 @@ def test_the_sb3_view_renames_the_keys_rewards_the_expert_and_trains_under_multi
     model = sb3.PPO("MultiInputPolicy", DummyVecEnv([lambda: SB3SubtaskEnv("place")]), n_steps=32, batch_size=32, n_epochs=1, device="cpu")
     model.learn(total_timesteps=64)
     assert model.num_timesteps == 64
+
+
+def test_the_checkpoint_handed_on_has_the_best_tuning_success_then_fewer_collisions_then_the_earlier_step():
+    from hmer_data.finetune.run import select_checkpoint
+
+    evals = [
+        {"step": 0, "full": 0.80, "full_collision": 0.10, "place": 0.9, "place_collision": 0.0},
+        {"step": 100, "full": 0.90, "full_collision": 0.08, "place": 0.5, "place_collision": 0.1},
+        {"step": 200, "full": 0.90, "full_collision": 0.05, "place": 1.0, "place_collision": 0.0},
+        {"step": 300, "full": 0.90, "full_collision": 0.05, "place": 0.7, "place_collision": 0.2},
+    ]
+    assert select_checkpoint(evals, ("full",))["dir"] == "step-00000200"  # a tie on success, then collisions, then the earlier
+    assert select_checkpoint(evals, ("full", "place"))["step"] == 200  # the full task's success where it is trained on
+    assert select_checkpoint(evals, ("place",))["step"] == 200
+    got = select_checkpoint(evals[:2], ("place",))
+    assert got["step"] == 0 and got["success"] == 0.9 and got["collisions"] == 0.0

@@ -96,8 +96,10 @@ class FinetuneConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     eval_every: int = 20_480
     """Environment steps between evaluations (and checkpoints; rounded up to whole updates)."""
-    eval_episodes: int = 20
-    """Tuning seeds per evaluated task."""
+    eval_episodes: int = 100
+    """Tuning seeds per evaluated task. Every evaluation also chooses the checkpoint the run hands
+    on (``selected.json``, see ``select_checkpoint``); 20 or 40 chose poorly (92.5% on 40 tuning
+    episodes became 74.0% on the evaluation scenarios, docs/results.md)."""
     eval_workers: int = 2
     seed: int = 0
     threads: int = 1
@@ -232,6 +234,26 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
             if t == "place":
                 out["place_placement_cm"] = _mean_cm([rel for r in rs for rel in r["releases"]])
     return out
+
+
+SELECTION_RULE = (
+    "the highest tuning success (the full task's where the run trains on it, else the mean over its sub-tasks); "
+    "fewer collisions break a tie, then the earlier step"
+)
+
+
+def select_checkpoint(evals: list[dict[str, Any]], tasks: tuple[str, ...]) -> dict[str, Any]:
+    """The evaluation whose checkpoint a run hands on, by ``SELECTION_RULE`` (fixed before any run's figures)."""
+    full = "full" in tasks
+    sub = [t for t in tasks if t != "full"]
+
+    def key(r: dict[str, Any]) -> tuple[float, float, int]:
+        success = float(r["full"]) if full else float(np.mean([float(r[t]) for t in sub]))
+        collisions = float(r["full_collision"]) if full else float(np.mean([float(r[f"{t}_collision"]) for t in sub]))
+        return (-success, collisions, int(r["step"]))
+
+    best = min(evals, key=key)
+    return {"step": int(best["step"]), "dir": f"step-{int(best['step']):08d}", "success": -key(best)[0], "collisions": key(best)[1]}
 
 
 def _mean_cm(releases: list) -> float:
@@ -398,6 +420,8 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
             row = {"step": step, "update": update, **evaluate(step_dir, cfg)}
             evals.append(row)
             _write_csv(out / "evals.csv", evals)
+            chosen = {**select_checkpoint(evals, cfg.tasks), "episodes": cfg.eval_episodes, "rule": SELECTION_RULE}
+            (out / "selected.json").write_text(json.dumps(chosen, indent=2))
             _plot(evals, out / "curves.png", f"PPO {'from scratch' if cfg.from_scratch else 'from BC'}: {', '.join(cfg.experts)}")
             state = {
                 "config": resolved,
@@ -441,6 +465,13 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
         bar.close()
     finally:
         envs.close()
-    summary = {"steps": step, "updates": update, "evals": evals, "train_s": time.perf_counter() - t0, "out": str(out)}
+    summary = {
+        "steps": step,
+        "updates": update,
+        "evals": evals,
+        "selected": select_checkpoint(evals, cfg.tasks),
+        "train_s": time.perf_counter() - t0,
+        "out": str(out),
+    }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     return summary
