@@ -38,9 +38,11 @@ OTHER_PREVIOUS_SHARE = {"nav": 0.5, "pick": 0.0}
 SPEED_SHARE = {"nav": 0.5}
 _V = 0  # index of the forward speed in OBS_STATE (keys.STATE_NAMES)
 
-# hmer-train-bc's default ``--gap-share`` per kind (``with_other_gap``): none until a rule fixed
-# before its figures chooses one.
-GAP_SHARE: dict[str, float] = {}
+# hmer-train-bc's default ``--gap-share`` per kind (``with_other_gap``). The navigator's 0.25, by a
+# rule fixed before its figures (fewer collisions than the v9 defaults' 14 in the 100 tuning
+# scenarios of HBC, success not below their 86%): 97% and 2 collisions, none of them the navigator's
+# (p = 0.013; docs/results.md, v9 continued).
+GAP_SHARE = {"nav": 0.25}
 GAP_RANGE_M = 4.0  # the copies' gap ahead is drawn in [0, GAP_RANGE_M] m: where the waits of every speed begin
 
 

@@ -122,7 +122,7 @@ class BCConfig:
     """Nav: add this share of the training frames again with a moving obstacle ahead at another gap
     (drawn uniformly in [0, 4] m), labelled by the demonstrator (``train.augment.with_other_gap``):
     both sides of the wait's boundary at every speed the data holds. Default: the kind's
-    (``train.augment.GAP_SHARE``: none)."""
+    (``train.augment.GAP_SHARE``: nav 0.25)."""
     change_weight: float | None = None
     """Nav and pick: weight of the manoeuvre's cross-entropy on the frames where the demonstrated
     manoeuvre differs from the previous one, relative to the others (keyframe weighting, against the
