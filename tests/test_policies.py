@@ -385,7 +385,7 @@ def test_bc_data_is_split_by_trajectory_and_leaves_out_recoveries_only(bc_run):
     assert int((pick.inputs[OBS_IMAGE_FRONT].reshape(len(pick), -1).max(1) == 0).sum()) == int(np.sum(~rendered & ~recovery))
     flat = load_bc_data(bc_run, "flat")
     assert flat.inputs[OBS_IMAGE_FRONT].dtype == np.uint8 and flat.inputs[OBS_IMAGE_FRONT].shape[1:] == (84, 84, 3)
-    assert len(flat) == pq.read_metadata(sorted((bc_run / "full" / "data").glob("*/*.parquet"))[0]).num_rows
+    assert len(flat) == sum(pq.read_metadata(f).num_rows for f in (bc_run / "full" / "data").glob("*/*.parquet"))  # every frame, every file
 
 
 def test_committed_shards_train_like_the_merged_dataset(bc_run, tmp_path):
