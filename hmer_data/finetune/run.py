@@ -87,8 +87,8 @@ class FinetuneConfig:
     """Sub-environments in all (the paper used 32)."""
     envs_per_process: int = 1
     """Sub-environments each rollout process holds (--envs / this many processes): more than one
-    batches their experts' decisions into one forward pass per expert (``finetune.broker``), so
-    many sub-environments fit on few cores."""
+    batches their experts' decisions into one forward pass per expert (``finetune.broker``), for
+    many sub-environments on few cores (what it saves: ``benchmarks/subenv_batching.py``)."""
     rollout_steps: int = 2048
     """Environment steps per update, all sub-environments together (paper Table I: batch 2048)."""
     from_scratch: bool = False
