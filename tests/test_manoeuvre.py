@@ -172,10 +172,22 @@ def test_frames_with_another_previous_manoeuvre_carry_the_demonstrators_labels(b
     same, _ = with_other_previous(data, train_idx, 0.0, seed=0)
     assert same is data
 
+def _assert_copies_differ_in_alone(grown, n: int, count: int, key: str, unchanged: slice) -> None:
+    """The first ``count`` copies (from frame ``n``) equal their originals but in ``key`` (bar its
+    ``unchanged`` part), and carry the demonstrator's action and manoeuvre on the copy."""
+    from hmer_data.planner.demonstrator import demonstrator_decision
+
+    for j in range(n, min(len(grown), n + count)):
+        i = int(grown.copy_of[j])
+        for k, v in grown.inputs.items():
+            same = v[j] == v[i]
+            assert (same[unchanged] if k == key else same).all(), k
+        action, manoeuvre = demonstrator_decision("nav", {k: v[j] for k, v in grown.inputs.items()})
+        assert np.array_equal(grown.actions[j], action) and grown.manoeuvres[j] == manoeuvre
+
 
 def test_speed_copies_differ_in_the_speed_alone_and_carry_the_demonstrators_labels(bc_run):
     from hmer_data.keys import OBS_STATE
-    from hmer_data.planner.demonstrator import demonstrator_decision
     from hmer_data.train.augment import with_other_speed
     from hmer_data.train.data import load_bc_data
 
@@ -187,13 +199,7 @@ def test_speed_copies_differ_in_the_speed_alone_and_carry_the_demonstrators_labe
     v_max = data.inputs[OBS_STATE][train_idx, 0].max()
     speeds = grown.inputs[OBS_STATE][n:, 0]
     assert speeds.min() >= 0.0 and speeds.max() <= v_max and len(np.unique(speeds)) > added // 2  # drawn, not copied
-    for j in range(n, min(len(grown), n + 40)):
-        i = int(grown.copy_of[j])
-        for k, v in grown.inputs.items():
-            same = v[j] == v[i]
-            assert same.all() if k != OBS_STATE else same[1:].all(), k  # the speed, and nothing else, differs
-        action, manoeuvre = demonstrator_decision("nav", {k: v[j] for k, v in grown.inputs.items()})
-        assert np.array_equal(grown.actions[j], action) and grown.manoeuvres[j] == manoeuvre
+    _assert_copies_differ_in_alone(grown, n, 40, OBS_STATE, unchanged=slice(1, None))  # the speed, and nothing else
     assert with_other_speed(data, train_idx, 0.0, seed=0)[0] is data
     picker = load_bc_data(bc_run, "pick")
     assert with_other_speed(picker, np.arange(len(picker)), 0.5, seed=0)[0] is picker  # a nav record's augmentation only
@@ -239,7 +245,6 @@ def test_the_change_weight_scales_the_manoeuvre_loss_on_change_frames_only():
 
 def test_gap_copies_differ_in_the_obstacle_gaps_alone_and_carry_the_demonstrators_labels(bc_run):
     from hmer_data.keys import OBS_OBSTACLES, OBSTACLE_NAMES
-    from hmer_data.planner.demonstrator import demonstrator_decision
     from hmer_data.planner.nav import NAV
     from hmer_data.train.augment import GAP_RANGE_M, with_other_gap
     from hmer_data.train.data import load_bc_data
@@ -255,12 +260,7 @@ def test_gap_copies_differ_in_the_obstacle_gaps_alone_and_carry_the_demonstrator
     original = data.inputs[OBS_OBSTACLES][grown.copy_of[n:]]
     # the sweep gap: never wider than the original's, nor than an obstacle straight ahead at the new gap
     assert (gaps[:, sweep] <= original[:, sweep]).all() and (gaps[:, sweep] <= gaps[:, ahead] + NAV.front_extent + 1e-5).all()
-    for j in range(n, min(len(grown), n + 60)):
-        i = int(grown.copy_of[j])
-        for k, v in grown.inputs.items():
-            assert k == OBS_OBSTACLES or (v[j] == v[i]).all(), k  # the gaps, and nothing else, differ
-        action, manoeuvre = demonstrator_decision("nav", {k: v[j] for k, v in grown.inputs.items()})
-        assert np.array_equal(grown.actions[j], action) and grown.manoeuvres[j] == manoeuvre
+    _assert_copies_differ_in_alone(grown, n, 60, OBS_OBSTACLES, unchanged=slice(0, 0))  # the gaps, and nothing else
     assert grown.added["other_gap_label_changed"] > 0  # the near gaps make waits of drives
     assert with_other_gap(data, train_idx, 0.0, seed=0)[0] is data
     picker = load_bc_data(bc_run, "pick")

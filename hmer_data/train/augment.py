@@ -46,6 +46,11 @@ GAP_SHARE = {"nav": 0.25}
 GAP_RANGE_M = 4.0  # the copies' gap ahead is drawn in [0, GAP_RANGE_M] m: where the waits of every speed begin
 
 
+def _picked(rng: np.random.Generator, train_idx: np.ndarray, share: float) -> np.ndarray:
+    """The training frames to copy: ``share`` of ``train_idx`` (with replacement above 1), sorted."""
+    return np.sort(rng.choice(train_idx, size=max(1, round(share * len(train_idx))), replace=share > 1.0))
+
+
 def _relabelled_copies(
     data: BCData, train_idx: np.ndarray, expert: Expert, picked: np.ndarray, key: str, values: np.ndarray, added: tuple[str, str]
 ) -> tuple[BCData, np.ndarray]:
@@ -90,7 +95,7 @@ def with_other_previous(data: BCData, train_idx: np.ndarray, share: float, seed:
         return data, train_idx
     n_classes = len(MANOEUVRES[expert])
     rng = np.random.default_rng(seed)
-    picked = np.sort(rng.choice(train_idx, size=max(1, round(share * len(train_idx))), replace=share > 1.0))
+    picked = _picked(rng, train_idx, share)
     prev = data.inputs[OBS_PREV_MANOEUVRE][picked].argmax(1)
     other = (prev + rng.integers(1, n_classes, size=len(picked))) % n_classes  # any class but the recorded one
     new_prev = np.eye(n_classes, dtype=np.float32)[other]
@@ -115,7 +120,7 @@ def with_other_speed(data: BCData, train_idx: np.ndarray, share: float, seed: in
     if share <= 0 or data.kind != Expert.NAV.value or data.manoeuvres is None or len(train_idx) == 0:
         return data, train_idx
     rng = np.random.default_rng(seed + 1)  # not the other-previous copies' draws
-    picked = np.sort(rng.choice(train_idx, size=max(1, round(share * len(train_idx))), replace=share > 1.0))
+    picked = _picked(rng, train_idx, share)
     state = data.inputs[OBS_STATE][picked].copy()
     state[:, _V] = rng.uniform(0.0, float(data.inputs[OBS_STATE][train_idx, _V].max()), size=len(picked)).astype(np.float32)
     return _relabelled_copies(data, train_idx, Expert.NAV, picked, OBS_STATE, state, ("other_speed", "other_speed_label_changed"))
@@ -142,7 +147,7 @@ def with_other_gap(data: BCData, train_idx: np.ndarray, share: float, seed: int)
         return data, train_idx
     ahead, sweep = OBSTACLE_NAMES.index("ahead_m"), OBSTACLE_NAMES.index("sweep_m")
     rng = np.random.default_rng(seed + 2)  # not the other copies' draws
-    picked = np.sort(rng.choice(train_idx, size=max(1, round(share * len(train_idx))), replace=share > 1.0))
+    picked = _picked(rng, train_idx, share)
     gaps = data.inputs[OBS_OBSTACLES][picked].copy()
     gaps[:, ahead] = rng.uniform(0.0, GAP_RANGE_M, size=len(picked)).astype(np.float32)
     gaps[:, sweep] = np.minimum(gaps[:, sweep], gaps[:, ahead] + np.float32(NAV.front_extent))
