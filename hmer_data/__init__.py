@@ -13,7 +13,7 @@ if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
 # the same pixels. GPU drivers ignore the variable. Read when the first GL context is created.
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
-from hmer_data.lerobot.quiet import quiet_video_backend_probe  # noqa: E402  (logging only; no LeRobot import)
+from hmer_data.quiet import quiet_video_backend_probe  # noqa: E402  (logging only; no LeRobot import)
 
 quiet_video_backend_probe()
 

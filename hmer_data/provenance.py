@@ -100,11 +100,13 @@ def changed_settings(before: dict[str, Any], cfg: Any, free: tuple[str, ...], pr
 
 def provenance(extra: dict[str, Any] | None = None) -> dict[str, Any]:
     from hmer_data.envs.forklift_env import ENV_ID, ENV_VERSION
+    from hmer_data.records import CONTRACT_VERSION
 
     rec = {
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "env_id": ENV_ID,
         "env_version": ENV_VERSION,
+        "contract_version": CONTRACT_VERSION,
         "model_hash": model_hash(),
         "physics_timestep_s": 0.001,
         "git_commit": git_commit(),

@@ -108,7 +108,7 @@ def _load(root: Path, name: str):
 
 
 def _columns(ds, keys=None) -> dict[str, np.ndarray]:
-    from hmer_data.collect.columns import read_columns
+    from hmer_data.dataset_io import read_columns
 
     keys = keys or [k for k, v in ds.meta.features.items() if v["dtype"] not in ("image", "video")]
     return read_columns(ds.root, keys)
@@ -734,8 +734,8 @@ def test_a_reused_shard_with_a_failure_matches_its_re_simulation():
 def test_phase_datasets_store_each_record_field_once_and_readers_cut_it_back(reference_run):
     import pyarrow.parquet as pq
 
-    from hmer_data.collect.columns import packed_keys, read_record_table
-    from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS, environment_state
+    from hmer_data.dataset_io import packed_keys, read_record_table
+    from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS, environment_state
 
     for expert in PHASES:
         root = reference_run / expert

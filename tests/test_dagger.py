@@ -55,7 +55,7 @@ def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
     from hmer_data.dagger.writer import EXECUTED_ACTION, EXECUTED_BY
     from hmer_data.keys import OBS_ENV_STATE
     from hmer_data.planner.demonstrator import demonstrator_action
-    from hmer_data.planner.pipeline import RECORD_KEYS, split_environment_state
+    from hmer_data.records import RECORD_KEYS, split_environment_state
 
     root = dagger_run / "round-1" / "data" / "place"
     ds = LeRobotDataset("local/dagger_round1_place", root=root)

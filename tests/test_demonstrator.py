@@ -17,15 +17,14 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from hmer_data.collect.columns import unpack_record_fields
 from hmer_data.collect.features import RECOVERY
+from hmer_data.dataset_io import decode_png, unpack_record_fields
 from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_IMAGE_FRONT, OBS_STATE, STATE_NAMES, Expert
 from hmer_data.planner import demonstrator_action, demonstrator_decision
-from hmer_data.planner.pipeline import RECORD_KEYS
 from hmer_data.planner.rule_based import rule_based_planner
 from hmer_data.planner.runner import run_episode
+from hmer_data.records import RECORD_KEYS
 from hmer_data.seeds import TUNING
-from hmer_data.train.data import decode_png
 
 _CLAMP_ACTION = ACTION_NAMES.index("clamp")
 _CLAMP_STATE = STATE_NAMES.index("clamp")

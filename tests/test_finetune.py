@@ -403,7 +403,7 @@ def test_from_scratch_needs_no_checkpoints_its_inputs_normalised_by_the_collecti
     assert main([*args, "--from-scratch", "--stats-from", str(bc_run)]) == 0
     assert sorted(p.name for p in (out / "step-00000000").iterdir()) == ["place"]  # only the expert that acts
     fresh = load_policy(out / "step-00000000", "place")
-    from hmer_data.collect.columns import unpack_stats
+    from hmer_data.dataset_io import unpack_stats
 
     features = json.loads((bc_run / "place" / "meta" / "info.json").read_text())["features"]
     stats = unpack_stats(json.loads((bc_run / "place" / "meta" / "stats.json").read_text()), features)

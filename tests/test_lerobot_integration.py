@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from hmer_data.keys import OBS_ENV_STATE, OBS_IMAGE_FRONT, OBS_PREV_MANOEUVRE, OBS_STATE, Expert
-from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS
+from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS
 
 BIN = Path(sys.executable).parent
 # One torch thread, no network: what the README's offline commands set.
@@ -22,7 +22,7 @@ PROBE = "'torchcodec' is installed but cannot be loaded"
 
 
 def _columns(root: Path, keys) -> dict[str, np.ndarray]:
-    from hmer_data.collect.columns import read_columns
+    from hmer_data.dataset_io import read_columns
 
     cols = read_columns(root, list(keys))
     return {k: np.asarray(v, dtype=np.float32).reshape(len(v), -1) for k, v in cols.items()}
@@ -32,8 +32,8 @@ def _columns(root: Path, keys) -> dict[str, np.ndarray]:
 @pytest.mark.parametrize("expert", ["nav", "pick", "place"])
 def test_environment_state_is_the_rest_of_the_record(bc_run, expert):
     """The record's other fields are stored once, inside the environment state, in ENV_STATE_KEYS' order."""
-    from hmer_data.collect.columns import read_record_table
     from hmer_data.collect.features import record_feature
+    from hmer_data.dataset_io import read_record_table
 
     info = json.loads((bc_run / expert / "meta" / "info.json").read_text())
     feature = info["features"][OBS_ENV_STATE]
@@ -76,8 +76,8 @@ def test_env_state_copy_of_an_older_dataset_equals_the_export(bc_run, tmp_path):
     from lerobot.datasets.dataset_tools import add_features, remove_feature
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from hmer_data.collect.columns import read_record_table
     from hmer_data.collect.features import record_feature
+    from hmer_data.dataset_io import read_record_table
 
     info = json.loads((bc_run / "place" / "meta" / "info.json").read_text())
     parts = ENV_STATE_KEYS[Expert.PLACE]

@@ -20,9 +20,9 @@ from hmer_data.eval.subtasks import subtask_goal
 from hmer_data.finetune.ppo import kl_from
 from hmer_data.finetune.rollout import SampledSkill
 from hmer_data.keys import MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_PREV_MANOEUVRE, Expert
-from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS, environment_state
 from hmer_data.planner.runner import skill_obs
 from hmer_data.policies.policy import INPUTS, ExpertPolicy, policy_config
+from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS, environment_state
 from hmer_data.seeds import TUNING
 
 FIRST = {Expert.NAV: 0, Expert.PICK: 0}  # drive, search: each expert's manoeuvre after a hand-over

@@ -10,10 +10,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from hmer_data.collect.columns import column_array
 from hmer_data.collect.features import DATASETS
 from hmer_data.collect.merge import MergeError, merge_datasets
 from hmer_data.collect.shards import shards_root
+from hmer_data.dataset_io import column_array
 
 # Columns that say which file an episode's rows are in: the two merges group files differently.
 FILE_POINTERS = ("data/chunk_index", "data/file_index", "meta/episodes/chunk_index", "meta/episodes/file_index")

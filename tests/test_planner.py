@@ -575,8 +575,8 @@ def test_the_obstacle_gaps_are_measured_from_the_forks_the_axle_and_behind():
 def _manoeuvre_frames(run, expert: Expert, keys: list[str]):
     import glob
 
-    from hmer_data.collect.columns import read_record_table
     from hmer_data.collect.features import RECOVERY
+    from hmer_data.dataset_io import read_record_table
     from hmer_data.keys import MANOEUVRE
 
     cols = [*keys, MANOEUVRE, RECOVERY, "episode_index"]
@@ -598,7 +598,7 @@ def test_the_recorded_manoeuvre_is_the_demonstrators_decision_and_the_next_frame
     start, and never the frame's own decision computed ahead of it."""
     from hmer_data.keys import NO_MANOEUVRE, OBS_PREV_MANOEUVRE
     from hmer_data.planner import nav, pick
-    from hmer_data.planner.pipeline import RECORD_KEYS
+    from hmer_data.records import RECORD_KEYS
 
     keys = [k for k in RECORD_KEYS[expert] if k != "observation.images.front"]
     data, man, recovery, episodes = _manoeuvre_frames(bc_run, expert, keys)

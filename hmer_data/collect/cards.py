@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-from hmer_data.collect.columns import packed_keys, with_packed_features
 from hmer_data.collect.features import (
     ATTEMPT,
     BASE_POSE_NAMES,
@@ -35,6 +34,11 @@ from hmer_data.collect.features import (
     TASKS,
     TRAJECTORY_INDEX,
     TRAJECTORY_SUCCESS,
+    with_packed_features,
+)
+from hmer_data.dataset_io import (
+    PROVENANCE_FILE,
+    packed_keys,
 )
 from hmer_data.keys import (
     ACTION,
@@ -70,7 +74,6 @@ from hmer_data.keys import (
     TARGET_NAMES,
 )
 
-PROVENANCE_FILE = "hmer_provenance.json"
 LICENSE = "apache-2.0"
 PAPER = (
     "Y. Chen, B. Huang, F. Guo and K. Song, \"Heterogeneous Multi-Expert Reinforcement Learning for Long-Horizon "
@@ -368,7 +371,7 @@ def data_figures(root: Path, name: str) -> str:
     """A "Contents" section computed from the dataset's own columns: sizes, starts, recoveries, manoeuvre classes."""
     import numpy as np
 
-    from hmer_data.collect.columns import read_columns
+    from hmer_data.dataset_io import read_columns
     from hmer_data.keys import MANOEUVRE, NO_MANOEUVRE
 
     info = json.loads((Path(root) / "meta" / "info.json").read_text())

@@ -56,7 +56,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{PROG} verify: {len(checks) - len(failed)} of {len(checks)} checks passed" + (f"; failed: {', '.join(failed)}" if failed else ""))
             return 1 if failed else 0
         elif args and args[0] == "manifest":
-            from hmer_data.collect.verify import MANIFEST, ManifestConfig, write_manifest
+            from hmer_data.collect.manifest import MANIFEST, write_manifest
+            from hmer_data.collect.verify import ManifestConfig
 
             mcfg = tyro.cli(ManifestConfig, args=args[1:], prog=f"{PROG} manifest")
             if (mcfg.run / MANIFEST).exists() and not mcfg.force:

@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 from hmer_data.collect.config import CollectError, ConfigError, EnvStateConfig
 from hmer_data.collect.features import PHASES, env_state_feature
 from hmer_data.keys import OBS_ENV_STATE, Expert
-from hmer_data.planner.pipeline import ENV_STATE_KEYS
+from hmer_data.records import ENV_STATE_KEYS
 
 EXTRA_META = ("hmer_provenance.json",)  # our files in meta/ that LeRobot's copy leaves behind
 

@@ -9,6 +9,36 @@ from __future__ import annotations
 
 from typing import Any
 
+from hmer_data.dataset_io import (  # noqa: F401  (the ground floor's tag keys and dataset names, named here too)
+    ATTEMPT,
+    DATASETS,
+    EXPERT_INDEX,
+    FPS,
+    FSM_STATE,
+    FULL_FRAME_INDEX,
+    FULL_INDEX,
+    IMAGE_RENDERED,
+    NEXT_DONE,
+    NEXT_EXPERT_REWARDS,
+    NEXT_REWARD,
+    NEXT_SUCCESS,
+    OUTCOME_COMPLETED,
+    OUTCOME_FAILED,
+    OUTCOME_RECOVERY,
+    PHASES,
+    PRIV_BASE_POSE,
+    PRIV_CARGO_POSE,
+    RECOVERY,
+    RESET_TASK,
+    ROBOT_TYPE,
+    SEED,
+    SEGMENT_INDEX,
+    SEGMENT_OUTCOME,
+    SEGMENT_OUTCOMES,
+    TRAJECTORY_INDEX,
+    TRAJECTORY_SUCCESS,
+    packed_keys,
+)
 from hmer_data.envs.forklift_env import SUBTASKS
 from hmer_data.keys import (
     ACTION,
@@ -45,41 +75,7 @@ from hmer_data.keys import (
     Expert,
 )
 from hmer_data.planner.fsm import FsmState
-from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS
-
-FPS = 10
-ROBOT_TYPE = "hmer_forklift"
-PHASES: tuple[str, ...] = EXPERTS  # nav, pick, place
-DATASETS: tuple[str, ...] = (*PHASES, "full")
-
-# -- tag keys (per frame, every dataset) -------------------------------------------------------------
-TRAJECTORY_INDEX = "trajectory_index"  # index of the source trajectory = episode_index of `full`
-SEED = "seed"  # the env seed of the source trajectory: reset(seed=...) reproduces it
-EXPERT_INDEX = "expert_index"  # acting expert, index into EXPERTS
-SEGMENT_INDEX = "segment_index"  # index of the expert segment within its trajectory
-SEGMENT_OUTCOME = "segment_outcome"  # index into SEGMENT_OUTCOMES
-RECOVERY = "recovery"  # this step is a recovery motion (the planner's BACKOFF)
-ATTEMPT = "attempt"  # recoveries completed earlier in the same segment
-FSM_STATE = "fsm_state"  # planner state that produced the action, index into FSM_STATES
-TRAJECTORY_SUCCESS = "trajectory_success"  # the source trajectory ended in task success
-RESET_TASK = "reset_task"  # index into RESET_TASKS: reset(seed=seed, options={"task": RESET_TASKS[i]}) started it
-FULL_INDEX = "full_index"  # global `index` of the same step in the `full` dataset
-FULL_FRAME_INDEX = "full_frame_index"  # `frame_index` of the same step in its `full` episode
-IMAGE_RENDERED = (
-    "camera_rendered"  # the fork camera was rendered for this observation (no "image" in the key: LeRobot treats such keys as images)
-)
-NEXT_REWARD = "next.reward"
-NEXT_DONE = "next.done"
-NEXT_SUCCESS = "next.success"
-NEXT_EXPERT_REWARDS = "next.expert_rewards"  # full only: all three experts' rewards
-PRIV_BASE_POSE = "privileged.base_pose"
-PRIV_CARGO_POSE = "privileged.cargo_pose"
-
-SEGMENT_OUTCOMES = ("completed", "failed", "recovery")
-"""``completed``: the expert's segment ended with its job done (the planner moved on to another expert
-or the task succeeded); ``recovery``: the segment ended in a recovery motion (the expert failed and
-the planner backed off before handing over); ``failed``: the trajectory ended without success in it."""
-OUTCOME_COMPLETED, OUTCOME_FAILED, OUTCOME_RECOVERY = range(3)
+from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS
 
 FSM_STATES: tuple[str, ...] = tuple(s.value for s in FsmState)
 RESET_TASKS: tuple[str, ...] = SUBTASKS
@@ -155,6 +151,12 @@ def record_feature(expert: str, key: str) -> dict[str, Any]:
     if key == OBS_PREV_MANOEUVRE:
         return _vec(MANOEUVRES[Expert(expert)])
     return RECORD_FEATURES[key]
+
+
+def with_packed_features(features: dict) -> dict:
+    """``features`` plus the specs of the record fields packed in ``observation.environment_state`` (as if stored apart)."""
+    packed = packed_keys(features)
+    return {**features, **{k: record_feature(e, k) for k, e in packed.items()}}
 
 
 def manoeuvre_feature(expert: str) -> dict[str, Any]:

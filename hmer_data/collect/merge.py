@@ -170,7 +170,7 @@ def _episodes(src: _Source, chunks_size: int, tasks: list[str]):
 def _shift_list_column(table, name: str, offset: int):
     import pyarrow as pa
 
-    from hmer_data.collect.columns import column_array
+    from hmer_data.dataset_io import column_array
 
     i = table.schema.get_field_index(name)
     field = table.schema.field(i)

@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 
 from hmer_data.collect.cards import read_provenance, write_docs
-from hmer_data.collect.columns import read_columns
 from hmer_data.collect.config import CollectError, ConfigError, RenderConfig
 from hmer_data.collect.features import (
     FPS,
@@ -31,6 +30,7 @@ from hmer_data.collect.features import (
     reset_options,
 )
 from hmer_data.collect.upstream import fast_embed, linear_features
+from hmer_data.dataset_io import read_columns
 from hmer_data.keys import ACTION, OBS_IMAGE_FRONT
 
 
@@ -162,7 +162,7 @@ def render(cfg: RenderConfig) -> Path:
     write_docs(tmp / "ds", "full_images", f"{prefix}_{cfg.name}", rprov)
     os.rename(tmp / "ds", dst)
     shutil.rmtree(tmp, ignore_errors=True)
-    from hmer_data.collect.verify import add_to_manifest
+    from hmer_data.collect.manifest import add_to_manifest
 
     add_to_manifest(cfg.run, dst)
     return dst

@@ -32,7 +32,6 @@ from hmer_data.collect.shards import (
 logger = logging.getLogger(__name__)
 
 RUN_FILE = "collect.json"
-PROVENANCE_FILE = "hmer_provenance.json"
 
 
 # -- the run folder -------------------------------------------------------------------------------------
@@ -391,7 +390,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     write_dataset_docs(cfg, summary, cfg.out / ".merge-tmp")
     install_merged(cfg.out)
     _write_json(cfg.out / RUN_FILE, {"status": "complete", "config": cfg.resolved(), "fingerprint": cfg.fingerprint(), "summary": summary})
-    from hmer_data.collect.verify import write_manifest
+    from hmer_data.collect.manifest import write_manifest
 
     write_manifest(cfg.out)  # what `hmer-collect verify` checks a copy against
     return summary

@@ -119,7 +119,7 @@ def restate_index_stats(root: Path) -> None:
 
     import numpy as np
 
-    from hmer_data.collect.columns import read_columns
+    from hmer_data.dataset_io import read_columns
 
     path = Path(root) / "meta" / "stats.json"
     stats = json.loads(path.read_text())

@@ -25,9 +25,7 @@ is a complete run to this command.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-MANIFEST = "SHA256SUMS"
-RECORD = "collect.json"
+from hmer_data.collect.manifest import MANIFEST, RECORD, dataset_dirs, manifest_files, read_manifest, sha256
+
 DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
@@ -75,67 +73,14 @@ class Check:
         return f"{'ok  ' if self.ok else 'FAIL'} {self.name}: {self.detail}"
 
 
-# -- the manifest -------------------------------------------------------------------------------------
-def dataset_dirs(run: Path) -> list[Path]:
-    """The run's dataset folders (each holds meta/info.json), in name order; the shards are not among them."""
-    return sorted(p for p in run.iterdir() if p.is_dir() and p.name != "shards" and (p / "meta" / "info.json").is_file())
-
-
-def _files(run: Path) -> list[str]:
-    out = [RECORD] if (run / RECORD).is_file() else []
-    for d in dataset_dirs(run):
-        out += sorted(str(p.relative_to(run)) for p in d.rglob("*") if p.is_file())
-    return out
-
-
-def sha256(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
-
-
-def write_manifest(run: Path) -> Path:
-    """Write ``RUN/SHA256SUMS`` (``sha256sum -c`` reads it) over ``collect.json`` and every dataset file; atomically."""
-    run = Path(run)
-    lines = [f"{sha256(run / rel)}  {rel}\n" for rel in _files(run)]
-    tmp = run / f".{MANIFEST}.tmp-{os.getpid()}"
-    tmp.write_text("".join(lines))
-    os.replace(tmp, run / MANIFEST)
-    return run / MANIFEST
-
-
-def add_to_manifest(run: Path, folder: Path) -> None:
-    """Add the files of a new dataset ``folder`` of ``run`` to its manifest, if it has one; the entries already there stay."""
-    run = Path(run)
-    if not (run / MANIFEST).is_file():
-        return
-    entries = read_manifest(run)
-    for p in sorted(Path(folder).rglob("*")):
-        if p.is_file():
-            rel = str(p.relative_to(run))
-            entries[rel] = sha256(p)
-    tmp = run / f".{MANIFEST}.tmp-{os.getpid()}"
-    tmp.write_text("".join(f"{d}  {rel}\n" for rel, d in entries.items()))
-    os.replace(tmp, run / MANIFEST)
-
-
-def read_manifest(run: Path) -> dict[str, str]:
-    entries = {}
-    for n, line in enumerate((run / MANIFEST).read_text().splitlines(), 1):
-        digest, sep, rel = line.partition("  ")
-        if not sep or len(digest) != 64:
-            raise ValueError(f"{run / MANIFEST} line {n} is not '<sha256>  <path>'")
-        entries[rel] = digest
-    return entries
+# -- the manifest: written by the collection, checked here ---------------------------------------------
 
 
 def check_checksums(run: Path) -> Check:
     if not (run / MANIFEST).is_file():
         return Check("checksums", False, f"no {MANIFEST} in {run} (hmer-collect manifest --run={run} writes one)")
     listed = read_manifest(run)
-    present = set(_files(run))
+    present = set(manifest_files(run))
     missing = sorted(set(listed) - present)
     extra = sorted(present - set(listed))
     bad = [rel for rel in sorted(set(listed) & present) if sha256(run / rel) != listed[rel]]
@@ -202,7 +147,7 @@ def _stats_of(x: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def check_stats(run: Path) -> Check:
-    from hmer_data.collect.columns import read_columns
+    from hmer_data.dataset_io import read_columns
 
     problems, n_checked = [], 0
     for d in dataset_dirs(run):
@@ -278,8 +223,8 @@ def check_images(run: Path) -> Check:
 
 
 def check_partition(run: Path) -> Check:
-    from hmer_data.collect.columns import read_columns
     from hmer_data.collect.features import FULL_INDEX, PHASES, RESET_TASK, SEED, TRAJECTORY_INDEX
+    from hmer_data.dataset_io import read_columns
     from hmer_data.keys import ACTION
 
     full = run / "full"
@@ -317,10 +262,10 @@ def check_partition(run: Path) -> Check:
 
 
 def check_resimulation(run: Path, episodes: int) -> Check:
-    from hmer_data.collect.columns import read_columns
     from hmer_data.collect.features import LOW_DIM_OBS, RESET_TASK, SEED
     from hmer_data.collect.recorder import make_env
     from hmer_data.collect.render import replay
+    from hmer_data.dataset_io import read_columns
     from hmer_data.keys import ACTION
 
     full = run / "full"

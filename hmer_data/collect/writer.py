@@ -41,8 +41,8 @@ from hmer_data.collect.features import (
 from hmer_data.collect.recorder import Trajectory
 from hmer_data.collect.upstream import fast_embed
 from hmer_data.keys import ACTION, EXPERTS, MANOEUVRE, MANOEUVRES, OBS_ENV_STATE, OBS_IMAGE_FRONT, Expert
-from hmer_data.planner.pipeline import ENV_STATE_KEYS, environment_state
 from hmer_data.progress import quiet_library_bars
+from hmer_data.records import ENV_STATE_KEYS, environment_state
 
 logger = logging.getLogger(__name__)
 

@@ -18,7 +18,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import tyro
 
     from hmer_data.dagger.loop import DaggerConfig, DaggerError, run_dagger
-    from hmer_data.train.data import BCDataError
+    from hmer_data.dataset_io import DatasetError
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
@@ -26,7 +26,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg = tyro.cli(DaggerConfig, args=args, prog=PROG)
         rows = run_dagger(cfg)
-    except (DaggerError, BCDataError, FileNotFoundError, FileExistsError) as e:
+    except (DaggerError, DatasetError, FileNotFoundError, FileExistsError) as e:
         print(f"{PROG}: error: {(str(e).strip() or type(e).__name__).splitlines()[0]}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

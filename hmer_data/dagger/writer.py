@@ -44,13 +44,14 @@ from hmer_data.collect.features import (
 )
 from hmer_data.collect.upstream import fast_embed
 from hmer_data.dagger.rollout import DaggerEpisode
+from hmer_data.dataset_io import PROVENANCE_FILE
 from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, MANOEUVRE, MANOEUVRES, OBS_ENV_STATE, Expert
-from hmer_data.planner.pipeline import ENV_STATE_KEYS, environment_state
+from hmer_data.records import ENV_STATE_KEYS, environment_state
 
 DAGGER_ROUND = "dagger_round"
 EXECUTED_BY = "executed_by"
 EXECUTED_ACTION = "executed_action"
-PROVENANCE_FILE = "hmer_provenance.json"
+
 # The FSM state whose expert a sub-task exercises (the fsm_state tag).
 FSM_STATE_OF = {"nav": "nav_to_pick", "transport": "nav_to_slot", "pick": "pick", "place": "place"}
 

@@ -202,7 +202,7 @@ def load_start(cfg: FinetuneConfig) -> dict[str, ExpertPolicy]:
 
 def dataset_stats(root: Path, expert: str) -> dict[str, Any]:
     """``ROOT/<expert>/meta/stats.json`` (or ``ROOT/meta/stats.json`` when ROOT is that dataset): what BC normalises by."""
-    from hmer_data.collect.columns import unpack_stats
+    from hmer_data.dataset_io import unpack_stats
 
     for path in (Path(root) / expert / "meta" / "stats.json", Path(root) / "meta" / "stats.json"):
         if path.is_file():

@@ -15,7 +15,7 @@ from lerobot.envs.configs import EnvConfig
 
 from hmer_data.keys import ACTION, ACTION_NAMES, OBS_ENV_STATE
 from hmer_data.lerobot.env import LEROBOT_TASKS, SPLITS, env_factory, env_key, input_keys
-from hmer_data.lerobot.quiet import quiet_video_backend_probe
+from hmer_data.quiet import quiet_video_backend_probe
 
 ENV_TYPE = "hmer"
 quiet_video_backend_probe()  # lerobot-train's dataset config probes for a video decoder after plugins load

@@ -44,11 +44,12 @@ from hmer_data.keys import (
     Expert,
     index,
 )
-from hmer_data.planner.pipeline import ENV_STATE_KEYS, RECORD_KEYS, environment_state, make_pipeline
+from hmer_data.planner.pipeline import make_pipeline
 from hmer_data.planner.runner import skill_obs
 from hmer_data.planner.skill import SkillStatus
 from hmer_data.policies.policy import FLAT, INPUTS
 from hmer_data.policies.skill import LearnedSkillConfig
+from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS, environment_state
 from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
 LEROBOT_TASKS = ("nav", "pick", "place", "full")

@@ -21,18 +21,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import tyro
 
-from hmer_data.collect.columns import column_array, unpack_record_fields
-from hmer_data.collect.features import RECOVERY
+from hmer_data.dataset_io import RECOVERY, column_array, decode_png, unpack_record_fields
 from hmer_data.keys import ACTION, MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.demonstrator import demonstrator_decision
-from hmer_data.planner.pipeline import RECORD_KEYS
 from hmer_data.progress import progress
+from hmer_data.records import RECORD_KEYS
 
 
 def check_expert(dataset: Path, expert: Expert) -> dict[str, float]:
     """Frames, non-recovery frames and how many of those ``demonstrator_decision`` reproduces (action and manoeuvre)."""
-    from hmer_data.train.data import decode_png
-
     files = sorted(dataset.glob("data/*/*.parquet"))
     if not files:
         raise FileNotFoundError(f"{dataset} holds no data files")

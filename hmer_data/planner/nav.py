@@ -36,7 +36,7 @@ from hmer_data.keys import (
     index,
 )
 from hmer_data.planner import motion
-from hmer_data.planner.skill import SkillStatus
+from hmer_data.planner.status import SkillStatus
 
 _V = index(STATE_NAMES, "v")
 _LOAD = index(STATE_NAMES, "load_kg")

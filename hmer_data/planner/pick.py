@@ -29,7 +29,7 @@ from hmer_data.envs.geometry import to_frame, wrap_angle
 from hmer_data.envs.layout import Pose2D
 from hmer_data.keys import OBS_PREV_MANOEUVRE, OBS_STATE, OBS_TARGET, PICK_MANOEUVRES, STATE_NAMES, TARGET_NAMES, index
 from hmer_data.planner import motion
-from hmer_data.planner.skill import SkillStatus
+from hmer_data.planner.status import SkillStatus
 
 _H = index(STATE_NAMES, "fork_height")
 _CLAMP = index(STATE_NAMES, "clamp")

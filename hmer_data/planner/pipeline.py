@@ -41,12 +41,8 @@ from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.envs.geometry import to_frame, wrap_angle
 from hmer_data.envs.layout import V0_LAYOUT, Pose2D, WarehouseLayout
 from hmer_data.keys import (
-    CLEARANCE_NAMES,
-    GOAL_NAMES,
     IMAGE_SHAPE,
-    LIDAR_BEAMS,
     LOCALISATION_POSE,
-    NAV_GOAL_NAMES,
     NAV_MANOEUVRES,
     OBS_CLEARANCE,
     OBS_GOAL,
@@ -62,54 +58,25 @@ from hmer_data.keys import (
     OBS_PREV_MANOEUVRE,
     OBS_STATE,
     OBS_TARGET,
-    OBSTACLE_NAMES,
     PATH_AHEAD_M,
     PATH_NAMES,
     PICK_MANOEUVRES,
-    PLACE_MEMORY_NAMES,
     POSE_ERROR_NAMES,
     STATE_NAMES,
-    TARGET_NAMES,
     Expert,
     index,
 )
 from hmer_data.planner import motion, nav, pick
 from hmer_data.planner.grid import OccupancyGrid, simplify
 
+# The record contract lives below the planner (the dataset readers need it without the planner); named here too.
+from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS, environment_state, split_environment_state, stored  # noqa: F401
+
 _V = index(STATE_NAMES, "v")
 _OMEGA = index(STATE_NAMES, "omega")
 _LOAD = index(STATE_NAMES, "load_kg")
 _VALID = index(POSE_ERROR_NAMES, "valid")
 _CLAMP = index(STATE_NAMES, "clamp")
-
-# Each expert's record: feature key -> shape. The phase datasets store exactly these keys, and the
-# learned experts read them (``policies.policy.INPUTS``).
-RECORD_KEYS: dict[Expert, dict[str, tuple[int, ...]]] = {
-    Expert.NAV: {
-        OBS_LIDAR: (LIDAR_BEAMS,),
-        OBS_LIDAR_DYNAMIC: (LIDAR_BEAMS,),
-        OBS_PATH: (len(PATH_NAMES),),
-        OBS_NAV_GOAL: (len(NAV_GOAL_NAMES),),
-        OBS_CLEARANCE: (len(CLEARANCE_NAMES),),
-        OBS_OBSTACLES: (len(OBSTACLE_NAMES),),
-        OBS_PREV_MANOEUVRE: (len(NAV_MANOEUVRES),),
-        OBS_GOAL: (len(GOAL_NAMES),),
-        OBS_STATE: (len(STATE_NAMES),),
-    },
-    Expert.PICK: {
-        OBS_IMAGE_FRONT: IMAGE_SHAPE,
-        OBS_TARGET: (len(TARGET_NAMES),),
-        OBS_PREV_MANOEUVRE: (len(PICK_MANOEUVRES),),
-        OBS_STATE: (len(STATE_NAMES),),
-    },
-    Expert.PLACE: {
-        OBS_POSE_ERROR: (len(POSE_ERROR_NAMES),),
-        OBS_POSE_ERROR_FILTERED: (len(POSE_ERROR_NAMES),),
-        OBS_STATE: (len(STATE_NAMES),),
-        OBS_PLACE_MEMORY: (len(PLACE_MEMORY_NAMES),),
-    },
-}
-
 
 class Pipeline(Protocol):
     expert: Expert
@@ -362,38 +329,3 @@ class PickPipeline:
 
 def make_pipeline(expert: Expert, env_cfg: EnvConfig) -> Pipeline:
     return {Expert.NAV: NavPipeline, Expert.PICK: PickPipeline, Expert.PLACE: PlacePipeline}[Expert(expert)](env_cfg)
-
-
-# LeRobot's policies read the ego state, the images and one flat vector of the environment's state
-# and ignore every other key; so that they see what the expert perceives, the rest of the record
-# (in this order) is stored concatenated as OBS_ENV_STATE, and only there: a phase dataset holds
-# these fields once, inside it, and our readers cut them apart (``split_environment_state``).
-# The previous manoeuvre is left out: it is a controller's own output fed back, and a LeRobot
-# policy predicts no manoeuvre to feed back (in our LeRobot env it would stay at its reset value).
-ENV_STATE_KEYS: dict[Expert, tuple[str, ...]] = {
-    e: tuple(k for k in keys if k not in (OBS_STATE, OBS_IMAGE_FRONT, OBS_PREV_MANOEUVRE)) for e, keys in RECORD_KEYS.items()
-}
-
-
-def environment_state(expert: Expert, record: dict[str, np.ndarray]) -> np.ndarray:
-    """The record's fields other than the ego state and the image, concatenated (``ENV_STATE_KEYS``), float32."""
-    return np.concatenate([np.asarray(record[k], dtype=np.float32).reshape(-1) for k in ENV_STATE_KEYS[Expert(expert)]])
-
-
-def split_environment_state(expert: Expert, env_state: np.ndarray) -> dict[str, np.ndarray]:
-    """The fields ``environment_state`` concatenates, cut apart again, bit for bit: ``[..., D]`` -> ``{key: [..., *shape]}``."""
-    es = np.asarray(env_state, dtype=np.float32)
-    out, start = {}, 0
-    for k in ENV_STATE_KEYS[Expert(expert)]:
-        shape = RECORD_KEYS[Expert(expert)][k]
-        n = int(np.prod(shape))
-        out[k] = es[..., start : start + n].reshape(*es.shape[:-1], *shape)
-        start += n
-    if start != es.shape[-1]:
-        raise ValueError(f"an environment state of the {Expert(expert).value} expert has {start} entries, got {es.shape[-1]}")
-    return out
-
-
-def stored(expert: Expert, record: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """A record as the phase dataset stores it (copies); the writers add its ``environment_state``."""
-    return {k: np.array(record[k], copy=True) for k in RECORD_KEYS[Expert(expert)]}

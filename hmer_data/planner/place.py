@@ -27,7 +27,7 @@ from hmer_data.keys import (
     index,
 )
 from hmer_data.planner import motion
-from hmer_data.planner.skill import SkillStatus
+from hmer_data.planner.status import SkillStatus
 
 _DX, _DY, _DYAW, _VALID = (index(POSE_ERROR_NAMES, n) for n in ("dx", "dy", "dyaw", "valid"))
 _V = index(STATE_NAMES, "v")

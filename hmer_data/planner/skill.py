@@ -14,22 +14,14 @@ the pipeline computes.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from hmer_data.envs.layout import Pose2D
 from hmer_data.keys import NO_MANOEUVRE, Expert
-
-
-@dataclass
-class SkillStatus:
-    """What a skill says about itself after ``act``: finished, failed (and why)."""
-
-    done: bool = False
-    failed: bool = False
-    reason: str = ""
+from hmer_data.planner.pipeline import make_pipeline
+from hmer_data.planner.status import SkillStatus  # noqa: F401  (part of the Skill interface; named here too)
 
 
 @runtime_checkable
@@ -53,8 +45,6 @@ class PipelineSkill(ABC):
     give_up_s: float = 60.0
 
     def __init__(self, expert: Expert, env_cfg, give_up_s: float | None = None):
-        from hmer_data.planner.pipeline import make_pipeline  # the pipeline imports the controllers' helpers
-
         self.expert, self.env_cfg = Expert(expert), env_cfg
         self.pipeline = make_pipeline(self.expert, env_cfg)
         self.dt = 1.0 / env_cfg.control_hz

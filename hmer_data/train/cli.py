@@ -18,15 +18,15 @@ PROG = "hmer-train-bc"
 def main(argv: Sequence[str] | None = None) -> int:
     import tyro
 
+    from hmer_data.dataset_io import DatasetError
     from hmer_data.train.bc import BCConfig, train
-    from hmer_data.train.data import BCDataError
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     args = list(sys.argv[1:] if argv is None else argv)
     try:
         cfg = tyro.cli(BCConfig, args=args, prog=PROG)
         s = train(cfg)
-    except (BCDataError, FileNotFoundError, FileExistsError) as e:
+    except (DatasetError, FileNotFoundError, FileExistsError) as e:
         print(f"{PROG}: error: {(str(e).strip() or type(e).__name__).splitlines()[0]}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

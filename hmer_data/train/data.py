@@ -23,18 +23,25 @@ import json
 import queue
 import threading
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import pyarrow as pa
 import torch
 
-from hmer_data.collect.columns import packed_keys, read_record_table, unpack_stats
-from hmer_data.collect.features import RECOVERY, TRAJECTORY_INDEX
+from hmer_data.dataset_io import (
+    RECOVERY,
+    TRAJECTORY_INDEX,
+    DatasetError,
+    check_dataset_contract,
+    decode_many,
+    decode_png,
+    packed_keys,
+    read_record_table,
+    unpack_stats,
+)
 from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, OBS_IMAGE_FRONT
 from hmer_data.policies.policy import FLAT, INPUTS, POLICY_KINDS, policy_config
 
@@ -42,7 +49,7 @@ DATASET_OF = {"nav": "nav", "pick": "pick", "place": "place", FLAT: "full"}
 RENDERED = "full_images"  # where `hmer-collect render` puts full with images by default
 
 
-class BCDataError(Exception):
+class BCDataError(DatasetError):
     """A dataset that cannot train the requested expert: reported as a one-line error."""
 
 
@@ -132,20 +139,6 @@ def _vectors(col: pa.ChunkedArray, dim: int) -> np.ndarray:
     return np.ascontiguousarray(flat.reshape(len(col), dim), dtype=np.float32)
 
 
-def decode_png(data: bytes) -> np.ndarray:
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise BCDataError("a stored image could not be decoded")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def decode_many(blobs: list[bytes] | np.ndarray, threads: int = 2) -> np.ndarray:
-    if len(blobs) == 0:
-        return np.zeros((0, 0, 0, 3), np.uint8)
-    with ThreadPoolExecutor(max(1, threads)) as pool:
-        return np.stack(list(pool.map(decode_png, blobs, chunksize=256)))
-
-
 @dataclass
 class BCData:
     """The frames one expert learns from, in dataset order."""
@@ -214,6 +207,7 @@ def load_bc_data(
         where = roots[0] if len(roots) == 1 else source
         info = info or json.loads((roots[0] / "meta" / "info.json").read_text())
         for r in roots:
+            check_dataset_contract(r)
             check_features(json.loads((r / "meta" / "info.json").read_text()), kind, r)
         files = [f for r in roots for f in sorted((r / "data").glob("*/*.parquet"))]
         if not files:

@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 
-from hmer_data.collect.columns import unpack_record_fields, with_packed_features
 from hmer_data.collect.features import (
     EXPERT_INDEX,
     FSM_STATE,
@@ -39,7 +38,9 @@ from hmer_data.collect.features import (
     SEGMENT_INDEX,
     SEGMENT_OUTCOME,
     SEGMENT_OUTCOMES,
+    with_packed_features,
 )
+from hmer_data.dataset_io import unpack_record_fields
 from hmer_data.keys import ACTION, ACTION_NAMES, EXPERTS, MANOEUVRE, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_STATE
 from hmer_data.viz.log import STATE_SERIES, TRAJECTORY_EVERY, EpisodeLogger, blueprint, log_static_scene
 
