@@ -23,6 +23,7 @@ LAYERS: dict[str, int] = {
     "seeds": 0,
     "progress": 0,
     "quiet": 0,
+    "tables": 0,
     "records": 0,
     "dataset_io": 0,
     "envs": 1,

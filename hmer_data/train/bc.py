@@ -27,7 +27,6 @@ state, the rows so far), from which ``--resume`` continues exactly as an uninter
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -45,6 +44,7 @@ from hmer_data.policies.bins import kmeans
 from hmer_data.policies.policy import POLICY_KINDS, ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
+from hmer_data.tables import append_csv, write_csv
 from hmer_data.train.augment import GAP_SHARE, OTHER_PREVIOUS_SHARE, SPEED_SHARE, with_other_gap, with_other_previous, with_other_speed
 from hmer_data.train.data import BCData, BCDataError, batches, load_bc_data
 
@@ -464,64 +464,58 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     bar = progress(cfg.epochs * steps_per_epoch, desc=f"bc {cfg.expert}", unit="batch", disable=not cfg.progress)
     bar.update((first - 1) * steps_per_epoch)
     t0 = time.perf_counter() - sum(r["epoch_s"] for r in rows)
-    with (out / "metrics.csv").open("w", newline="") as fh:
-        writer = None
-        if rows:
-            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-            fh.flush()
-        for epoch in range(first, cfg.epochs + 1):
-            for g in opt.param_groups:
-                g["lr"] = lr_at(cfg, epoch)
-            policy.train()
-            te = time.perf_counter()
-            tot_nll = tot_se = 0.0
-            n = 0
-            for b in batches(data, train_idx, cfg.batch_size, rng):
-                b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
-                loss, mse = bc_loss(policy, b, weights, manoeuvre_w, cfg.change_weight)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                m = len(b[ACTION])
-                tot_nll += float(loss.detach()) * m
-                tot_se += float(mse) * m
-                n += m
-                bar.update(1)
-            row: dict[str, Any] = {
+    metrics_csv = out / "metrics.csv"
+    if rows:  # a resumed run: its epochs so far, whole
+        write_csv(metrics_csv, rows)
+    else:
+        metrics_csv.unlink(missing_ok=True)
+    for epoch in range(first, cfg.epochs + 1):
+        for g in opt.param_groups:
+            g["lr"] = lr_at(cfg, epoch)
+        policy.train()
+        te = time.perf_counter()
+        tot_nll = tot_se = 0.0
+        n = 0
+        for b in batches(data, train_idx, cfg.batch_size, rng):
+            b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
+            loss, mse = bc_loss(policy, b, weights, manoeuvre_w, cfg.change_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            m = len(b[ACTION])
+            tot_nll += float(loss.detach()) * m
+            tot_se += float(mse) * m
+            n += m
+            bar.update(1)
+        row: dict[str, Any] = {
+            "epoch": epoch,
+            "train_nll": tot_nll / n,
+            "train_mse": tot_se / n,
+            "epoch_s": time.perf_counter() - te,
+            "samples_per_s": n / (time.perf_counter() - te),
+        }
+        row.update(evaluate(policy, data, val_idx, cfg.batch_size, device, const))
+        row["log_std_mean"] = float(policy.log_std.detach().mean())
+        append_csv(metrics_csv, row)
+        rows.append(row)
+        score = row.get("val_score", row["train_mse"])
+        if score < best:
+            best = score
+            policy.save(out / "best", prov | {"epoch": epoch, "metrics": row})
+        _save_state(
+            out,
+            {
                 "epoch": epoch,
-                "train_nll": tot_nll / n,
-                "train_mse": tot_se / n,
-                "epoch_s": time.perf_counter() - te,
-                "samples_per_s": n / (time.perf_counter() - te),
-            }
-            row.update(evaluate(policy, data, val_idx, cfg.batch_size, device, const))
-            row["log_std_mean"] = float(policy.log_std.detach().mean())
-            if writer is None:
-                writer = csv.DictWriter(fh, fieldnames=list(row))
-                writer.writeheader()
-            writer.writerow(row)
-            fh.flush()
-            rows.append(row)
-            score = row.get("val_score", row["train_mse"])
-            if score < best:
-                best = score
-                policy.save(out / "best", prov | {"epoch": epoch, "metrics": row})
-            _save_state(
-                out,
-                {
-                    "epoch": epoch,
-                    "policy": policy.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "rng": rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state(),
-                    "rows": rows,
-                    "best": best,
-                    "frames": (len(train_idx), len(val_idx)),
-                },
-            )
-            bar.set_postfix(nll=f"{row['train_nll']:.2f}", val_mse=f"{row.get('val_mse', float('nan')):.4f}")
+                "policy": policy.state_dict(),
+                "optimizer": opt.state_dict(),
+                "rng": rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "rows": rows,
+                "best": best,
+                "frames": (len(train_idx), len(val_idx)),
+            },
+        )
+        bar.set_postfix(nll=f"{row['train_nll']:.2f}", val_mse=f"{row.get('val_mse', float('nan')):.4f}")
     bar.close()
     policy.save(out / "last", prov | {"epoch": cfg.epochs, "metrics": rows[-1]})
     plot_curves(rows, out / "curves.png", f"BC {cfg.expert}: {len(train_idx)} train / {len(val_idx)} val frames")
