@@ -42,13 +42,13 @@ from hmer_data.dataset_io import (
 )
 from hmer_data.keys import (
     ACTION,
-    ACTION_NAMES,
-    CLEARANCE_NAMES,
+    ACTION_MEANING,
+    CLEARANCE_MEANING,
     EXPERTS,
-    GOAL_NAMES,
+    GOAL_MEANING,
     MANOEUVRE,
-    NAV_GOAL_NAMES,
-    NAV_MANOEUVRES,
+    NAV_GOAL_MEANING,
+    NAV_MANOEUVRE_MEANING,
     OBS_CLEARANCE,
     OBS_ENV_STATE,
     OBS_GOAL,
@@ -64,14 +64,14 @@ from hmer_data.keys import (
     OBS_PREV_MANOEUVRE,
     OBS_STATE,
     OBS_TARGET,
-    OBSTACLE_NAMES,
-    PATH_AHEAD_M,
-    PATH_NAMES,
-    PICK_MANOEUVRES,
-    PLACE_MEMORY_NAMES,
-    POSE_ERROR_NAMES,
+    OBSTACLE_MEANING,
+    PATH_MEANING,
+    PICK_MANOEUVRE_MEANING,
+    PLACE_MEMORY_MEANING,
+    POSE_ERROR_MEANING,
+    STATE_MEANING,
     STATE_NAMES,
-    TARGET_NAMES,
+    TARGET_MEANING,
 )
 
 LICENSE = "apache-2.0"
@@ -85,73 +85,19 @@ CITATION_BIBTEX = """@misc{chen_hmer_forklifts,
   note   = {IEEE journal manuscript}
 }"""
 
-# Units and meanings of the named indices of hmer_data.keys (the card's feature table).
+# Units and meanings of the named indices (the card's feature table): hmer_data.keys says them, once.
 NAME_UNITS: dict[str, dict[str, str]] = {
-    OBS_STATE: {
-        "v": "forward speed of the drive axle [m/s]",
-        "omega": "yaw rate [rad/s]",
-        "fork_height": "carriage height above its lowest position [m]",
-        "fork_velocity": "carriage vertical speed [m/s]",
-        "clamp": "clamp latched: 1.0, else 0.0",
-        "load_kg": "load on the forks from the lift cylinder force [kg]",
-    },
-    OBS_GOAL: {
-        "dx": "goal position in the body frame, forward [m]",
-        "dy": "goal position in the body frame, left [m]",
-        "distance": "polar distance to the goal [m]",
-        "bearing": "polar bearing of the goal, CCW from forward [rad]",
-        "sin_dyaw": "sine of the heading error to the goal heading",
-        "cos_dyaw": "cosine of the heading error to the goal heading",
-    },
-    OBS_POSE_ERROR: {
-        "dx": "carried load position minus slot position, slot frame [m]",
-        "dy": "as dx, lateral [m]",
-        "dz": "as dx, vertical [m]",
-        "droll": "load roll relative to the slot [rad]",
-        "dpitch": "load pitch relative to the slot [rad]",
-        "dyaw": "load yaw relative to the slot [rad]",
-        "valid": "1.0 while a load is on the forks, else 0.0 (and the rest zeros)",
-    },
-    OBS_PATH: {
-        "x_1": f"the planner's A* path point {PATH_AHEAD_M[0]} m from the drive axle (the goal if the path ends sooner), forward [m]",
-        "y_1": "as x_1, to the left [m]",
-        "x_2": f"the path point {PATH_AHEAD_M[1]} m away, forward [m]",
-        "y_2": "as x_2, to the left [m]",
-        "x_3": f"the path point {PATH_AHEAD_M[2]} m away, forward [m]",
-        "y_3": "as x_3, to the left [m]",
-        "valid": "1.0 while the planner has a path, else 0.0 (and the rest zeros)",
-    },
-    OBS_NAV_GOAL: {
-        "dx": "the planner's goal pose's drive axle, forward of the truck's drive axle [m]",
-        "dy": "as dx, to the left [m]",
-        "sin_dyaw": "sine of the heading error to the goal heading",
-        "cos_dyaw": "cosine of the heading error to the goal heading",
-    },
-    OBS_CLEARANCE: {
-        "here": "distance from the drive axle to the static map [m]",
-        "ahead": "the same 0.6 m ahead of the axle [m]",
-        "behind": "the same 0.6 m behind the axle [m]",
-    },
-    OBS_OBSTACLES: {
-        "ahead_m": "the nearest moving obstacle in the 2 m corridor ahead, from the front of the forks or load (12 m if none) [m]",
-        "sweep_m": "the nearest moving obstacle from the drive axle, in any direction (12 m if none) [m]",
-        "behind_m": "the nearest moving obstacle in the 2 m corridor behind, from the drive axle (12 m if none) [m]",
-    },
-    OBS_PLACE_MEMORY: {"retreat_m": "distance backed out since the clamp opened, 0 while it is closed [m]"},
-    OBS_TARGET: {
-        "along": "truck base minus its seated pose, along the perceived pallet axis (negative: short of it) [m]",
-        "lateral": "truck base offset from the pallet axis, to the axis' left [m]",
-        "dyaw": "truck heading minus the pallet axis [rad]",
-        "face_m": "LiDAR range to the load's face straight ahead (12 m if none) [m]",
-        "valid": "1.0 once the pallet has been measured, else 0.0 (and the rest zeros)",
-    },
-    ACTION: {
-        "v": "forward speed command, in [-1, 1] x v_max (2 m/s)",
-        "omega": "yaw-rate command, in [-1, 1] x omega_max (0.8 rad/s)",
-        "h_dot": "fork lift speed command, in [-1, 1] x h_dot_max (0.3 m/s); the experts use -1 (lower), 0 (hold), +1 (raise)",
-        "clamp": "> 0.5 latches (if seated), < -0.5 opens, between keeps the state; the pick and place experts command "
-        "it as a level, +1 closed and -1 open (the navigation expert leaves it at 0)",
-    },
+    OBS_STATE: STATE_MEANING,
+    OBS_GOAL: GOAL_MEANING,
+    OBS_POSE_ERROR: POSE_ERROR_MEANING,
+    OBS_POSE_ERROR_FILTERED: POSE_ERROR_MEANING,
+    OBS_PATH: PATH_MEANING,
+    OBS_NAV_GOAL: NAV_GOAL_MEANING,
+    OBS_CLEARANCE: CLEARANCE_MEANING,
+    OBS_OBSTACLES: OBSTACLE_MEANING,
+    OBS_PLACE_MEMORY: PLACE_MEMORY_MEANING,
+    OBS_TARGET: TARGET_MEANING,
+    ACTION: ACTION_MEANING,
     PRIV_BASE_POSE: {"x": "world x [m]", "y": "world y [m]", "yaw": "world heading [rad]"},
     PRIV_CARGO_POSE: {
         "x": "pallet world x [m]",
@@ -163,32 +109,12 @@ NAME_UNITS: dict[str, dict[str, str]] = {
         "qz": "",
     },
 }
-NAME_UNITS[OBS_POSE_ERROR_FILTERED] = NAME_UNITS[OBS_POSE_ERROR]
 # The manoeuvres' classes (nav's and pick's names differ, so one table serves both experts).
 NAME_UNITS[MANOEUVRE] = {
-    "drive": "nav: follow the path (pure pursuit)",
-    "turn_left": "nav: turn on the spot towards the path point, counter-clockwise",
-    "turn_right": "nav: as turn_left, clockwise",
-    "creep_forward": "nav: with too little room to turn, drive straight ahead until there is",
-    "creep_back": "nav: as creep_forward, straight back",
-    "align_left": "nav: at the goal position, turn to the goal heading counter-clockwise, creeping onto the goal",
-    "align_right": "nav: as align_left, clockwise",
-    "wait": "nav: a moving obstacle where the chosen motion would meet it, stand still until it has gone",
-    "search": "pick: the pallet not measured yet, turn on the spot",
-    "approach": "pick: drive the drive axle onto the pallet's axis, short of the standoff",
-    "back_up": "pick: too close to the pallet to converge, back to the standoff",
-    "turn": "pick: the axle on the axis, turn onto the axis on the spot",
-    "insert": "pick: drive the tines in, steering onto the axis",
-    "seat": "pick: at the face, creep until the load is seated, the clamp closed",
-    "lift": "pick: latched, lift to the carry height, then hold",
+    **{n: f"nav: {t}" for n, t in NAV_MANOEUVRE_MEANING.items()},
+    **{n: f"pick: {t}" for n, t in PICK_MANOEUVRE_MEANING.items()},
 }
 NAME_UNITS[OBS_PREV_MANOEUVRE] = NAME_UNITS[MANOEUVRE]
-assert tuple(NAME_UNITS[OBS_STATE]) == STATE_NAMES and tuple(NAME_UNITS[OBS_GOAL]) == GOAL_NAMES
-assert tuple(NAME_UNITS[OBS_PATH]) == PATH_NAMES and tuple(NAME_UNITS[OBS_NAV_GOAL]) == NAV_GOAL_NAMES
-assert tuple(NAME_UNITS[OBS_CLEARANCE]) == CLEARANCE_NAMES and tuple(NAME_UNITS[OBS_TARGET]) == TARGET_NAMES
-assert tuple(NAME_UNITS[OBS_PLACE_MEMORY]) == PLACE_MEMORY_NAMES and tuple(NAME_UNITS[OBS_OBSTACLES]) == OBSTACLE_NAMES
-assert tuple(NAME_UNITS[MANOEUVRE]) == NAV_MANOEUVRES + PICK_MANOEUVRES
-assert tuple(NAME_UNITS[OBS_POSE_ERROR]) == POSE_ERROR_NAMES and tuple(NAME_UNITS[ACTION]) == ACTION_NAMES
 assert tuple(NAME_UNITS[PRIV_BASE_POSE]) == BASE_POSE_NAMES and tuple(NAME_UNITS[PRIV_CARGO_POSE]) == CARGO_POSE_NAMES
 
 FEATURE_DOCS = {
