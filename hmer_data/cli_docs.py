@@ -36,7 +36,7 @@ class Command:
     """One command line: what is typed, and the config dataclass its ``main()`` parses."""
 
     name: str
-    """As typed, e.g. ``hmer-collect render`` or ``python -m hmer_data.eval.subtasks``."""
+    """As typed, e.g. ``hmer-collect render`` or ``hmer-eval subtasks``."""
     module: str
     """The module holding the config dataclass."""
     config: str
@@ -85,6 +85,13 @@ COMMANDS: tuple[Command, ...] = (
         "write a run's SHA256SUMS (runs collected before it was written)",
     ),
     Command("hmer-collect push", "hmer_data.collect.config", "PushConfig", "hmer_data.collect.cli", "upload a run's datasets to the Hub"),
+    Command(
+        "hmer-collect contract",
+        "hmer_data.planner.contract",
+        "ContractConfig",
+        "hmer_data.planner.contract",
+        "replay a run's phase datasets through `demonstrator_action`",
+    ),
     Command("hmer-train-bc", "hmer_data.train.bc", "BCConfig", "hmer_data.train.cli", "behavioural cloning of one expert"),
     Command(
         "hmer-dagger",
@@ -93,46 +100,39 @@ COMMANDS: tuple[Command, ...] = (
         "hmer_data.dagger.cli",
         "DAgger rounds: the learners act, the demonstrator labels, BC retrains",
     ),
-    Command("hmer-finetune", "hmer_data.finetune.run", "FinetuneConfig", "hmer_data.finetune.cli", "PPO on the experts (HMER, HRL)"),
-    Command("hmer-eval", "hmer_data.eval.cli", "EvalConfig", "hmer_data.eval.cli", "methods on seeded scenarios: Table II"),
-    Command("hmer-viz", "hmer_data.viz.cli", "VizConfig", "hmer_data.viz.cli", "replay a dataset episode in Rerun"),
     Command(
-        "python -m hmer_data.eval.subtasks",
+        "hmer-dagger curve",
+        "hmer_data.dagger.curve",
+        "CurveConfig",
+        "hmer_data.dagger.curve",
+        "every DAgger round of one or more runs on more seeds; a selection on tuning seeds",
+    ),
+    Command("hmer-finetune", "hmer_data.finetune.run", "FinetuneConfig", "hmer_data.finetune.cli", "PPO on the experts (HMER, HRL)"),
+    Command(
+        "hmer-finetune compare",
+        "hmer_data.finetune.compare",
+        "CompareConfig",
+        "hmer_data.finetune.compare",
+        "several hmer-finetune runs' curves on one figure",
+    ),
+    Command("hmer-eval", "hmer_data.eval.cli", "EvalConfig", "hmer_data.eval.cli", "methods on seeded scenarios: Table II"),
+    Command(
+        "hmer-eval subtasks",
         "hmer_data.eval.subtasks",
         "SubtaskConfig",
         "hmer_data.eval.subtasks",
         "each expert alone on its sub-task resets",
     ),
     Command(
-        "python -m hmer_data.eval.pair",
+        "hmer-eval pair",
         "hmer_data.eval.pair",
         "PairConfig",
         "hmer_data.eval.pair",
         "two evaluations of the same scenarios, paired (exact McNemar)",
     ),
+    Command("hmer-viz", "hmer_data.viz.cli", "VizConfig", "hmer_data.viz.cli", "replay a dataset episode in Rerun"),
     Command(
-        "python -m hmer_data.dagger.curve",
-        "hmer_data.dagger.curve",
-        "CurveConfig",
-        "hmer_data.dagger.curve",
-        "every DAgger round of one or more runs on more seeds; a selection on tuning seeds",
-    ),
-    Command(
-        "python -m hmer_data.finetune.compare",
-        "hmer_data.finetune.compare",
-        "CompareConfig",
-        "hmer_data.finetune.compare",
-        "several hmer-finetune runs' curves on one figure",
-    ),
-    Command(
-        "python -m hmer_data.planner.contract",
-        "hmer_data.planner.contract",
-        "ContractConfig",
-        "hmer_data.planner.contract",
-        "replay a run's phase datasets through `demonstrator_action`",
-    ),
-    Command(
-        "python -m hmer_data.viz.snapshot",
+        "hmer-viz snapshot",
         "hmer_data.viz.snapshot",
         "SnapshotConfig",
         "hmer_data.viz.snapshot",
@@ -141,8 +141,23 @@ COMMANDS: tuple[Command, ...] = (
     Command("python -m hmer_data.cli_docs", "hmer_data.cli_docs", "CliDocsConfig", "hmer_data.cli_docs", "write or check this reference"),
 )
 BY_NAME = {c.name: c for c in COMMANDS}
-SUBCOMMANDS = {"hmer-collect": ("render", "env-state", "verify", "manifest", "push")}
-"""First arguments that select another parser (``hmer_data.collect.cli.main``); ``run`` is the collection itself."""
+SUBCOMMANDS = {
+    "hmer-collect": ("render", "env-state", "verify", "manifest", "push", "contract"),
+    "hmer-eval": ("subtasks", "pair"),
+    "hmer-dagger": ("curve",),
+    "hmer-finetune": ("compare",),
+    "hmer-viz": ("snapshot",),
+}
+"""First arguments that select another parser (each command's ``main``); ``hmer-collect run`` is the collection itself."""
+MODULE_COMMANDS = {
+    "python -m hmer_data.eval.subtasks": "hmer-eval subtasks",
+    "python -m hmer_data.eval.pair": "hmer-eval pair",
+    "python -m hmer_data.dagger.curve": "hmer-dagger curve",
+    "python -m hmer_data.finetune.compare": "hmer-finetune compare",
+    "python -m hmer_data.planner.contract": "hmer-collect contract",
+    "python -m hmer_data.viz.snapshot": "hmer-viz snapshot",
+}
+"""The older ``python -m`` form of each sub-command, still served (the docs' recorded commands use it)."""
 
 
 class CommandError(ValueError):
@@ -211,10 +226,11 @@ def _resolve(argv: Sequence[str]) -> tuple[Command, list[str]]:
         if len(rest) < 2 or rest[0] != "-m":
             raise CommandError(f"not a project command: {shlex.join(argv)}")
         prog, rest = f"python -m {rest[1]}", rest[2:]
+        prog = MODULE_COMMANDS.get(prog, prog)
     if prog in SUBCOMMANDS:
         if rest and rest[0] in SUBCOMMANDS[prog]:
             prog, rest = f"{prog} {rest[0]}", rest[1:]
-        elif rest and rest[0] == "run":
+        elif prog == "hmer-collect" and rest and rest[0] == "run":
             rest = rest[1:]
     if prog not in BY_NAME:
         raise CommandError(f"not a project command: {prog}")

@@ -18,13 +18,13 @@ from __future__ import annotations
 import logging
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tyro
-
 from hmer_data.collect.config import CollectConfig
 from hmer_data.collect.run import collect
+from hmer_data.command_line import parse, run_command
 from hmer_data.envs.pictures import render_pictures
 from hmer_data.eval.cli import EvalConfig
 from hmer_data.eval.cli import run as run_eval
@@ -132,14 +132,12 @@ def write_report(run_dir: Path, bc: dict[str, dict], rrd: Path, pretrained: Path
     return path
 
 
-def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        run(tyro.cli(DemoConfig))
-    except (ValueError, FileExistsError) as e:
-        print(f"hmer-demo: error: {e}", file=sys.stderr)
-        sys.exit(2)
+PROG = "hmer-demo"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_command(PROG, argv, lambda args: run(parse(DemoConfig, args, PROG)), log_level=logging.INFO)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,4 +1,4 @@
-"""Worker pools behind one small interface: in this process, spawned processes, or Ray actors.
+"""Collection's shard workers behind one small interface: in this process, or on ``hmer_data.pool``'s processes or Ray actors.
 
 A pool takes messages for one worker (``simulate spec``, ``write plan``, ``drop index``), which each
 worker handles in the order sent, and yields events: ``("trajectory", w, outcome)``,
@@ -12,8 +12,8 @@ import queue
 from pathlib import Path
 from typing import Any
 
+from hmer_data import pool
 from hmer_data.collect.worker import ShardWorker, process_main
-from hmer_data.envs.vector import SINGLE_THREAD_ENV, single_thread_children
 
 Event = tuple[str, int, Any]
 
@@ -58,98 +58,40 @@ class InProcessPool:
         self.worker.close()
 
 
-class ProcessPool:
-    """``size`` spawned processes, one inbox each and one shared outbox."""
+class ProcessPool(pool.ProcessPool):
+    """``size`` spawned processes serving shard messages (``worker.process_main``)."""
 
     def __init__(self, out: Path, settings: dict[str, Any], size: int):
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        self.size = size
+        super().__init__(process_main, (str(out), settings), size, {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
         self.reports_trajectories = True
-        self.outbox = ctx.Queue()
-        self.inboxes = [ctx.Queue() for _ in range(size)]
-        self.procs = []
-        with single_thread_children({"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}):
-            for w in range(size):
-                p = ctx.Process(target=process_main, args=(w, str(out), settings, self.inboxes[w], self.outbox), daemon=True)
-                p.start()
-                self.procs.append(p)
-
-    def send(self, w: int, msg: tuple) -> None:
-        self.inboxes[w].put(msg)
-
-    def recv(self, timeout: float) -> Event | None:
-        try:
-            return self.outbox.get(timeout=timeout)
-        except queue.Empty:
-            for w, p in enumerate(self.procs):
-                if not p.is_alive() and p.exitcode not in (0, None):
-                    return ("error", w, f"worker {w} died (exit code {p.exitcode})")
-            return None
-
-    def close(self) -> None:
-        for q in self.inboxes:
-            q.put(("stop",))
-        # Every needed shard is committed (or the run failed): a worker still simulating a block
-        # ahead of the last needed one holds nothing that will be written.
-        for p in self.procs:
-            p.join(timeout=2)
-            if p.is_alive():
-                p.kill()
-                p.join(timeout=5)
 
 
 class RayPool:
-    """``size`` Ray actors; results arrive as their calls finish (per actor in submission order)."""
+    """``size`` Ray actors of ``ShardWorker``; results arrive as their calls finish (per actor in submission order)."""
 
     def __init__(self, out: Path, settings: dict[str, Any], size: int):
-        try:
-            import ray
-        except ImportError:
-            raise ImportError("--backend=ray needs Ray: pip install 'hmer-data[ray]'") from None
-        self.ray = ray
-        self.started_ray = not ray.is_initialized()
-        if self.started_ray:
-            ray.init(
-                address=os.environ.get("RAY_ADDRESS") or None,
-                runtime_env={"env_vars": {**SINGLE_THREAD_ENV, "MUJOCO_GL": "egl"}},
-                log_to_driver=False,
-            )
-        actor = ray.remote(num_cpus=1)(ShardWorker)
+        self.actors = pool.RayPool(ShardWorker, (str(out), settings), size)
         self.size = size
         self.reports_trajectories = False  # outcomes arrive with each shard's summary
-        self.actors = [actor.remote(str(out), settings) for _ in range(size)]
-        self.pending: dict[Any, tuple[str, int]] = {}
 
     def send(self, w: int, msg: tuple) -> None:
-        a = self.actors[w]
         kind = msg[0]
         if kind == "simulate":
-            self.pending[a.simulate.remote(msg[1])] = ("summary", w)
+            self.actors.call(w, "simulate", msg[1], tag="summary")
         elif kind == "write":
-            self.pending[a.write.remote(msg[1])] = ("committed", w)
+            self.actors.call(w, "write", msg[1], tag="committed")
         elif kind == "drop":
-            a.drop.remote(msg[1])
+            self.actors.tell(w, "drop", msg[1])
 
     def recv(self, timeout: float) -> Event | None:
-        if not self.pending:
-            return None
-        ready, _ = self.ray.wait(list(self.pending), num_returns=1, timeout=timeout)
-        if not ready:
-            return None
-        ref = ready[0]
-        kind, w = self.pending.pop(ref)
-        try:
-            return (kind, w, self.ray.get(ref))
-        except Exception as e:  # a task error: report it like a process worker's
-            return ("error", w, f"{type(e).__name__}: {e}")
+        ev = self.actors.recv(timeout)
+        if ev is not None and ev[0] == "error":  # a task error: report it like a process worker's
+            e = ev[2]
+            return ("error", ev[1], f"{type(e).__name__}: {e}")
+        return ev
 
     def close(self) -> None:
-        for a in self.actors:
-            self.ray.kill(a)
-        if self.started_ray:
-            self.ray.shutdown()
+        self.actors.close()
 
 
 def make_pool(backend: str, out: Path, settings: dict[str, Any], workers: int):

@@ -1,7 +1,9 @@
 """The learning curve of finished hmer-dagger runs on evaluation seeds: every round's experts on their sub-tasks.
 
-    python -m hmer_data.dagger.curve --runs DAGGER_DIR [DAGGER_DIR ...] --episodes 100 --out DIR \
-        [--baseline-checkpoints BC_DIR]
+    hmer-dagger curve --runs DAGGER_DIR [DAGGER_DIR ...] --episodes 100 --out DIR \
+        [--baseline-checkpoints BC_DIR] [--backend local|ray]
+
+(``python -m hmer_data.dagger.curve`` runs the same command.)
 
 ``hmer-dagger`` draws its curve on tuning seeds while it runs (that is what a run may look at); this
 is the report afterwards, on the evaluation seeds, as ``hmer-eval`` and ``eval.subtasks`` use them.
@@ -23,11 +25,13 @@ import csv
 import json
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any, Literal
 
+from hmer_data.command_line import parse, run_command
 from hmer_data.dagger.loop import (
     EXPERT_TASKS,
     SELECTED,
@@ -38,8 +42,10 @@ from hmer_data.dagger.loop import (
     curve_rows,
     plot_curve,
     round_dir,
+    saved_experts,
     write_selected,
 )
+from hmer_data.pool import check_backend
 
 
 @dataclass
@@ -56,7 +62,14 @@ class CurveConfig:
     baseline_checkpoints: Path | None = None
     """Experts drawn as dashed lines (e.g. BC on the whole collection), on the same seeds."""
     workers: int = max(1, min(2, os.cpu_count() or 1))
+    """Processes (or Ray actors) running episodes in parallel."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the workers run: ``local`` spawns processes here; ``ray`` runs them as Ray actors on the cluster at RAY_ADDRESS
+    (``local``: a private instance; unset: a running local cluster, else a new one), as hmer-collect does."""
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        check_backend(self.backend)
 
 
 def _run_experts(run: Path) -> tuple[tuple[str, ...], dict[str, Any]]:
@@ -88,7 +101,7 @@ def evaluate(cfg: CurveConfig) -> list[dict[str, Any]]:
             doc = json.loads(path.read_text())
             if doc["seeds"] == seeds and tuple(doc["tasks"]) == tasks:
                 return doc
-        results = run("bc", seeds, str(ckpt), cfg.workers, tasks, cfg.progress)
+        results = run("bc", seeds, str(ckpt), cfg.workers, tasks, cfg.progress, cfg.backend)
         doc = {"checkpoints": str(ckpt), "seeds": seeds, "tasks": list(tasks), "summary": summarise(results), "episodes": results}
         path.parent.mkdir(parents=True, exist_ok=True)
         _write_json(path, doc)
@@ -122,25 +135,26 @@ def evaluate(cfg: CurveConfig) -> list[dict[str, Any]]:
         w.writerows(rows)
     plot_curve(rows, baseline, cfg.out / "curve.png", split=cfg.split)
     if cfg.split == "tuning":
-        for e in ("nav", "pick", "place"):
+        for e in saved_experts(round_dir(cfg.runs[0], 0)):
             sources.setdefault(e, (cfg.runs[0], 0))
         write_selected(cfg.out / SELECTED, sources, f"success on {cfg.episodes} tuning seeds per sub-task")
     return rows
 
 
-def main() -> None:
-    import tyro
+PROG = "hmer-dagger curve"
 
-    try:
-        cfg = tyro.cli(CurveConfig)
-        rows = evaluate(cfg)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"hmer_data.dagger.curve: error: {str(e).splitlines()[0]}", file=sys.stderr)
-        sys.exit(2)
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_command(PROG, argv, _run)
+
+
+def _run(args: list[str]) -> None:
+    cfg = parse(CurveConfig, args, PROG)
+    rows = evaluate(cfg)
     for r in rows:
         print(f"{r['run']} round {r['round']} {r['task']}: {r['success_rate']:.0%} of {r['episodes']}")
     print(f"curve in {cfg.out}/curve.csv and curve.png")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

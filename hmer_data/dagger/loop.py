@@ -28,7 +28,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import multiprocessing as mp
 import os
 import shutil
 from dataclasses import asdict, dataclass
@@ -37,9 +36,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from hmer_data.pool import check_backend, map_jobs
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
 
+EXPERTS = ("nav", "pick", "place")
 EXPERT_TASKS = {"nav": ("nav", "transport"), "pick": ("pick",), "place": ("place",)}
 SEED_BASE = 500_000  # rollout seeds: collection range, far above any demonstration's seed
 STATE_FILE = "dagger.json"
@@ -97,6 +98,10 @@ class DaggerConfig:
     """Experts to draw beside the curve (e.g. BC on the whole collection), evaluated on the same seeds."""
     seed: int = 0
     workers: int = max(1, min(2, os.cpu_count() or 1))
+    """Processes (or Ray actors) running the rollouts and evaluations in parallel."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the workers run: ``local`` spawns processes here; ``ray`` runs them as Ray actors on the cluster at RAY_ADDRESS
+    (``local``: a private instance; unset: a running local cluster, else a new one), as hmer-collect does. BC trains here."""
     threads: int = 1
     """Torch threads of BC (one: see hmer-train-bc)."""
     device: str = "auto"
@@ -116,14 +121,23 @@ class DaggerConfig:
             raise DaggerError("--rounds, --episodes-per-round, --epochs, --eval-episodes and --workers must be positive")
         if not 0.0 <= self.beta <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
             raise DaggerError("--beta and --beta-decay must lie in [0, 1]")
+        try:
+            check_backend(self.backend)
+        except ValueError as e:
+            raise DaggerError(str(e)) from None
         from hmer_data.policies.skill import policy_dir
 
+        # Only the experts this run acts with: a placer can be improved before a navigator is trained.
         for c in [self.checkpoints] + ([self.baseline_checkpoints] if self.baseline_checkpoints else []):
-            for kind in ("nav", "pick", "place"):
+            for kind in self.acting_experts():
                 try:
                     policy_dir(c, kind)
                 except FileNotFoundError as e:
                     raise DaggerError(str(e)) from None
+
+    def acting_experts(self) -> tuple[str, ...]:
+        """The experts the rollouts and evaluations load: the improved ones alone on their sub-tasks, all three on the full task."""
+        return EXPERTS if self.tasks == "full" else tuple(e for e in EXPERTS if e in self.experts)
 
     def beta_of(self, k: int) -> float:
         return beta_of_round(self.beta, self.beta_decay, k)
@@ -163,10 +177,24 @@ def _file_hash(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
+def saved_experts(ckpt: Path) -> tuple[str, ...]:
+    """The experts with a saved policy in ``ckpt``."""
+    from hmer_data.policies.skill import policy_dir
+
+    def saved(kind: str) -> bool:
+        try:
+            policy_dir(ckpt, kind)
+        except FileNotFoundError:
+            return False
+        return True
+
+    return tuple(k for k in EXPERTS if saved(k))
+
+
 def checkpoint_hashes(ckpt: Path) -> dict[str, str]:
     from hmer_data.policies.skill import policy_dir
 
-    return {k: _file_hash(policy_dir(ckpt, k) / "model.safetensors") for k in ("nav", "pick", "place")}
+    return {k: _file_hash(policy_dir(ckpt, k) / "model.safetensors") for k in saved_experts(ckpt)}
 
 
 def dataset_fingerprints(datasets: tuple[Path, ...]) -> list[dict[str, Any]]:
@@ -191,21 +219,32 @@ def _copy_policy(src_ckpt: Path, kind: str, dst: Path) -> None:
 _w: dict[str, Any] = {}
 
 
-def _init(checkpoints: str, experts: tuple[str, ...] = ()) -> None:
+def _init(checkpoints: str, experts: tuple[str, ...] = (), full: bool = True) -> None:
+    """A rollout worker: the env, the learned skills (all three with ``full``, else ``experts`` alone) and the planners."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     import gymnasium as gym
     import torch
 
     import hmer_data.envs  # noqa: F401
     from hmer_data.eval.methods import make_planner
+    from hmer_data.keys import Expert
     from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
-    from hmer_data.policies.skill import learned_skills
+    from hmer_data.policies.skill import LearnedSkill, learned_skills, load_policy
 
     torch.set_num_threads(1)
     env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
-    skills = learned_skills(checkpoints, env.unwrapped.cfg)
-    hbc = SemanticTaskPlanner(skills, env.unwrapped.cfg, PlannerConfig(mode="fsm"))  # hmer-eval's hbc, on these skills
-    _w.update(env=env, skills=skills, handover=make_planner("rule-based-fsm", env.unwrapped.cfg), hbc=hbc, experts=experts)
+    cfg = env.unwrapped.cfg
+    if full:
+        skills = learned_skills(checkpoints, cfg)
+        hbc = SemanticTaskPlanner(skills, cfg, PlannerConfig(mode="fsm"))  # hmer-eval's hbc, on these skills
+    else:
+        skills = {Expert(e): LearnedSkill(Expert(e), load_policy(checkpoints, e), cfg) for e in experts}  # type: ignore[arg-type]
+        hbc = None
+    _w.update(env=env, skills=skills, handover=make_planner("rule-based-fsm", cfg), hbc=hbc, experts=experts)
+
+
+def _close() -> None:
+    _w.pop("env").close()
 
 
 def _episode(job: tuple[str, int, float, int, int]) -> list:
@@ -227,19 +266,10 @@ def rollouts(cfg: DaggerConfig, ckpt: Path, k: int) -> list:
     jobs = cfg.rollout_jobs(k)
     bar = progress(len(jobs), desc=f"dagger round {k}", unit="ep", disable=not cfg.progress)
     out: list = []
-    if cfg.workers <= 1:
-        _init(str(ckpt), cfg.experts)
-        try:
-            for j in jobs:
-                out += _episode(j)
-                bar.update(1)
-        finally:
-            _w.pop("env").close()
-    else:
-        with mp.get_context("spawn").Pool(cfg.workers, initializer=_init, initargs=(str(ckpt), cfg.experts)) as pool:
-            for eps in pool.imap(_episode, jobs):
-                out += eps
-                bar.update(1)
+    init_args = (str(ckpt), cfg.experts, cfg.tasks == "full")
+    for eps in map_jobs(_init, init_args, _episode, jobs, cfg.workers, cfg.backend, ordered=True, teardown=_close):
+        out += eps
+        bar.update(1)
     bar.close()
     return out
 
@@ -253,7 +283,7 @@ def evaluate_round(cfg: DaggerConfig, ckpt: Path) -> dict[str, Any]:
     from hmer_data.eval.subtasks import run, summarise
     from hmer_data.seeds import tuning_seeds
 
-    results = run("bc", tuning_seeds(cfg.eval_episodes), str(ckpt), cfg.workers, _eval_tasks(cfg), cfg.progress)
+    results = run("bc", tuning_seeds(cfg.eval_episodes), str(ckpt), cfg.workers, _eval_tasks(cfg), cfg.progress, cfg.backend)
     return {"summary": summarise(results), "episodes": results}
 
 
@@ -282,10 +312,11 @@ def _train_round(cfg: DaggerConfig, k: int, prev: Path, prov: dict[str, Any]) ->
     from hmer_data.train.bc import RESUME_FILE, BCConfig, train
 
     rd = round_dir(cfg.out, k)
-    for e in ("nav", "pick", "place"):
+    for e in EXPERTS:
         dst = rd / e
         if e not in cfg.experts:
-            _copy_policy(prev, e, dst)
+            if e in saved_experts(prev):
+                _copy_policy(prev, e, dst)
             continue
         if (dst / "summary.json").is_file():
             continue
@@ -395,7 +426,7 @@ def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
         diff = changed_settings(
             before,
             cfg,
-            ("rounds", "resume", "force", "progress", "workers", "threads", "device"),
+            ("rounds", "resume", "force", "progress", "workers", "backend", "threads", "device"),
             predates={"other_previous_share": 0.0, "change_weight": 1.0, "speed_share": 0.0, "gap_share": 0.0},
         )
         if diff:
@@ -407,7 +438,7 @@ def run_dagger(cfg: DaggerConfig) -> list[dict[str, Any]]:
     _write_json(state_file, {"config": asdict(cfg), "provenance": provenance(prov)})
 
     r0 = round_dir(out, 0)
-    for e in ("nav", "pick", "place"):
+    for e in saved_experts(cfg.checkpoints):
         _copy_policy(cfg.checkpoints, e, r0 / e)
     baseline = None
     if cfg.baseline_checkpoints is not None:
@@ -476,7 +507,7 @@ def select_rounds(cfg: DaggerConfig, rows: list[dict[str, Any]]) -> dict[str, in
     come from round 0; ``selected.json`` names every expert's round.
     """
     chosen = best_rounds(rows, cfg.experts)
-    sources = {e: (cfg.out, chosen.get(e, 0)) for e in ("nav", "pick", "place")}
+    sources = {e: (cfg.out, chosen.get(e, 0)) for e in saved_experts(round_dir(cfg.out, 0))}
     write_selected(cfg.out / SELECTED, sources, f"success on {cfg.eval_episodes} tuning seeds per sub-task")
     return chosen
 

@@ -35,8 +35,7 @@ import multiprocessing as mp
 import os
 import pickle
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -44,12 +43,9 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space, create_shared_memory, read_from_shared_memory
 
-__all__ = ["SINGLE_THREAD_ENV", "SharedMemoryVectorEnv", "single_thread_children"]
+from hmer_data.pool import SINGLE_THREAD_ENV, single_thread_children
 
-SINGLE_THREAD_ENV = {"LP_NUM_THREADS": "0", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-"""Environment of a child process that should use one core: llvmpipe (the software renderer) and the
-BLAS libraries otherwise start a thread per CPU in every process (``LP_NUM_THREADS=0``: llvmpipe
-rasterizes in the calling thread, as ``hmer_data`` sets by default)."""
+__all__ = ["SINGLE_THREAD_ENV", "SharedMemoryVectorEnv", "single_thread_children"]
 
 # Control block: one int64 row per sub-environment. A request is one word, ``_REQ`` = number x
 # ``_N_CMDS`` + command, so that a worker never reads a command and a number from two requests.
@@ -64,22 +60,6 @@ _OK, _OK_PIPE, _FAILED = range(3)  # _OK_PIPE: the result (or the step's info) f
 _BLOCK_POLL_S = 0.005
 """While blocked, waiters re-check the flag this often: a wake-up lost between the flag and the
 semaphore costs at most this, never a hang, and a dead peer is noticed within it."""
-
-
-@contextmanager
-def single_thread_children(extra: dict[str, str] | None = None) -> Iterator[None]:
-    """Set :data:`SINGLE_THREAD_ENV` (and ``extra``) while children are spawned; they inherit it."""
-    env = {**SINGLE_THREAD_ENV, **(extra or {})}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        yield
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def _usable_cpus() -> int:

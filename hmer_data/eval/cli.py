@@ -1,4 +1,11 @@
-"""``hmer-eval``: methods x seeded scenarios -> metrics.json, table.md, placement CDF, config."""
+"""``hmer-eval``: methods x seeded scenarios -> metrics.json, table.md, placement CDF, config.
+
+    hmer-eval --method hbc --checkpoints BC_DIR --episodes 500 [--workers W] [--backend local|ray] --out DIR
+    hmer-eval subtasks --checkpoints BC_DIR --episodes 50 --out DIR    # each expert alone on its sub-task resets
+    hmer-eval pair A B                                                 # two evaluations of the same scenarios, paired
+
+Bad input gets a one-line error and exit status 2.
+"""
 
 from __future__ import annotations
 
@@ -6,14 +13,17 @@ import json
 import logging
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
+from hmer_data.command_line import parse, run_command, sub_command
 from hmer_data.eval import evaluate, report
 from hmer_data.eval.methods import AVAILABLE, LEARNED
+from hmer_data.pool import check_backend
 from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
@@ -22,7 +32,11 @@ logger = logging.getLogger("hmer-eval")
 
 @dataclass
 class EvalConfig:
-    """Evaluate methods on the same seeded evaluation scenarios (full task, v0 defaults)."""
+    """Evaluate methods on the same seeded evaluation scenarios (full task, v0 defaults).
+
+    Sub-commands: `hmer-eval subtasks` (each expert alone on its sub-task resets) and `hmer-eval pair`
+    (two evaluations of the same scenarios, paired); each takes --help.
+    """
 
     method: Annotated[list[str], tyro.conf.arg(aliases=["-m"])] = field(default_factory=lambda: ["rule-based-fsm"])
     """One or more methods: rule-based (sequential heuristics, the paper's row), rule-based-fsm (heuristics under the
@@ -44,7 +58,10 @@ class EvalConfig:
     out: Path = Path("reports/eval")
     """Output folder; refused if it exists and is not empty, unless --force."""
     workers: int = max(1, min(2, os.cpu_count() or 1))
-    """Processes running episodes in parallel."""
+    """Processes (or Ray actors) running episodes in parallel."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the workers run: ``local`` spawns processes here; ``ray`` runs them as Ray actors on the cluster at RAY_ADDRESS
+    (``local``: a private instance; unset: a running local cluster, else a new one), as hmer-collect does."""
     force: bool = False
     """Allow writing into a non-empty output folder (existing files with the same names are replaced)."""
     progress: bool = True
@@ -85,6 +102,9 @@ class EvalConfig:
             raise ValueError("--episodes must be positive")
         if self.workers <= 0:
             raise ValueError("--workers must be positive")
+        check_backend(self.backend)
+        if self.rerun is not None and self.backend != "local":
+            raise ValueError("--rerun runs every episode in this process: it takes --backend local")
         if self.rerun_episodes <= 0:
             raise ValueError("--rerun-episodes must be positive")
 
@@ -116,6 +136,7 @@ def run(cfg: EvalConfig) -> dict:
                 progress=cfg.progress,
                 checkpoints=None if cfg.checkpoints_for(m) is None else str(cfg.checkpoints_for(m)),
                 runner=None if live is None else live.runner(m),
+                backend=cfg.backend,
             )
             for m in cfg.method
         }
@@ -151,15 +172,18 @@ def run(cfg: EvalConfig) -> dict:
     return doc
 
 
-def main() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    try:
-        cfg = tyro.cli(EvalConfig)
-        run(cfg)
-    except (ValueError, FileExistsError, FileNotFoundError) as e:
-        print(f"hmer-eval: error: {e}", file=sys.stderr)
-        sys.exit(2)
+PROG = "hmer-eval"
+SUBCOMMANDS = {"subtasks": "hmer_data.eval.subtasks", "pair": "hmer_data.eval.pair"}
+"""``hmer-eval NAME ...``: the module whose ``main`` serves each sub-command."""
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    status = sub_command(args, SUBCOMMANDS)
+    if status is not None:
+        return status
+    return run_command(PROG, args, lambda a: run(parse(EvalConfig, a, PROG)), log_level=logging.INFO)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import math
-import multiprocessing as mp
 import os
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -12,6 +11,7 @@ from typing import Any
 
 from hmer_data.eval.stats import mean_interval, paired_successes, wilson_interval
 from hmer_data.planner.runner import EpisodeResult
+from hmer_data.pool import map_jobs
 from hmer_data.progress import progress as progress_bar
 
 logger = logging.getLogger(__name__)
@@ -46,8 +46,9 @@ def run_method(
     progress: bool = True,
     checkpoints: str | None = None,
     runner: Callable[..., EpisodeResult] | None = None,
+    backend: str = "local",
 ) -> list[EpisodeResult]:
-    """Episodes of ``method`` on ``seeds`` over ``workers`` processes, in seed order.
+    """Episodes of ``method`` on ``seeds`` over ``workers`` workers (``hmer_data.pool``'s ``backend``), in seed order.
 
     ``runner(env, planner, seed)`` replaces ``run_episode`` (``hmer-eval --rerun`` logs episodes
     with it); it runs every episode in this process.
@@ -65,13 +66,11 @@ def run_method(
             bar.update(1)
             bar.set_postfix(success=f"{done_ok / len(results):.1%}")
 
-    if workers <= 1 or runner is not None:
+    if runner is not None:
         _init_worker(method, env_kwargs, checkpoints)
         consume(_run_one(s, runner) for s in seeds)
     else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(method, env_kwargs, checkpoints)) as pool:
-            consume(pool.imap_unordered(_run_one, seeds, chunksize=1))
+        consume(map_jobs(_init_worker, (method, env_kwargs, checkpoints), _run_one, seeds, workers, backend))
     bar.close()
     results.sort(key=lambda r: r["seed"])
     return [EpisodeResult(**{**r, "events": [tuple(e) for e in r["events"]]}) for r in results]

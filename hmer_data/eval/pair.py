@@ -1,4 +1,4 @@
-"""``python -m hmer_data.eval.pair A B``: two evaluations of the same scenarios, paired.
+"""``hmer-eval pair A B``: two evaluations of the same scenarios, paired (``python -m hmer_data.eval.pair`` is the same).
 
 Each of ``A`` and ``B`` is an ``episodes_<method>.jsonl`` that hmer-eval wrote (or its folder, when
 it holds one such file). Prints the scenarios both ran, the successes of each, those only one of
@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
 
+from hmer_data.command_line import parse, run_command
 from hmer_data.eval.stats import paired_successes
 
 
@@ -64,21 +66,23 @@ def pair(a: dict[int, bool], b: dict[int, bool]) -> dict[str, float | int]:
     }
 
 
-def main() -> None:
-    cfg = tyro.cli(PairConfig)
-    try:
-        r = pair(successes(cfg.a), successes(cfg.b))
-    except ValueError as e:
-        print(f"hmer_data.eval.pair: error: {e}", file=sys.stderr)
-        sys.exit(2)
+PROG = "hmer-eval pair"
+
+
+def report(cfg: PairConfig) -> None:
+    """Print the pairing of ``cfg.a`` and ``cfg.b``."""
+    r = pair(successes(cfg.a), successes(cfg.b))
     if r["scenarios"] == 0:
-        print("hmer_data.eval.pair: error: the two evaluations share no scenario", file=sys.stderr)
-        sys.exit(2)
+        raise ValueError("the two evaluations share no scenario")
     print(
         f"{r['scenarios']} scenarios in both: A {r['a_successes']} successes, B {r['b_successes']}; "
         f"only A {r['only_a']}, only B {r['only_b']}; exact McNemar p = {r['p']:.2g}"
     )
 
 
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_command(PROG, argv, lambda args: report(parse(PairConfig, args, PROG)))
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

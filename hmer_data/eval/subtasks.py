@@ -1,6 +1,8 @@
-"""Each expert alone on its sub-task resets: rule-based against BC, on the same seeds.
+"""``hmer-eval subtasks``: each expert alone on its sub-task resets, rule-based against BC, on the same seeds.
 
-    python -m hmer_data.eval.subtasks --checkpoints DIR --episodes 50 [--split evaluation] [--out DIR]
+    hmer-eval subtasks --checkpoints DIR --episodes 50 [--split evaluation] [--backend local|ray] [--out DIR]
+
+(``python -m hmer_data.eval.subtasks`` runs the same command.)
 
 A sub-task reset (``env.reset(seed, options={"task": ...})``) starts the truck where the planner
 would hand over to that expert: ``nav`` far from the pick zone with the goal its approach pose,
@@ -33,16 +35,16 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
 import os
 import sys
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import tyro
-
+from hmer_data.command_line import parse, run_command
 from hmer_data.eval.stats import wilson_interval
+from hmer_data.pool import check_backend, map_jobs
 from hmer_data.progress import progress
 from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.seeds import evaluation_seeds, tuning_seeds
@@ -192,26 +194,27 @@ def _handover(env, seed: int, planner, state: str):
     return None, info
 
 
+def _close() -> None:
+    _w.pop("env").close()
+
+
 def run(
-    method: str, seeds: list[int], checkpoints: str | None, workers: int, tasks: tuple[str, ...] = TASKS, show_progress: bool = True
+    method: str,
+    seeds: list[int],
+    checkpoints: str | None,
+    workers: int,
+    tasks: tuple[str, ...] = TASKS,
+    show_progress: bool = True,
+    backend: str = "local",
 ) -> list[dict]:
+    """Every episode of ``method`` on ``tasks`` x ``seeds`` over ``workers`` workers (``hmer_data.pool``'s ``backend``), sorted."""
     jobs = [(t, s) for t in tasks for s in seeds]
     experts = tuple(sorted({EXPERT_OF[t] for t in tasks}))
     bar = progress(len(jobs), desc=f"{method} sub-tasks", unit="ep", disable=not show_progress)
     out = []
-    if workers <= 1:
-        _init(method, checkpoints, experts)
-        try:
-            for r in map(_episode, jobs):
-                out.append(r)
-                bar.update(1)
-        finally:
-            _w.pop("env").close()
-    else:
-        with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(method, checkpoints, experts)) as pool:
-            for r in pool.imap_unordered(_episode, jobs):
-                out.append(r)
-                bar.update(1)
+    for r in map_jobs(_init, (method, checkpoints, experts), _episode, jobs, workers, backend, teardown=_close):
+        out.append(r)
+        bar.update(1)
     bar.close()
     return sorted(out, key=lambda r: (r["task"], r["seed"]))
 
@@ -250,7 +253,10 @@ class SubtaskConfig:
     split: Literal["evaluation", "tuning"] = "evaluation"
     """Which shipped scenario list the seeds come from."""
     workers: int = max(1, min(2, os.cpu_count() or 1))
-    """Processes running episodes in parallel."""
+    """Processes (or Ray actors) running episodes in parallel."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the workers run: ``local`` spawns processes here; ``ray`` runs them as Ray actors on the cluster at RAY_ADDRESS
+    (``local``: a private instance; unset: a running local cluster, else a new one), as hmer-collect does."""
     methods: tuple[Literal["rule-based", "bc"], ...] = ("rule-based", "bc")
     """Which experts: the rule-based skills, the BC policies, or both."""
     tasks: tuple[Literal["nav", "transport", "pick", "place"], ...] = TASKS
@@ -265,6 +271,7 @@ class SubtaskConfig:
             raise ValueError("--episodes must be positive")
         if self.workers <= 0:
             raise ValueError("--workers must be positive")
+        check_backend(self.backend)
         if not self.methods or len(set(self.methods)) != len(self.methods):
             raise ValueError("--methods: one or more, each once")
         if not self.tasks or len(set(self.tasks)) != len(self.tasks):
@@ -309,7 +316,7 @@ def evaluate_subtasks(cfg: SubtaskConfig) -> dict[str, Any]:
         json.dumps({"config": asdict(cfg), "seeds": [seeds[0], seeds[-1]], "provenance": provenance()}, indent=2, default=str)
     )
     ckpt = None if cfg.checkpoints is None else str(cfg.checkpoints)
-    results = {m: run(m, seeds, ckpt, cfg.workers, cfg.tasks) for m in cfg.methods}
+    results = {m: run(m, seeds, ckpt, cfg.workers, cfg.tasks, backend=cfg.backend) for m in cfg.methods}
     summary = {m: summarise(rs) for m, rs in results.items()}
     doc = {"split": cfg.split, "episodes": cfg.episodes, "summary": summary, "results": results}
     (out / "subtasks.json").write_text(json.dumps(doc, indent=2))
@@ -319,13 +326,12 @@ def evaluate_subtasks(cfg: SubtaskConfig) -> dict[str, Any]:
     return doc
 
 
-def main() -> None:
-    try:
-        evaluate_subtasks(tyro.cli(SubtaskConfig))
-    except (ValueError, FileExistsError, FileNotFoundError) as e:
-        print(f"hmer_data.eval.subtasks: error: {e}", file=sys.stderr)
-        sys.exit(2)
+PROG = "hmer-eval subtasks"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_command(PROG, argv, lambda args: evaluate_subtasks(parse(SubtaskConfig, args, PROG)))
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,6 +1,8 @@
 """Several hmer-finetune runs' training curves on the same axes (the paper's training-dynamics figure).
 
-    python -m hmer_data.finetune.compare --runs FT_HMER FT_HRL --labels HMER HRL --out curves.png
+    hmer-finetune compare --runs FT_HMER FT_HRL --labels HMER HRL --out curves.png
+
+(``python -m hmer_data.finetune.compare`` runs the same command.)
 
 Reads each run's ``evals.csv`` (success, and collisions, on its tuning seeds every ``--eval-every``
 steps) and draws success against environment steps, one line per run and task, with the
@@ -12,9 +14,11 @@ from __future__ import annotations
 
 import csv
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from hmer_data.command_line import parse, run_command
 from hmer_data.finetune.rollout import TASKS
 
 
@@ -83,15 +87,16 @@ def compare(cfg: CompareConfig) -> dict[str, dict[str, tuple[int, float]]]:
     return result
 
 
-def main() -> None:
-    import tyro
+PROG = "hmer-finetune compare"
 
-    try:
-        cfg = tyro.cli(CompareConfig)
-        result = compare(cfg)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"hmer_data.finetune.compare: error: {str(e).splitlines()[0]}", file=sys.stderr)
-        sys.exit(2)
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_command(PROG, argv, _run)
+
+
+def _run(args: list[str]) -> None:
+    cfg = parse(CompareConfig, args, PROG)
+    result = compare(cfg)
     for label, ps in result.items():
         for t, (step, s) in ps.items():
             print(f"{label} {t}: peaks at {s:.0%} first reached at step {step:,}")
@@ -99,4 +104,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

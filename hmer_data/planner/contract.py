@@ -1,6 +1,8 @@
 """Check the imitation contract on a collected run: the demonstrator gives back every recorded decision.
 
-    python -m hmer_data.planner.contract --run RUN [--out FILE.json]
+    hmer-collect contract --run RUN [--out FILE.json]
+
+(``python -m hmer_data.planner.contract`` runs the same command.)
 
 For every frame of the ``nav``, ``pick`` and ``place`` datasets of ``RUN`` that is not a recovery
 motion of the planner, ``demonstrator_decision(expert, record)`` on the stored record is compared
@@ -19,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import tyro
 
 from hmer_data.collect.columns import column_array, unpack_record_fields
 from hmer_data.collect.features import RECOVERY
@@ -84,13 +85,20 @@ class ContractConfig:
     """Also write the result here (JSON)."""
 
 
-def main() -> None:
-    cfg = tyro.cli(ContractConfig)
-    try:
-        result = {e.value: check_expert(cfg.run / e.value, e) for e in Expert}
-    except (FileNotFoundError, KeyError) as err:
-        print(f"hmer_data.planner.contract: error: {err}", file=sys.stderr)
-        sys.exit(2)
+PROG = "hmer-collect contract"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from hmer_data.command_line import run_command
+
+    return run_command(PROG, argv, _run, errors=(KeyError,))
+
+
+def _run(args: list[str]) -> None:
+    from hmer_data.command_line import parse
+
+    cfg = parse(ContractConfig, args, PROG)
+    result = {e.value: check_expert(cfg.run / e.value, e) for e in Expert}
     for name, r in result.items():
         print(
             f"{name}: {r['reproduced']} of {r['non_recovery']} non-recovery frames reproduced ({r['share']:.4%}; action "
@@ -101,4 +109,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

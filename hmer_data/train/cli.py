@@ -8,30 +8,25 @@ exit status 2.
 
 from __future__ import annotations
 
-import logging
 import sys
 from collections.abc import Sequence
+
+from hmer_data.command_line import parse, run_command
 
 PROG = "hmer-train-bc"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import tyro
-
-    from hmer_data.train.bc import BCConfig, train
     from hmer_data.train.data import BCDataError
 
-    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    args = list(sys.argv[1:] if argv is None else argv)
-    try:
-        cfg = tyro.cli(BCConfig, args=args, prog=PROG)
-        s = train(cfg)
-    except (BCDataError, FileNotFoundError, FileExistsError) as e:
-        print(f"{PROG}: error: {(str(e).strip() or type(e).__name__).splitlines()[0]}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; checkpoints saved so far are kept", file=sys.stderr)
-        return 130
+    return run_command(PROG, argv, _run, errors=(BCDataError,), interrupted="interrupted; checkpoints saved so far are kept")
+
+
+def _run(args: list[str]) -> int:
+    from hmer_data.train.bc import BCConfig, train
+
+    cfg = parse(BCConfig, args, PROG)
+    s = train(cfg)
     b = s["deployed"]
     print(
         f"{PROG}: {s['expert']} on {s['train_frames']} train / {s['val_frames']} val frames, {s['epochs']} epochs in {s['train_s']:.0f} s; "

@@ -3,6 +3,7 @@
     hmer-viz RUN/full --episode=0 --save=episode0.rrd     # write a recording, open with `rerun episode0.rrd`
     hmer-viz RUN/pick --episode=3                          # stream to a spawned viewer (needs a display)
     hmer-viz RUN/full --episode=0 --save=e0.rrd --snapshot=e0.png   # and a still of one frame, drawn from e0.rrd
+    hmer-viz snapshot e0.rrd e0.png [--frame=K]                    # a still of one frame of any recording
 
 Bad input (no such dataset, no such episode, no viewer and no --save) gets a one-line error and
 exit status 2.
@@ -17,6 +18,8 @@ from pathlib import Path
 from typing import Annotated
 
 import tyro
+
+from hmer_data.command_line import parse, run_command, sub_command
 
 PROG = "hmer-viz"
 
@@ -42,29 +45,37 @@ class VizConfig:
     """Frame drawn by --snapshot (default: the middle of the first pick span, else the middle of the episode)."""
 
 
+SUBCOMMANDS = {"snapshot": "hmer_data.viz.snapshot"}
+"""``hmer-viz NAME ...``: the module whose ``main`` serves each sub-command."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``hmer-viz``; returns the exit status."""
-    from hmer_data.viz.replay import VizError, replay
+    from hmer_data.viz.replay import VizError
 
     args = list(sys.argv[1:] if argv is None else argv)
-    cfg = tyro.cli(VizConfig, args=args, prog=PROG)
-    try:
-        if cfg.snapshot is not None and cfg.save is None:
-            raise VizError("--snapshot draws from the written recording: pass --save=FILE.rrd too")
-        out = replay(cfg.dataset, cfg.episode, cfg.save)
-        if out is not None:
-            print(f"{PROG}: wrote {out}")
-        if cfg.snapshot is not None and out is not None:
-            from hmer_data.viz.snapshot import snapshot
+    status = sub_command(args, SUBCOMMANDS)
+    if status is not None:
+        return status
+    return run_command(PROG, args, _run, errors=(VizError,))
 
-            try:
-                print(f"{PROG}: wrote {snapshot(out, cfg.snapshot, cfg.snapshot_frame)}")
-            except ValueError as e:
-                raise VizError(str(e)) from e
-    except VizError as e:
-        print(f"{PROG}: error: {str(e).splitlines()[0]}", file=sys.stderr)
-        return 2
-    return 0
+
+def _run(args: list[str]) -> None:
+    from hmer_data.viz.replay import VizError, replay
+
+    cfg = parse(VizConfig, args, PROG)
+    if cfg.snapshot is not None and cfg.save is None:
+        raise VizError("--snapshot draws from the written recording: pass --save=FILE.rrd too")
+    out = replay(cfg.dataset, cfg.episode, cfg.save)
+    if out is not None:
+        print(f"{PROG}: wrote {out}")
+    if cfg.snapshot is not None and out is not None:
+        from hmer_data.viz.snapshot import snapshot
+
+        try:
+            print(f"{PROG}: wrote {snapshot(out, cfg.snapshot, cfg.snapshot_frame)}")
+        except ValueError as e:
+            raise VizError(str(e)) from e
 
 
 if __name__ == "__main__":

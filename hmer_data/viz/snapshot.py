@@ -7,7 +7,9 @@ returns, the forklift and the cargo posed by their transforms, the fork camera, 
 action time series with the acting expert as background spans, and the events log. It is not a
 screenshot of the Rerun viewer (which needs a GPU or a window), only the same data drawn again.
 
-    python -m hmer_data.viz.snapshot FILE.rrd OUT.png [--frame K] [--prefix METHOD/seed_S]
+    hmer-viz snapshot FILE.rrd OUT.png [--frame K] [--prefix METHOD/seed_S]
+
+(``python -m hmer_data.viz.snapshot`` runs the same command.)
 
 ``hmer-viz DATASET --episode K --save FILE.rrd --snapshot OUT.png`` does the same right after a replay.
 """
@@ -318,15 +320,17 @@ class SnapshotConfig:
     """Episode prefix, e.g. rule-based-fsm/seed_2000000 for hmer-eval --rerun (default: the first one)."""
 
 
+PROG = "hmer-viz snapshot"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    cfg = tyro.cli(SnapshotConfig, args=list(sys.argv[1:] if argv is None else argv), prog="python -m hmer_data.viz.snapshot")
-    try:
-        out = snapshot(cfg.rrd, cfg.out, cfg.frame, cfg.prefix)
-    except (ValueError, OSError) as e:
-        print(f"snapshot: error: {str(e).splitlines()[0]}", file=sys.stderr)
-        return 2
-    print(f"wrote {out}")
-    return 0
+    from hmer_data.command_line import parse, run_command
+
+    def draw(args: list[str]) -> None:
+        cfg = parse(SnapshotConfig, args, PROG)
+        print(f"wrote {snapshot(cfg.rrd, cfg.out, cfg.frame, cfg.prefix)}")
+
+    return run_command(PROG, argv, draw, errors=(OSError,))
 
 
 if __name__ == "__main__":
