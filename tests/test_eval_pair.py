@@ -1,4 +1,4 @@
-"""Pairing two evaluations of the same scenarios (``python -m hmer_data.eval.pair``)."""
+"""Pairing two evaluations of the same scenarios (``hmer-eval pair``)."""
 
 from __future__ import annotations
 
@@ -38,6 +38,10 @@ def test_a_lopsided_pairing_is_significant_and_the_cli_prints_it(tmp_path):
         [sys.executable, "-m", "hmer_data.eval.pair", str(tmp_path / "a.jsonl"), str(tmp_path / "b")], capture_output=True, text=True
     )
     assert out.returncode == 0 and "only A 0, only B 20" in out.stdout
+    sub = subprocess.run(  # hmer-eval pair: the same command
+        [sys.executable, "-m", "hmer_data.eval.cli", "pair", str(tmp_path / "a.jsonl"), str(tmp_path / "b")], capture_output=True, text=True
+    )
+    assert sub.returncode == 0 and sub.stdout == out.stdout
 
 
 @pytest.mark.parametrize("content", ["not json\n", '{"seed": 1}\n'])
