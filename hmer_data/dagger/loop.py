@@ -52,7 +52,10 @@ class DaggerError(Exception):
 
 @dataclass
 class DaggerConfig:
-    """Interactive imitation: the demonstrator labels the states the learned experts reach."""
+    """Interactive imitation: the demonstrator labels the states the learned experts reach.
+
+    Sub-command: `hmer-dagger curve` (every round of finished runs on more seeds; --help).
+    """
 
     dataset: tuple[Path, ...]
     """The demonstrations: hmer-collect run folders (or phase datasets) the round-0 experts were trained on."""
