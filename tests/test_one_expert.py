@@ -61,4 +61,8 @@ def test_dagger_on_the_placer_needs_only_the_placer(bc_run, only_placer, tmp_pat
     assert json.loads((out / "selected" / "selected.json").read_text())["rounds"].keys() == {"place"}
     _refused(_run(*common, "--experts", "nav", "--out", str(tmp_path / "nav")), "hmer-dagger: error:", "no saved nav policy")
     # On the full task every expert acts, so every one is needed.
-    _refused(_run(*common, "--experts", "place", "--tasks", "full", "--out", str(tmp_path / "full")), "hmer-dagger: error:", "no saved nav policy")
+    _refused(
+        _run(*common, "--experts", "place", "--tasks", "full", "--out", str(tmp_path / "full")),
+        "hmer-dagger: error:",
+        "no saved nav policy",
+    )

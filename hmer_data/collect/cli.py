@@ -34,7 +34,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     if status is not None:
         return status
     return run_command(
-        PROG, args, _run, errors=(ConfigError,), failures=(CollectError,), interrupted="interrupted; committed shards are kept (rerun with --resume)"
+        PROG,
+        args,
+        _run,
+        errors=(ConfigError,),
+        failures=(CollectError,),
+        interrupted="interrupted; committed shards are kept (rerun with --resume)",
     )
 
 
@@ -53,7 +58,10 @@ def _run(args: list[str]) -> int:  # noqa: C901 - one branch per sub-command
 
         checks = verify(parse(VerifyConfig, args[1:], f"{PROG} verify"), report=lambda c: print(c.line(), flush=True))
         failed = [c.name for c in checks if not c.ok]
-        print(f"{PROG} verify: {len(checks) - len(failed)} of {len(checks)} checks passed" + (f"; failed: {', '.join(failed)}" if failed else ""))
+        print(
+            f"{PROG} verify: {len(checks) - len(failed)} of {len(checks)} checks passed"
+            + (f"; failed: {', '.join(failed)}" if failed else "")
+        )
         return 1 if failed else 0
     elif args and args[0] == "manifest":
         from hmer_data.collect.verify import MANIFEST, ManifestConfig, write_manifest
