@@ -24,6 +24,8 @@ LAYERS: dict[str, int] = {
     "progress": 0,
     "quiet": 0,
     "tables": 0,
+    "pool": 0,
+    "command_line": 0,
     "records": 0,
     "dataset_io": 0,
     "envs": 1,

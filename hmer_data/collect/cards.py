@@ -207,7 +207,7 @@ def feature_table(features: dict[str, dict[str, Any]]) -> str:
         rows += [
             "",
             "`observation.environment_state` holds these record fields, each once, in this order (its `names` are "
-            "`<field>.<name>`; `hmer_data.collect.columns.unpack_record_fields` cuts them apart):",
+            "`<field>.<name>`; `hmer_data.dataset_io.unpack_record_fields` cuts them apart):",
             "",
             "| field | dtype | shape | meaning | named indices (units) |",
             "| --- | --- | --- | --- | --- |",

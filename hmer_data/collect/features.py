@@ -176,7 +176,7 @@ def phase_features(expert: str, video: bool = False) -> dict[str, dict[str, Any]
     if expert not in PHASES:
         raise KeyError(f"{expert!r} is not one of {PHASES}")
     # The fields of ENV_STATE_KEYS are stored once, inside observation.environment_state (where
-    # LeRobot's policies read them); collect.columns cuts them apart for our readers.
+    # LeRobot's policies read them); dataset_io cuts them apart for our readers.
     packed = ENV_STATE_KEYS[Expert(expert)]
     inputs = {
         k: image_feature(video=video) if k == OBS_IMAGE_FRONT else record_feature(expert, k) for k in RECORD_KEYS[Expert(expert)] if k not in packed
