@@ -133,7 +133,7 @@ def test_the_actor_learns_at_its_own_rate_and_the_critic_at_lr():
 def test_the_joint_log_prob_of_a_hybrid_action_is_the_sum_of_its_parts():
     policy = _place_policy()  # v, omega Gaussian; h_dot lower/hold/raise and clamp open/closed categorical
     batch = _batch(policy, n=32)
-    logp, _, _ = policy.evaluate_actions(batch["obs"], batch["actions"])
+    logp = policy.evaluate(batch["obs"], batch["actions"]).log_prob
     dist, _ = policy.distribution(batch["obs"])
     g, parts, manoeuvre = dist.log_prob_parts(batch["actions"])
     assert len(parts) == 2 and manoeuvre is None
@@ -187,8 +187,6 @@ def test_a_decision_samples_the_distribution_and_reports_its_log_prob(kind):
 def test_a_frozen_encoder_update_equals_the_update_on_the_observations_and_leaves_the_encoder():
     import copy
 
-    from hmer_data.finetune.ppo import encoder_parameters
-
     torch.manual_seed(0)
     start = ExpertPolicy(policy_config("pick")).eval()  # image CNN and vector MLP in its encoder
     batch = _batch(start, n=32)
@@ -201,7 +199,7 @@ def test_a_frozen_encoder_update_equals_the_update_on_the_observations_and_leave
     a, b = copy.deepcopy(start), copy.deepcopy(start)
     ppo_update(a, make_optimizer(a, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0))
     ppo_update(b, make_optimizer(b, cfg), on_features, cfg, update=0, generator=torch.Generator().manual_seed(0))
-    enc = {id(p) for p in encoder_parameters(start)}
+    enc = {id(p) for p in start.encoder_parameters()}
     names = {n for n, p in start.named_parameters() if id(p) in enc}
     assert names and any(n.startswith("camera.") for n in names)
     for n, p in b.named_parameters():
@@ -341,7 +339,7 @@ def test_eval_takes_per_method_checkpoints_and_refuses_unknown_ones(trained, tmp
 def test_the_kl_anchor_keeps_an_update_closer_to_the_starting_policy():
     import copy
 
-    from hmer_data.finetune.ppo import kl_from
+    from hmer_data.policies.distributions import kl_from
 
     start = _place_policy()
     batch = _batch(start)
@@ -546,3 +544,111 @@ def test_the_checkpoint_handed_on_has_the_best_tuning_success_then_fewer_collisi
     assert select_checkpoint(evals, ("place",))["step"] == 200
     got = select_checkpoint(evals[:2], ("place",))
     assert got["step"] == 0 and got["success"] == 0.9 and got["collisions"] == 0.0
+
+
+# -- the actor pool and the entry points -------------------------------------------------------------
+
+PRETRAINED = Path(__file__).resolve().parent.parent / "pretrained"
+
+
+class _Counter:
+    """A stand-in actor: it counts its calls (of step and fail_at) and says where it runs."""
+
+    def __init__(self, index: int):
+        self.index, self.calls = index, 0
+
+    def step(self, k: int) -> tuple[int, int, int]:
+        self.calls += 1
+        return self.index, k * self.index, os.getpid()
+
+    def count(self) -> int:
+        return self.calls
+
+    def fail_at(self, index: int) -> int:
+        self.calls += 1
+        if self.index == index:
+            raise ArithmeticError(f"actor {index} fails")
+        return self.index
+
+    def exit_at(self, index: int) -> None:
+        if self.index == index:
+            os._exit(3)
+
+    def close(self) -> None:
+        pass
+
+
+def test_the_actor_pool_runs_actor_0_here_and_each_other_in_its_own_process_with_results_in_actor_order():
+    import functools
+
+    from hmer_data.finetune.pool import ActorPool, ActorPoolError
+
+    with ActorPool([functools.partial(_Counter, i) for i in range(3)]) as pool:
+        results = pool.call("step", 5)
+        assert [(i, v) for i, v, _ in results] == [(0, 0), (1, 5), (2, 10)]
+        pids = [pid for _, _, pid in results]
+        assert pids[0] == os.getpid() and len(set(pids)) == 3
+        assert [v for _, v, _ in pool.call_each("step", [(1,), (2,), (3,)])] == [0, 2, 6]
+        with pytest.raises(ActorPoolError, match="rollout actor 2 raised during fail_at") as e:
+            pool.call("fail_at", 2)
+        assert isinstance(e.value.__cause__, ArithmeticError)
+        assert pool.call("count") == [3, 3, 3]  # every actor ran every call, and no reply was left behind
+        with pytest.raises(ArithmeticError):  # actor 0's own error, once the others have answered
+            pool.call("fail_at", 0)
+        assert pool.call("count") == [4, 4, 4]
+        with pytest.raises(ActorPoolError, match="rollout actor 1's process exited"):
+            pool.call("exit_at", 1)
+    assert pool.closed
+
+
+def test_an_actor_that_cannot_be_built_is_named():
+    import functools
+
+    from hmer_data.finetune.pool import ActorPool, ActorPoolError
+
+    with pytest.raises(ActorPoolError, match="rollout actor 1 raised during building the actor"):
+        ActorPool([functools.partial(_Counter, 0), functools.partial(_Counter, "one", "two")])
+
+
+def _corrupt_checkpoint(tmp_path: Path, text: str) -> Path:
+    import shutil
+
+    shutil.copytree(PRETRAINED / "place", tmp_path / "bad" / "place")
+    (tmp_path / "bad" / "place" / "config.json").write_text(text)
+    return tmp_path / "bad"
+
+
+@pytest.mark.parametrize("text", ["{not json", '{"kind": "place"}'], ids=["not JSON", "missing keys"])
+def test_finetune_on_a_corrupt_checkpoint_ends_in_one_line_naming_its_config_and_makes_nothing(tmp_path, capsys, text):
+    from hmer_data.finetune.cli import main
+
+    bad = _corrupt_checkpoint(tmp_path, text)
+    assert main(_args(bad, tmp_path / "out")) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("hmer-finetune: error: ") and str(bad / "place" / "config.json") in err and "\n" not in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_finetune_on_one_sub_task_loads_only_its_expert(tmp_path):
+    import shutil
+
+    from hmer_data.finetune.run import FinetuneConfig, load_start
+
+    shutil.copytree(PRETRAINED / "place", tmp_path / "only" / "place")  # no navigator, no picker
+    loaded = load_start(FinetuneConfig(checkpoints=tmp_path / "only", out=tmp_path / "out", experts=("place",), tasks=("place",)))
+    assert list(loaded) == ["place"] and loaded["place"].kind == "place"
+    with pytest.raises(Exception, match="no saved nav policy"):  # the full task needs all three
+        load_start(FinetuneConfig(checkpoints=tmp_path / "only", out=tmp_path / "out", experts=("place",), tasks=("full",)))
+
+
+def test_from_scratch_on_statistics_that_are_not_a_dataset_s_is_refused_naming_them(bc_run, tmp_path):
+    import shutil
+
+    from hmer_data.finetune.run import FinetuneConfig, FinetuneError, load_start
+
+    shutil.copytree(bc_run / "place" / "meta", tmp_path / "run" / "place" / "meta")
+    cfg = FinetuneConfig(out=tmp_path / "out", experts=("place",), tasks=("place",), from_scratch=True, stats_from=tmp_path / "run")
+    assert set(load_start(cfg)) == {"place"}
+    (tmp_path / "run" / "place" / "meta" / "stats.json").write_text("{truncated")
+    with pytest.raises(FinetuneError, match=r"--stats-from .*place/meta is not a dataset's meta folder"):
+        load_start(cfg)

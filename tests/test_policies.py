@@ -6,6 +6,7 @@ between xdist workers through a file lock; BC runs on it for a few epochs on one
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -20,7 +21,7 @@ import torch
 
 from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRES, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.runner import skill_obs
-from hmer_data.policies import HOLD_ACTION, INPUTS, OWNED_ACTIONS, POLICY_KINDS, ExpertPolicy, policy_config
+from hmer_data.policies import HOLD_ACTION, INPUTS, OWNED_ACTIONS, POLICY_KINDS, CheckpointError, ExpertPolicy, PolicyConfig, policy_config
 from hmer_data.policies.skill import LearnedSkill, load_policy, policy_dir
 from hmer_data.seeds import TUNING
 from hmer_data.train.data import BCDataError, load_bc_data
@@ -77,7 +78,7 @@ def test_save_load_gives_identical_outputs(kind, n, bins, tmp_path):
     man = _manoeuvres(p, n)
     with torch.no_grad():
         out, value = p(obs)
-        logp, ent, v2 = p.evaluate_actions(obs, act, man)
+        logp, ent, v2, _ = p.evaluate(obs, act, man)
         mode = p.act(obs)
     m = len(p.manoeuvres)
     width = m * (1 + p.n_continuous_out + sum(p.n_logits)) if m else p.n_continuous_out + sum(p.n_logits)
@@ -87,9 +88,10 @@ def test_save_load_gives_identical_outputs(kind, n, bins, tmp_path):
         f.name for f in (tmp_path / "policy").iterdir()
     }
     q = ExpertPolicy.load(tmp_path / "policy")
+    assert q.config == p.config
     with torch.no_grad():
         out_q, value_q = q(obs)
-        logp_q, ent_q, v2_q = q.evaluate_actions(obs, act, man)
+        logp_q, ent_q, v2_q, _ = q.evaluate(obs, act, man)
         mode_q = q.act(obs)
     for a, b in ((out, out_q), (value, value_q), (logp, logp_q), (ent, ent_q), (v2, v2_q), (mode, mode_q)):
         assert torch.equal(a, b)
@@ -138,7 +140,7 @@ def test_the_joint_log_prob_and_entropy_are_the_sums_of_their_parts(kind, bins):
     obs = _batch(kind, 16, seed=7)
     with torch.no_grad():
         act, man = p.decide(obs, deterministic=False)
-        logp, ent, _ = p.evaluate_actions(obs, act, man)
+        logp, ent, _, _ = p.evaluate(obs, act, man)
         out, _ = p(obs)
     m = len(p.manoeuvres)
     if m:
@@ -350,7 +352,7 @@ def test_log_std_is_floored():
     assert torch.equal(p.log_std, torch.full((2,), -1.5))
     obs = _batch("place", 4)
     with torch.no_grad():
-        _, ent, _ = p.evaluate_actions(obs, torch.zeros(4, 4))
+        ent = p.evaluate(obs, torch.zeros(4, 4)).entropy
         dist, _ = p.distribution(obs)
     categorical = sum(c.entropy() for c in dist.cats)
     expected = 2 * (0.5 + 0.5 * math.log(2 * math.pi) - 1.5) + categorical
@@ -363,6 +365,117 @@ def test_normalisation_statistics_of_the_wrong_shape_are_refused():
     stats["observation.state"] = {"mean": [0.0] * 3, "std": [1.0] * 3}
     with pytest.raises(ValueError, match="shape"):
         p.set_normalisation(stats)
+
+
+def test_evaluate_on_features_is_evaluate_on_observations_and_a_detached_value_leaves_the_encoder():
+    p = _policy("pick")  # image CNN and vector MLP in its encoder, a manoeuvre head
+    obs = _batch("pick", 8)
+    with torch.no_grad():
+        act, man = p.decide(obs, deterministic=False)
+        f = p.features(obs)
+    on_obs, on_features = p.evaluate(obs, act, man), p.evaluate(None, act, man, features=f)
+    for a, b in zip(on_obs[:3], on_features[:3], strict=True):
+        assert torch.equal(a, b)
+    torch.testing.assert_close(on_obs.log_prob, p.log_prob(obs, act, man), rtol=0, atol=0)
+    torch.testing.assert_close(on_obs.value, p.value(obs), rtol=0, atol=0)
+    for grad_to_encoder in (True, False):
+        p.zero_grad(set_to_none=True)
+        p.evaluate(obs, act, man, value_grad_to_encoder=grad_to_encoder).value.sum().backward()
+        assert all(q.grad is not None for q in p.critic_parameters())
+        reached = [q.grad is not None and bool(q.grad.abs().sum() > 0) for q in p.encoder_parameters()]
+        assert all(reached) if grad_to_encoder else not any(reached)
+
+
+# -- the config ------------------------------------------------------------------------------------------
+
+PRETRAINED = ROOT / "pretrained"
+
+
+@pytest.mark.parametrize("kind", [e.value for e in Expert])
+def test_a_shipped_config_reads_into_its_fields_and_saves_back_to_the_same_bytes(kind, tmp_path):
+    shipped = PRETRAINED / kind / "config.json"
+    cfg = PolicyConfig.load(shipped)
+    assert cfg.kind == kind and cfg.to_dict() == json.loads(shipped.read_text())
+    assert cfg == dataclasses.replace(policy_config(kind), log_std_min=cfg.log_std_min)  # today's tables build it
+    ExpertPolicy.load(PRETRAINED / kind).save(tmp_path / kind)
+    assert (tmp_path / kind / "config.json").read_bytes() == shipped.read_bytes()
+
+
+def test_a_config_written_before_the_discrete_manoeuvre_and_embedding_options_loads_as_it_was_built(tmp_path):
+    old = {
+        k: v
+        for k, v in policy_config("place").to_dict().items()
+        if k not in ("continuous_actions", "discrete_actions", "manoeuvres", "action_bins", "vector_embed")
+    }
+    cfg = PolicyConfig.from_dict(old)
+    assert cfg.continuous_actions == cfg.action_names and cfg.discrete_actions == () and cfg.manoeuvres == ()
+    assert cfg.action_bins == 0 and cfg.vector_embed == 0
+    p = ExpertPolicy(old)
+    assert p.discrete == [] and p.n_continuous_out == len(ACTION_NAMES) and p.vector_encoder is None
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"hidden": []}, "hidden: the heads need at least one hidden layer"),
+        ({"hidden": [256, 0]}, "hidden must be an integer >= 1"),
+        ({"vector_embed": -1}, "vector_embed must be an integer >= 0"),
+        ({"log_std_min": float("nan")}, "log_std_min must be a finite number"),
+        ({"action_bins": 2.5}, "action_bins must be an integer >= 0"),
+    ],
+)
+def test_a_config_option_out_of_range_is_refused_by_name(change, message):
+    with pytest.raises(ValueError, match=message):
+        policy_config("place", **change)
+
+
+def test_a_config_whose_actions_do_not_split_into_continuous_and_discrete_is_refused():
+    cfg = policy_config("place")
+    with pytest.raises(ValueError, match="must split action_names"):
+        dataclasses.replace(cfg, continuous_actions=("v",))
+    with pytest.raises(ValueError, match="action_names must be some of the env's"):
+        dataclasses.replace(cfg, action_names=("v", "omega", "h_dot", "jump"))
+    with pytest.raises(ValueError, match="unknown policy options"):
+        policy_config("place", inputs=())
+
+
+def _corrupt(text: str):
+    return lambda d: (d / "config.json").write_text(text)
+
+
+def _edit_config(edit):
+    def apply(d: Path) -> None:
+        cfg = json.loads((d / "config.json").read_text())
+        edit(cfg)
+        (d / "config.json").write_text(json.dumps(cfg))
+
+    return apply
+
+
+CORRUPT_CHECKPOINTS = {
+    "not JSON": (_corrupt('{"kind": "place",'), "config.json: not a readable policy config"),
+    "not an object": (_corrupt("[1, 2]"), "config.json: not a policy config"),
+    "missing keys": (_edit_config(lambda c: (c.pop("kind"), c.pop("inputs"))), "config.json: missing keys ['kind', 'inputs']"),
+    "an unknown key": (_edit_config(lambda c: c.update(hiden=[64])), "config.json: unknown keys ['hiden']"),
+    "a wrong type": (_edit_config(lambda c: c.update(lidar_embed="big")), "config.json: lidar_embed must be an integer >= 1"),
+    "other weights": (_edit_config(lambda c: c.update(hidden=[64, 64])), "model.safetensors: not the weights of the policy"),
+    "corrupt weights": (lambda d: (d / "model.safetensors").write_bytes(b"\x00" * 16), "model.safetensors: not the weights of the policy"),
+}
+
+
+@pytest.mark.parametrize("case", list(CORRUPT_CHECKPOINTS))
+def test_a_corrupt_checkpoint_is_refused_with_one_line_naming_its_file(case, tmp_path):
+    import shutil
+
+    corrupt, message = CORRUPT_CHECKPOINTS[case]
+    shutil.copytree(PRETRAINED / "place", tmp_path / "place")
+    corrupt(tmp_path / "place")
+    with pytest.raises(CheckpointError) as e:
+        load_policy(tmp_path, "place")
+    assert message in str(e.value) and str(tmp_path / "place") in str(e.value) and "\n" not in str(e.value), str(e.value)
+    if "weights" not in case:  # a tool that checks its folders first (hmer-eval) finds it before any worker loads it
+        with pytest.raises(CheckpointError, match="config.json"):
+            policy_dir(tmp_path, "place")
 
 
 # -- behavioural cloning on a small run ------------------------------------------------------------------
@@ -632,9 +745,10 @@ def test_a_checkpoint_of_another_record_contract_is_refused_by_name(tmp_path):
 
     ExpertPolicy(policy_config("nav")).save(tmp_path / "now" / "nav" / "deployed", {})
     assert list(load_policy(tmp_path / "now", "nav").manoeuvres) == list(MANOEUVRES[Expert.NAV])
-    old = policy_config("nav")
-    old["manoeuvres"] = old["manoeuvres"][:-1]  # the contract before "wait"
-    old["inputs"] = [[k, [len(old["manoeuvres"])] if k == OBS_PREV_MANOEUVRE else s] for k, s in old["inputs"]]
+    now = policy_config("nav")
+    before_wait = now.manoeuvres[:-1]  # the contract before "wait"
+    inputs = [(k, (len(before_wait),) if k == OBS_PREV_MANOEUVRE else s) for k, s in now.inputs]
+    old = dataclasses.replace(now, manoeuvres=before_wait, inputs=inputs)
     ExpertPolicy(old).save(tmp_path / "old" / "nav" / "deployed", {})
     with pytest.raises(ValueError, match=r"nav/deployed was trained on another record contract"):
         load_policy(tmp_path / "old", "nav")

@@ -2,18 +2,17 @@
 
 An expert's decision costs more than the env step it drives (a batch-of-one forward pass, sampling,
 the pipeline: ``BENCHMARKS.md``). Made in the learner's process for every sub-environment, the
-decisions serialise there while the other cores wait. So each process of the
-``SharedMemoryVectorEnv`` holds a :class:`RolloutActor` instead of a bare env: the env, its
-controller (planner, pipelines, a copy of every policy) and its
-:class:`~hmer_data.finetune.rollout.RolloutRunner`. The learner asks all of them at once (the vector env's ``call``, which runs sub-environment
-0 in its own process while the workers run theirs) to collect a rollout, and sends the updated
-weights back once per update.
+decisions serialise there while the other cores wait. So each process of the run's
+:class:`~hmer_data.finetune.pool.ActorPool` holds a :class:`RolloutActor`: the env, its controller
+(planner, pipelines, a copy of every policy) and its :class:`~hmer_data.finetune.rollout.RolloutRunner`.
+The learner asks all of them at once (the pool runs actor 0 in the learner's process while the
+workers run theirs) to collect a rollout, and sends the updated weights back once per update.
 
 A process may hold several sub-environments (``--envs-per-process``), whose decisions are then
 made in one forward pass per expert (``finetune.broker``). Each sub-environment has its own seed
 stream (seeds ``i, i + n, i + 2n, ...`` of the run's range) and its own reward scalers, each
 process its own torch random state for sampling, so what a process collects does not depend on
-how fast the others are; ``resume_state`` carries all of it for ``--resume``.
+how fast the others are; ``resume_state`` carries all of it for ``--resume`` (``restore``).
 """
 
 from __future__ import annotations
@@ -21,8 +20,6 @@ from __future__ import annotations
 import functools
 from typing import Any
 
-import gymnasium as gym
-import numpy as np
 import torch
 
 from hmer_data.finetune.broker import DecisionBroker, SubEnvThread
@@ -54,17 +51,14 @@ class SeedStream:
         return s
 
 
-class RolloutActor(gym.Env):
-    """One process's sub-environments and their controllers; driven only through ``call`` (never ``step``).
+class RolloutActor:
+    """One process's sub-environments and their controllers.
 
     It holds ``per_process`` sub-environments, indices ``index * per_process + j``; with
     ``demonstrator`` their controllers are the rule-based skills (no policies, no transitions). One is stepped
     in the process's own thread, as before there were several; more are stepped each by its own
     thread, their decisions batched by a :class:`~hmer_data.finetune.broker.DecisionBroker`.
     """
-
-    observation_space = gym.spaces.Box(0.0, 1.0, (1,), np.float32)
-    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
 
     def __init__(
         self,
@@ -113,13 +107,6 @@ class RolloutActor(gym.Env):
         """The first sub-environment's runner (the only one at one sub-environment per process)."""
         return self.runners[0]
 
-    # gymnasium's interface, unused: the learner drives actors by ``call``.
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
-        return np.zeros(1, np.float32), {}
-
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
-        raise RuntimeError("a RolloutActor is driven by call('collect', steps), not step()")
-
     def _sampling(self, fn, *args):
         with torch.random.fork_rng(devices=[]):
             torch.set_rng_state(self.rng)
@@ -152,16 +139,15 @@ class RolloutActor(gym.Env):
         for e, s in states.items():
             self.policies[e].load_state_dict(s)
 
-    @property
     def resume_state(self) -> dict[str, Any]:
-        """What ``--resume`` needs of this process (read with ``get_attr``, set per process with ``set_attr``)."""
+        """What ``--resume`` needs of this process (``restore`` sets it)."""
         subenvs = [{"seed_position": r.seeds.position, "scalers": {e: s.state_dict() for e, s in r.scalers.items()}} for r in self.runners]
         if len(subenvs) == 1:  # the layout of runs with one sub-environment per process
             return {**subenvs[0], "rng": self.rng}
         return {"rng": self.rng, "subenvs": subenvs}
 
-    @resume_state.setter
-    def resume_state(self, state: dict[str, Any]) -> None:
+    def restore(self, state: dict[str, Any]) -> None:
+        """Continue from a ``resume_state`` of this process."""
         self.rng = state["rng"]
         subenvs = state.get("subenvs", [state])
         if len(subenvs) != len(self.runners):

@@ -129,8 +129,8 @@ class DecisionBroker:
             policy = posted[slots[0]][0].policy
             obs = {k: torch.from_numpy(np.stack([posted[s][1][k] for s in slots])) for k in policy.inputs}
             f = policy.features(obs)
-            values = policy.critic(f)[:, 0]
-            heads = policy.actor(f)
+            values = policy.value_from_features(f)
+            heads = policy.actor_output(f)
             for j, s in enumerate(slots):
                 decided[s] = (f[j : j + 1], heads[j : j + 1], float(values[j]))
             self.batches += 1

@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from hmer_data.policies.bins import DiagGaussian
-from hmer_data.policies.policy import ExpertPolicy
+from hmer_data.policies.distributions import kl_from
+from hmer_data.policies.policy import ExpertPolicy, PolicyEvaluation
 
 
 @dataclass
@@ -98,20 +98,15 @@ def set_std(policy: ExpertPolicy, std: float | None, min_std: float) -> None:
 
 def param_groups(policy: ExpertPolicy) -> tuple[list[nn.Parameter], list[nn.Parameter]]:
     """The actor's parameters (encoder, actor head, log-std) and the critic head's."""
-    critic = list(policy.critic.parameters())
+    critic = policy.critic_parameters()
     ids = {id(p) for p in critic}
     return [p for p in policy.parameters() if id(p) not in ids], critic
-
-
-def encoder_parameters(policy: ExpertPolicy) -> list[nn.Parameter]:
-    """What ``policy.features`` computes with: the scan and image CNNs and the vector MLP."""
-    return [p for m in (policy.lidar, policy.camera, policy.vector_encoder) if m is not None for p in m.parameters()]
 
 
 def make_optimizer(policy: ExpertPolicy, cfg: PPOConfig) -> torch.optim.Adam:
     actor, critic = param_groups(policy)
     if not cfg.train_encoder:
-        frozen = {id(p) for p in encoder_parameters(policy)}
+        frozen = {id(p) for p in policy.encoder_parameters()}
         actor = [p for p in actor if id(p) not in frozen]
     return torch.optim.Adam(
         [{"params": actor, "lr": actor_lr(cfg), "name": "actor"}, {"params": critic, "lr": cfg.lr, "name": "critic"}], eps=1e-5
@@ -130,41 +125,29 @@ def actor_lr_scale(update: int, cfg: PPOConfig) -> float:
     return 1.0 if cfg.actor_ramp_updates <= 0 else min(1.0, (k + 1) / cfg.actor_ramp_updates)
 
 
-def _features(policy: ExpertPolicy, batch: dict[str, Any]) -> torch.Tensor:
-    """A batch's encoder features: its ``features`` where it carries them, else ``obs`` encoded.
+def _evaluate(policy: ExpertPolicy, batch: dict[str, Any], value_grad_to_encoder: bool) -> PolicyEvaluation:
+    """The policy's view of a batch's decisions.
 
-    ``features`` are a frozen encoder's, kept by the rollout (``PPOConfig.train_encoder``).
+    On the batch's ``features`` where it carries them (a frozen encoder's, kept by the rollout:
+    ``PPOConfig.train_encoder``), else on its ``obs``.
     """
-    return batch["features"] if "features" in batch else policy.features(batch["obs"])
+    return policy.evaluate(
+        batch.get("obs"),
+        batch["actions"],
+        batch.get("manoeuvres"),
+        features=batch.get("features"),
+        value_grad_to_encoder=value_grad_to_encoder,
+    )
 
 
-def _value(policy: ExpertPolicy, batch: dict[str, Any], detach: bool) -> tuple[Any, torch.Tensor]:
-    """The distribution and value on a batch (``_features``)."""
-    f = _features(policy, batch)
-    dist = policy.distribution_from_features(f)
-    return dist, policy.critic(f.detach() if detach else f).squeeze(-1)
+def _value(policy: ExpertPolicy, batch: dict[str, Any]) -> torch.Tensor:
+    return policy.value(batch.get("obs"), features=batch.get("features"))
 
 
-def kl_from(reference: Any, dist: Any) -> torch.Tensor:
-    """KL(reference || dist) ``[B]`` of two policy distributions.
-
-    Of two hybrid ones: the Gaussians' plus each categorical's. With a manoeuvre head (the chain
-    rule of the parameterised action): the manoeuvre's KL plus each manoeuvre's action KL weighted
-    by the reference's probability of that manoeuvre.
-    """
-    from torch.distributions import kl_divergence
-
-    if reference.has_manoeuvre != dist.has_manoeuvre:
-        raise ValueError("the KL anchor needs two policies of the same kind (both with a manoeuvre head or neither)")
-    if dist.has_manoeuvre:
-        heads = kl_from(reference.heads, dist.heads)  # [B, M]
-        return kl_divergence(reference.manoeuvre, dist.manoeuvre) + (reference.manoeuvre.probs * heads).sum(-1)
-    if not (isinstance(reference.cont, DiagGaussian) and isinstance(dist.cont, DiagGaussian)):
-        raise ValueError("the KL anchor needs single-Gaussian policies (action_bins 0)")
-    kl = kl_divergence(reference.cont.normal, dist.cont.normal).sum(-1)
-    for r, c in zip(reference.cats, dist.cats, strict=True):
-        kl = kl + kl_divergence(r, c)
-    return kl
+def _reference_output(reference: ExpertPolicy, batch: dict[str, Any]) -> torch.Tensor:
+    """The reference's actor output on a batch (``features`` of a frozen encoder are the same for both policies)."""
+    f = batch["features"] if "features" in batch else reference.features(batch["obs"])
+    return reference.actor_output(f)
 
 
 def ppo_losses(
@@ -177,21 +160,20 @@ def ppo_losses(
     ``log_probs``, ``advantages``, ``returns`` [B]. With ``reference`` (the starting policy) and
     ``cfg.bc_kl_coef`` > 0, also ``bc_kl``, the mean KL from the reference.
     """
-    dist, value = _value(policy, batch, detach=not cfg.value_grad_to_encoder)
-    logp = dist.log_prob(batch["actions"], batch.get("manoeuvres"))
-    log_ratio = logp - batch["log_probs"]
+    ev = _evaluate(policy, batch, cfg.value_grad_to_encoder)
+    log_ratio = ev.log_prob - batch["log_probs"]
     ratio = log_ratio.exp()
     adv = batch["advantages"]
     if cfg.normalize_advantages and adv.numel() > 1:
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     surrogate = torch.min(ratio * adv, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * adv)
-    entropy = dist.entropy().mean()
+    entropy = ev.entropy.mean()
     with torch.no_grad():
         approx_kl = ((ratio - 1) - log_ratio).mean()  # k3 estimator, >= 0
         clip_frac = ((ratio - 1).abs() > cfg.clip).float().mean()
     out = {
         "policy": -surrogate.mean(),
-        "value": 0.5 * (value - batch["returns"]).pow(2).mean(),
+        "value": 0.5 * (ev.value - batch["returns"]).pow(2).mean(),
         "entropy": entropy,
         "approx_kl": approx_kl,
         "clip_frac": clip_frac,
@@ -199,8 +181,8 @@ def ppo_losses(
     }
     if reference is not None and cfg.bc_kl_coef > 0:
         with torch.no_grad():  # ``ppo_update`` computes the reference's output once per update
-            ref_out = batch["reference_out"] if "reference_out" in batch else reference.actor(_features(reference, batch))
-        out["bc_kl"] = kl_from(reference.distribution_from_output(ref_out), dist).mean()
+            ref_out = batch["reference_out"] if "reference_out" in batch else _reference_output(reference, batch)
+        out["bc_kl"] = kl_from(reference.distribution_from_output(ref_out), ev.distribution).mean()
     return out
 
 
@@ -238,7 +220,7 @@ def ppo_update(
     if reference is not None and train_actor and cfg.bc_kl_coef > 0:
         # The reference is frozen: its actor output on each transition is the same in every epoch.
         with torch.no_grad():
-            batch = {**batch, "reference_out": torch.cat([reference.actor(_features(reference, c)) for c in _in_order(batch)])}
+            batch = {**batch, "reference_out": torch.cat([_reference_output(reference, c) for c in _in_order(batch)])}
     stats: dict[str, list[float]] = {"policy": [], "value": [], "entropy": [], "approx_kl": [], "clip_frac": [], "bc_kl": []}
     epochs_done = 0
     policy.train()
@@ -265,7 +247,7 @@ def ppo_update(
         epochs_done += 1  # whole epochs only
     policy.eval()
     with torch.no_grad():
-        v = torch.cat([_value(policy, c, True)[1] for c in _in_order(batch)])
+        v = torch.cat([_value(policy, c) for c in _in_order(batch)])
     ret = batch["returns"]
     var = float(ret.var()) if n > 1 else 0.0
     explained = float("nan") if var == 0 else 1.0 - float((ret - v).var()) / var

@@ -91,7 +91,7 @@ class SampledSkill(LearnedSkill):
             self.decision = broker.decide(slot, self, record)
         else:
             f = self.policy.features(self.policy.batch_of_one(record))
-            self.decision = self.decision_from(record, f, self.policy.actor(f), float(self.policy.critic(f)[0, 0]))
+            self.decision = self.decision_from(record, f, self.policy.actor_output(f), float(self.policy.value_from_features(f)[0]))
         self.decisions += 1
         return np.clip(self.decision.action, -1.0, 1.0).astype(np.float32), self.decision.manoeuvre, SkillStatus()
 

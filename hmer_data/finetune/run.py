@@ -32,8 +32,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from hmer_data.finetune.actor import RolloutActor, merge, policy_spec
+from hmer_data.finetune.pool import ActorPool
 from hmer_data.finetune.ppo import PPOConfig, make_optimizer, ppo_update, set_std
-from hmer_data.finetune.rollout import TASKS
+from hmer_data.finetune.rollout import TASKS, Rollout
 from hmer_data.keys import Expert
 from hmer_data.policies.policy import ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
@@ -178,8 +180,12 @@ def load_start(cfg: FinetuneConfig) -> dict[str, ExpertPolicy]:
 
     fresh = set(cfg.experts) if cfg.from_scratch else set()
     try:
-        loaded = {e: load_policy(cfg.checkpoints, e) for e in cfg.acting if cfg.checkpoints is not None and (e not in fresh or cfg.stats_from is None)}
-    except FileNotFoundError as e:
+        loaded = {
+            e: load_policy(cfg.checkpoints, e)
+            for e in cfg.acting
+            if cfg.checkpoints is not None and (e not in fresh or cfg.stats_from is None)
+        }
+    except (FileNotFoundError, ValueError) as e:  # none saved, a corrupt one (CheckpointError), another kind or contract
         raise FinetuneError(str(e)) from None
     if not cfg.from_scratch:
         for e in cfg.experts:
@@ -192,8 +198,16 @@ def load_start(cfg: FinetuneConfig) -> dict[str, ExpertPolicy]:
             out[e] = loaded[e]
             continue
         source = loaded.get(e)
-        p = ExpertPolicy(policy_config(e, vector_embed=source.config.get("vector_embed") if source is not None else None))
-        p.set_normalisation(source.normalisation() if source is not None else dataset_stats(cfg.stats_from, e))
+        p = ExpertPolicy(policy_config(e, vector_embed=source.config.vector_embed if source is not None else None))
+        if source is not None:
+            p.set_normalisation(source.normalisation())
+        else:
+            try:
+                p.set_normalisation(dataset_stats(cfg.stats_from, e))
+            except (KeyError, ValueError) as err:  # statistics of other features, or of other shapes
+                raise FinetuneError(
+                    f"--stats-from {cfg.stats_from}: the {e} dataset's statistics do not fit a {e} policy ({err})"
+                ) from None
         set_std(p, None, cfg.ppo.min_std)
         p.eval()
         out[e] = p
@@ -206,8 +220,13 @@ def dataset_stats(root: Path, expert: str) -> dict[str, Any]:
 
     for path in (Path(root) / expert / "meta" / "stats.json", Path(root) / "meta" / "stats.json"):
         if path.is_file():
-            features = json.loads((path.parent / "info.json").read_text())["features"]
-            return unpack_stats(json.loads(path.read_text()), features)
+            try:
+                features = json.loads((path.parent / "info.json").read_text())["features"]
+                return unpack_stats(json.loads(path.read_text()), features)
+            except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+                raise FinetuneError(
+                    f"--stats-from {root}: {path.parent} is not a dataset's meta folder ({type(e).__name__}: {e})"
+                ) from None
     raise FinetuneError(f"--stats-from {root}: no {expert}/meta/stats.json")
 
 
@@ -323,76 +342,89 @@ def _append_csv(path: Path, row: dict[str, Any]) -> None:
         w.writerow(row)
 
 
-def _update_experts(r, cfg: FinetuneConfig, policies, learners, optims, update: int, gen, device, references) -> dict[str, Any]:
-    """One PPO update of every trained expert on its own transitions of rollout ``r``; the CSV columns."""
-    row: dict[str, Any] = {}
-    for e in cfg.experts:
-        batch = r.batch(e, learners[e], cfg.ppo.gamma, cfg.ppo.gae_lambda, device)
-        stats = dict.fromkeys(UPDATE_STATS, float("nan"))
-        if batch is not None:
-            stats = ppo_update(learners[e], optims[e], batch, cfg.ppo, update, gen, references.get(e))
-        if learners[e] is not policies[e]:
-            policies[e].load_state_dict(learners[e].state_dict())
-        row.update({f"{e}_{k}": v for k, v in stats.items()})
-        rets = [ep.returns[e] for ep in r.episodes if e in ep.returns]
-        row[f"{e}_episode_return"] = float(np.mean(rets)) if rets else float("nan")
-    return row
+@dataclass
+class Learners:
+    """What the learner holds: the experts, PPO's copies of the trained ones, their optimisers, and how far it got.
+
+    ``policies`` act (in the actors, and at every evaluation) and are saved; ``learners`` are what
+    PPO updates (the same objects on the CPU, copies on a GPU, copied back after every update);
+    ``references`` are the starting policies, frozen, for the KL anchor.
+    """
+
+    policies: dict[str, ExpertPolicy]
+    learners: dict[str, ExpertPolicy]
+    references: dict[str, ExpertPolicy]
+    optimizers: dict[str, torch.optim.Optimizer]
+    generator: torch.Generator
+    update: int = 0
+    step: int = 0
+    evals: list[dict[str, Any]] = field(default_factory=list)
+
+    @classmethod
+    def start(cls, cfg: FinetuneConfig, device: torch.device) -> Learners:
+        """The learner as PPO starts (``load_start``), its optimisers fresh."""
+        policies = load_start(cfg)
+        learners = {e: (copy.deepcopy(policies[e]).to(device) if device.type != "cpu" else policies[e]) for e in cfg.experts}
+        # The starting policies, frozen (the same on --resume: load_start is deterministic).
+        references = {e: copy.deepcopy(learners[e]).eval().requires_grad_(False) for e in cfg.experts} if cfg.ppo.bc_kl_coef > 0 else {}
+        optimizers = {e: make_optimizer(learners[e], cfg.ppo) for e in cfg.experts}
+        return cls(policies, learners, references, optimizers, torch.Generator().manual_seed(cfg.seed))
+
+    def weights(self, experts: tuple[str, ...]) -> dict[str, dict[str, torch.Tensor]]:
+        """The trained experts' weights as the actors load them (CPU tensors)."""
+        return {e: {k: v.detach().cpu() for k, v in self.policies[e].state_dict().items()} for e in experts}
+
+    def state_dict(self, experts: tuple[str, ...]) -> dict[str, Any]:
+        """What ``resume.pt`` keeps of the learner (the actors' part is theirs: ``RolloutActor.resume_state``)."""
+        return {
+            "policies": {e: self.learners[e].state_dict() for e in experts},
+            "optimizers": {e: self.optimizers[e].state_dict() for e in experts},
+            "generator": self.generator.get_state(),
+            "update": self.update,
+            "step": self.step,
+            "evals": self.evals,
+        }
+
+    def load_state_dict(self, state: dict[str, Any], experts: tuple[str, ...]) -> None:
+        for e in experts:
+            self.learners[e].load_state_dict(state["policies"][e])
+            self.policies[e].load_state_dict(state["policies"][e])
+            self.optimizers[e].load_state_dict(state["optimizers"][e])
+        self.generator.set_state(state["generator"])
+        self.update, self.step, self.evals = state["update"], state["step"], state["evals"]
 
 
-def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
-    """Run PPO as ``cfg`` says; returns the summary (also in ``DIR/summary.json``)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    from gymnasium.vector import AutoresetMode
-
-    import hmer_data.envs  # noqa: F401 - registers the env
-    from hmer_data.envs.vector import SharedMemoryVectorEnv
-    from hmer_data.finetune.actor import RolloutActor, merge, policy_spec
-
+def _prepare_out(cfg: FinetuneConfig) -> Path:
+    """The output folder, checked (a --resume needs its resume.pt; a fresh run an empty folder); not made yet."""
     out = Path(cfg.out)
-    resume_path = out / "resume.pt"
     if cfg.resume:
-        if not resume_path.is_file():
-            raise FileNotFoundError(f"--resume: no {resume_path}")
+        if not (out / "resume.pt").is_file():
+            raise FileNotFoundError(f"--resume: no {out / 'resume.pt'}")
     else:
         refuse_nonempty(out, cfg.force)
-    out.mkdir(parents=True, exist_ok=True)
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
-    device = resolve_device(cfg.device)
+    return out
 
-    policies = load_start(cfg)
-    learners = {e: (copy.deepcopy(policies[e]).to(device) if device.type != "cpu" else policies[e]) for e in cfg.experts}
-    # The starting policies, frozen, for the KL anchor (the same on --resume: load_start is deterministic).
-    references = {e: copy.deepcopy(learners[e]).eval().requires_grad_(False) for e in cfg.experts} if cfg.ppo.bc_kl_coef > 0 else {}
-    optims = {e: make_optimizer(learners[e], cfg.ppo) for e in cfg.experts}
-    gen = torch.Generator().manual_seed(cfg.seed)
-    update, step = 0, 0
-    evals: list[dict[str, Any]] = []
-    actor_states = None
-    resolved = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "provenance": provenance()}
-    if cfg.resume:
-        state = torch.load(resume_path, weights_only=False)
-        diff = changed_settings(state["config"]["config"], cfg, RESUMABLE_CHANGES, PREDATES)
-        if diff:
-            raise FinetuneError(
-                f"--resume: the settings differ from the run in {out}: {', '.join(diff)} (only --steps and where it runs may change)"
-            )
-        for e in cfg.experts:
-            learners[e].load_state_dict(state["policies"][e])
-            policies[e].load_state_dict(state["policies"][e])
-            optims[e].load_state_dict(state["optimizers"][e])
-        gen.set_state(state["generator"])
-        update, step, evals, actor_states = state["update"], state["step"], state["evals"], state["actors"]
-        _truncate_updates(out / "updates.csv", update)
-    else:
-        (out / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
 
-    update_threads = cfg.update_threads or min(cfg.envs // cfg.envs_per_process, os.cpu_count() or 1)
+def _resume(cfg: FinetuneConfig, run: Learners, out: Path) -> list[dict[str, Any]]:
+    """Continue the run in ``out``: the learner's state from its resume.pt; returns the actors' states."""
+    state = torch.load(out / "resume.pt", weights_only=False)
+    diff = changed_settings(state["config"]["config"], cfg, RESUMABLE_CHANGES, PREDATES)
+    if diff:
+        raise FinetuneError(
+            f"--resume: the settings differ from the run in {out}: {', '.join(diff)} (only --steps and where it runs may change)"
+        )
+    run.load_state_dict(state, cfg.experts)
+    _truncate_updates(out / "updates.csv", run.update)
+    return state["actors"]
+
+
+def _start_actors(cfg: FinetuneConfig, policies: dict[str, ExpertPolicy]) -> ActorPool:
+    """One rollout actor per process, each with ``--envs-per-process`` sub-environments; sub-environment i runs tasks[i % len(tasks)]."""
     tasks = [cfg.tasks[i % len(cfg.tasks)] for i in range(cfg.envs)]
     spec = policy_spec(policies)
     seed_range = (TRAINING_SEEDS_START + 100_000 * cfg.seed, COLLECTION.stop)
     k = cfg.envs_per_process
-    actors = [
+    factories = [
         functools.partial(
             RolloutActor,
             p,
@@ -405,71 +437,108 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
             cfg.ppo.gamma,
             not cfg.ppo.train_encoder,
             k,
-        )
+        )  # fmt: skip
         for p in range(cfg.envs // k)
     ]
-    envs = SharedMemoryVectorEnv(actors, autoreset_mode=AutoresetMode.DISABLED)
-    try:
+    return ActorPool(factories)
+
+
+def _update_experts(rollout: Rollout, cfg: FinetuneConfig, run: Learners, device: torch.device) -> dict[str, Any]:
+    """One PPO update of every trained expert on its own transitions of ``rollout`` (advantages: GAE per sub-environment); the CSV columns."""
+    row: dict[str, Any] = {}
+    for e in cfg.experts:
+        learner = run.learners[e]
+        batch = rollout.batch(e, learner, cfg.ppo.gamma, cfg.ppo.gae_lambda, device)
+        stats = dict.fromkeys(UPDATE_STATS, float("nan"))
+        if batch is not None:
+            stats = ppo_update(learner, run.optimizers[e], batch, cfg.ppo, run.update, run.generator, run.references.get(e))
+        if learner is not run.policies[e]:
+            run.policies[e].load_state_dict(learner.state_dict())
+        row.update({f"{e}_{k}": v for k, v in stats.items()})
+        rets = [ep.returns[e] for ep in rollout.episodes if e in ep.returns]
+        row[f"{e}_episode_return"] = float(np.mean(rets)) if rets else float("nan")
+    return row
+
+
+def _checkpoint(out: Path, cfg: FinetuneConfig, run: Learners, pool: ActorPool, resolved: dict[str, Any]) -> None:
+    """Save the experts at this step, evaluate them, choose the checkpoint to hand on, and write resume.pt."""
+    step_dir = out / f"step-{run.step:08d}"
+    if not step_dir.exists():
+        _save_step(step_dir, run.policies, cfg, run.step)
+    run.evals.append({"step": run.step, "update": run.update, **evaluate(step_dir, cfg)})
+    _write_csv(out / "evals.csv", run.evals)
+    chosen = {**select_checkpoint(run.evals, cfg.tasks), "episodes": cfg.eval_episodes, "rule": SELECTION_RULE}
+    (out / "selected.json").write_text(json.dumps(chosen, indent=2))
+    _plot(run.evals, out / "curves.png", f"PPO {'from scratch' if cfg.from_scratch else 'from BC'}: {', '.join(cfg.experts)}")
+    state = {"config": resolved, **run.state_dict(cfg.experts), "actors": pool.call("resume_state")}
+    tmp = out / "resume.tmp"
+    torch.save(state, tmp)
+    tmp.replace(out / "resume.pt")
+
+
+def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
+    """Run PPO as ``cfg`` says; returns the summary (also in ``DIR/summary.json``).
+
+    Setup (the output folder, the learner, a resumed run's state), the rollout actors, then per
+    update: a rollout in every sub-environment, each trained expert's advantages and PPO update on
+    its own transitions, the new weights to the actors, one row of ``updates.csv``; every
+    ``--eval-every`` steps a checkpoint, after which the episodes start afresh.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import hmer_data.envs  # noqa: F401 - registers the env
+
+    # -- setup
+    out = _prepare_out(cfg)
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    device = resolve_device(cfg.device)
+    run = Learners.start(cfg, device)
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "provenance": provenance()}
+    actor_states = _resume(cfg, run, out) if cfg.resume else None
+    if not cfg.resume:
+        (out / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
+    update_threads = cfg.update_threads or min(cfg.envs // cfg.envs_per_process, os.cpu_count() or 1)
+
+    with _start_actors(cfg, run.policies) as pool:
         if actor_states is not None:
-            envs.set_attr("resume_state", list(actor_states))
-
-        def checkpoint() -> None:
-            step_dir = out / f"step-{step:08d}"
-            if not step_dir.exists():
-                _save_step(step_dir, policies, cfg, step)
-            row = {"step": step, "update": update, **evaluate(step_dir, cfg)}
-            evals.append(row)
-            _write_csv(out / "evals.csv", evals)
-            chosen = {**select_checkpoint(evals, cfg.tasks), "episodes": cfg.eval_episodes, "rule": SELECTION_RULE}
-            (out / "selected.json").write_text(json.dumps(chosen, indent=2))
-            _plot(evals, out / "curves.png", f"PPO {'from scratch' if cfg.from_scratch else 'from BC'}: {', '.join(cfg.experts)}")
-            state = {
-                "config": resolved,
-                "policies": {e: learners[e].state_dict() for e in cfg.experts},
-                "optimizers": {e: optims[e].state_dict() for e in cfg.experts},
-                "generator": gen.get_state(),
-                "actors": list(envs.get_attr("resume_state")),
-                "update": update,
-                "step": step,
-                "evals": evals,
-            }
-            torch.save(state, resume_path.with_suffix(".tmp"))
-            resume_path.with_suffix(".tmp").replace(resume_path)
-
-        if not evals:
-            checkpoint()
-        bar = progress(cfg.total_updates * cfg.rollout_steps, desc="ppo", unit="step", disable=not cfg.progress, initial=step)
+            pool.call_each("restore", [(s,) for s in actor_states])
+        if not run.evals:
+            _checkpoint(out, cfg, run, pool, resolved)  # the starting point's evaluation (step 0)
+        bar = progress(cfg.total_updates * cfg.rollout_steps, desc="ppo", unit="step", disable=not cfg.progress, initial=run.step)
         t0 = time.perf_counter()
-        envs.call("start")
-        while update < cfg.total_updates:
+        pool.call("start")
+        while run.update < cfg.total_updates:
+            # -- rollout: every sub-environment steps rollout_steps / envs times, the trained experts sampling
             t_roll = time.perf_counter()
-            r = merge(list(envs.call("collect", cfg.rollout_steps // cfg.envs)))
+            rollout = merge(pool.call("collect", cfg.rollout_steps // cfg.envs))
             t_upd = time.perf_counter()
-            step += r.env_steps
-            row: dict[str, Any] = {"update": update, "step": step, "rollout_s": t_upd - t_roll}
+            run.step += rollout.env_steps
+            row: dict[str, Any] = {"update": run.update, "step": run.step, "rollout_s": t_upd - t_roll}
+            # -- advantages and the PPO update, with the cores the waiting actors leave idle
             rollout_threads = torch.get_num_threads()
-            torch.set_num_threads(update_threads)  # the workers wait for the new weights meanwhile
-            row |= _update_experts(r, cfg, policies, learners, optims, update, gen, device, references)
+            torch.set_num_threads(update_threads)
+            row |= _update_experts(rollout, cfg, run, device)
             torch.set_num_threads(rollout_threads)
-            envs.call("load_policies", {e: {k: v.detach().cpu() for k, v in policies[e].state_dict().items()} for e in cfg.experts})
+            pool.call("load_policies", run.weights(cfg.experts))
+            # -- log
             row["update_s"] = time.perf_counter() - t_upd
-            row["episodes"] = len(r.episodes)
-            row["episode_success"] = float(np.mean([ep.success for ep in r.episodes])) if r.episodes else float("nan")
+            row["episodes"] = len(rollout.episodes)
+            row["episode_success"] = float(np.mean([ep.success for ep in rollout.episodes])) if rollout.episodes else float("nan")
             _append_csv(out / "updates.csv", row)
-            update += 1
-            bar.update(r.env_steps)
+            run.update += 1
+            bar.update(rollout.env_steps)
             bar.set_postfix(success=f"{row['episode_success']:.2f}", refresh=False)
-            if update % cfg.updates_per_eval == 0 or update == cfg.total_updates:
-                checkpoint()
-                envs.call("start")  # episodes restart at every checkpoint (so --resume equals an uninterrupted run)
+            # -- checkpoint
+            if run.update % cfg.updates_per_eval == 0 or run.update == cfg.total_updates:
+                _checkpoint(out, cfg, run, pool, resolved)
+                pool.call("start")  # episodes restart at every checkpoint (so --resume equals an uninterrupted run)
         bar.close()
-    finally:
-        envs.close()
     summary = {
-        "steps": step,
-        "updates": update,
-        "evals": evals,
-        "selected": select_checkpoint(evals, cfg.tasks),
+        "steps": run.step,
+        "updates": run.update,
+        "evals": run.evals,
+        "selected": select_checkpoint(run.evals, cfg.tasks),
         "train_s": time.perf_counter() - t0,
         "out": str(out),
     }

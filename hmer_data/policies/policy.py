@@ -1,22 +1,20 @@
-"""The expert policies: one class for the three experts and the monolithic Flat policy.
+"""The expert policies' model: one class for the three experts and the monolithic Flat policy.
 
-A policy is an encoder (per expert, paper Sec. V-B) with separate actor and critic MLP heads. The
-actor is hybrid. The continuous actions (v, omega) get a diagonal Gaussian, or optionally a mixture
-of Gaussians on action bins (``ACTION_BINS``, ``policies.bins``);
-their log-std is a state-independent parameter floored at ``log_std_min`` (under behavioural
-cloning the NLL of near-deterministic actions would drive it to minus infinity and leave PPO
-nothing to explore with). Each discrete action has a categorical head (``DISCRETE_ACTIONS``: the
-lift lower / hold / raise, the clamp open / closed).
-
-The navigator and the picker also decide their manoeuvre (``keys.MANOEUVRES``: drive / turn / creep /
-align; search / approach / back up / turn / insert / seat / lift): a categorical head of its own,
-and, per manoeuvre, its own copy of the action head above (a parameterised action: the manoeuvre,
-then that manoeuvre's action; :class:`ManoeuvreDistribution`). The manoeuvre is not an env action:
-the skill feeds it back to its pipeline, whose next record carries it as the previous manoeuvre.
-Its log-prob and entropy are part of the joint ones, so PPO improves it like the other discrete heads.
+A policy is an encoder (per expert, paper Sec. V-B) with separate actor and critic MLP heads. What
+it reads and decides, and the sizes of its networks, are its :class:`~hmer_data.policies.config.PolicyConfig`;
+its actions' distributions are ``policies.distributions``'. The actor is hybrid: the continuous
+actions (v, omega) get a diagonal Gaussian, or optionally a mixture of Gaussians on action bins
+(``policies.bins``), whose log-std is a state-independent parameter floored at ``log_std_min``;
+each discrete action has a categorical head. The navigator and the picker also decide their
+manoeuvre (``keys.MANOEUVRES``): a categorical head of its own and, per manoeuvre, its own copy
+of the action head (:class:`~hmer_data.policies.distributions.ManoeuvreDistribution`). The
+manoeuvre is not an env action: the skill feeds it back to its pipeline, whose next record
+carries it as the previous manoeuvre. Its log-prob and entropy are part of the joint ones, so PPO
+improves it like the other discrete heads.
 
 The same object serves BC (``fit_log_prob_parts`` of dataset actions and manoeuvres), PPO
-(sampling, ``evaluate_actions``, ``value``) and the planner (deterministic ``mode_one`` inside a
+(``evaluate``: log-prob, entropy and value of a batch of decisions; ``actor_output`` and
+``value_from_features`` for the rollouts) and the planner (deterministic ``mode_one`` inside a
 :class:`~hmer_data.policies.skill.LearnedSkill`).
 
 Inputs are the datasets' feature keys (``hmer_data.keys``); low-dimensional inputs are normalised
@@ -30,100 +28,49 @@ Saved as ``config.json`` + ``model.safetensors`` (huggingface_hub's ``PyTorchMod
 
 from __future__ import annotations
 
-import contextlib
-import copy
-import io
+import dataclasses
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
+import safetensors.torch
 import torch
 from huggingface_hub import PyTorchModelHubMixin
+from safetensors import SafetensorError
 from torch import nn
 from torch.distributions import Categorical
 
-from hmer_data.keys import (
-    ACTION_NAMES,
-    GOAL_NAMES,
-    IMAGE_SHAPE,
-    LIDAR_BEAMS,
-    MANOEUVRES,
-    NO_MANOEUVRE,
-    OBS_GOAL,
-    OBS_IMAGE_FRONT,
-    OBS_LIDAR,
-    OBS_LIDAR_DYNAMIC,
-    OBS_POSE_ERROR,
-    OBS_STATE,
-    POSE_ERROR_NAMES,
-    STATE_NAMES,
-    Expert,
-)
-from hmer_data.planner.pipeline import RECORD_KEYS
+from hmer_data.keys import ACTION_NAMES, NO_MANOEUVRE, OBS_IMAGE_FRONT
 from hmer_data.policies.bins import BinnedGaussian, DiagGaussian
+from hmer_data.policies.config import (
+    FLAT,
+    HOLD_ACTION,
+    IMAGE_KEYS,
+    INPUTS,
+    OWNED_ACTIONS,
+    POLICY_KINDS,
+    SCAN_KEYS,
+    CheckpointError,
+    PolicyConfig,
+    policy_config,
+)
+from hmer_data.policies.distributions import HybridDistribution, ManoeuvreDistribution, PolicyDistribution
 from hmer_data.policies.networks import LidarCNN, NatureCNN, mlp
 
-FLAT = "flat"
-POLICY_KINDS = ("nav", "pick", "place", FLAT)
-
-# Each policy kind's inputs: feature key -> shape. An expert reads its pipeline's record, exactly
-# what its phase dataset stores; flat reads the raw observations from `full`.
-INPUTS: dict[str, dict[str, tuple[int, ...]]] = {
-    **{e.value: dict(RECORD_KEYS[e]) for e in Expert},
-    FLAT: {
-        OBS_LIDAR: (LIDAR_BEAMS,),
-        OBS_IMAGE_FRONT: IMAGE_SHAPE,
-        OBS_STATE: (len(STATE_NAMES),),
-        OBS_GOAL: (len(GOAL_NAMES),),
-        OBS_POSE_ERROR: (len(POSE_ERROR_NAMES),),
-    },
-}
-IMAGE_KEYS = (OBS_IMAGE_FRONT,)
-SCAN_KEYS = (OBS_LIDAR, OBS_LIDAR_DYNAMIC)  # stacked as channels of the 1D-CNN
-
-# Each kind's own action space (paper Sec. I: "each expert ... its specific action space"). The
-# Navigation expert drives the chassis only; the lift and the clamp keep their state while it acts
-# (h_dot = 0 holds the fork height, clamp = 0 keeps the latch). The rule-based navigator commands
-# exactly that, so nothing is lost; a learned h_dot, however small its error, would integrate into
-# fork drift over a 30 s transport and set a carried load down (HBC at 0% on v0 data, docs/results.md).
-OWNED_ACTIONS: dict[str, tuple[str, ...]] = {
-    "nav": ("v", "omega"),
-    "pick": ACTION_NAMES,
-    "place": ACTION_NAMES,
-    FLAT: ACTION_NAMES,
-}
-HOLD_ACTION = 0.0  # the value of an action an expert does not own
-
-# Discrete action dimensions and the env values of their classes. The lift is lower / hold / raise:
-# "hold" is exact (a Gaussian mean near zero integrates into fork drift, and averages the rare
-# lower/raise pulses away), and the clamp is the paper's discrete clamping trigger, learned as a
-# level (open / closed) rather than as a +-1 pulse inside the env's hysteresis band.
-DISCRETE_ACTIONS: dict[str, tuple[float, ...]] = {"h_dot": (-1.0, 0.0, 1.0), "clamp": (-1.0, 1.0)}
-
-DEFAULTS: dict[str, Any] = {
-    "hidden": [256, 256],  # actor and critic heads (paper Table I)
-    "lidar_embed": 256,
-    "image_embed": 512,
-    "log_std_init": -0.5,
-    "log_std_min": -2.0,  # std >= 0.135 in action units ([-1, 1])
-    "action_bins": 0,  # 0: one Gaussian over (v, omega); K > 0: a mixture on K action bins (policies.bins)
-    "vector_embed": 0,  # 0: low-dimensional inputs concatenated raw; N > 0: through an MLP to N features first
-}
-# Bins of the continuous actions per kind (0: one Gaussian). The navigator and the picker switch
-# between manoeuvres (stop / go, turn left / right, forward / reverse), which one Gaussian averages;
-# a mixture on action bins represents them (``policies.bins``, ``hmer-train-bc --action-bins K``).
-# Measured on 100 demonstrations and 8 epochs it cloned worse than one Gaussian (nav: validation
-# MSE of the mode 0.0227 against 0.0132; 5 of 20 tuning episodes against 6, collisions 6 against 3;
-# docs/results.md), so it is not the default.
-ACTION_BINS = {"nav": 0, "pick": 0, "place": 0, FLAT: 0}
-# Low-dimensional inputs through their own MLP before they meet the image or scan features. Beside
-# the picker's 512 image features its state and target values were nearly ignored: a picker cloned
-# on 100 demonstrations turned at a constant rate while its target's lateral offset went from -0.5 to
-# +0.3 m. Embedded (128), the same data gave half the validation error (0.0087 against 0.0187) and
-# 4 of 12 tuning picks against 0 (docs/notes/manoeuvres). The others are not measured yet.
-VECTOR_EMBED = {"nav": 0, "pick": 128, "place": 0, FLAT: 0}
-FLAT_DEFAULTS = {"hidden": [512, 512]}  # "one large network"
+__all__ = [
+    "FLAT",
+    "HOLD_ACTION",
+    "INPUTS",
+    "OWNED_ACTIONS",
+    "POLICY_KINDS",
+    "CheckpointError",
+    "ExpertPolicy",
+    "PolicyConfig",
+    "PolicyEvaluation",
+    "policy_config",
+    "resolve_device",
+]
 
 STD_FLOOR = 1e-3  # a feature constant in the data is centred, not blown up
 
@@ -133,200 +80,6 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
-
-
-def policy_config(kind: str, **overrides: Any) -> dict[str, Any]:
-    """The full, JSON-serialisable config of a policy of ``kind`` with ``overrides`` applied."""
-    if kind not in POLICY_KINDS:
-        raise ValueError(f"policy kind must be one of {POLICY_KINDS}, got {kind!r}")
-    cfg = {
-        "kind": kind,
-        **copy.deepcopy(DEFAULTS),
-        "action_bins": ACTION_BINS[kind],
-        "vector_embed": VECTOR_EMBED[kind],
-        **(copy.deepcopy(FLAT_DEFAULTS) if kind == FLAT else {}),
-    }
-    unknown = set(overrides) - set(cfg)
-    if unknown:
-        raise ValueError(f"unknown policy options {sorted(unknown)}")
-    cfg.update({k: v for k, v in overrides.items() if v is not None})
-    # A list of [key, shape] pairs: the order of the features is part of the model (config.json
-    # is written with sorted keys, so a dict would lose it).
-    cfg["inputs"] = [[k, list(s)] for k, s in INPUTS[kind].items()]
-    owned = OWNED_ACTIONS[kind]
-    cfg["action_names"] = list(owned)
-    cfg["continuous_actions"] = [n for n in owned if n not in DISCRETE_ACTIONS]
-    cfg["discrete_actions"] = [[n, list(DISCRETE_ACTIONS[n])] for n in owned if n in DISCRETE_ACTIONS]
-    cfg["manoeuvres"] = list(MANOEUVRES[Expert(kind)]) if kind != FLAT else []
-    if cfg["manoeuvres"] and cfg["action_bins"]:
-        raise ValueError("action bins and a manoeuvre head do not combine: the manoeuvre already separates the modes")
-    return cfg
-
-
-class HybridDistribution:
-    """The continuous actions' distribution (``policies.bins``) and one categorical per discrete action.
-
-    Actions are env actions ``[*B, 4]`` (the columns the policy does not own are ignored); a discrete
-    column is read as the class whose value is nearest. The joint log-prob and entropy are the sums
-    of the parts'. The batch shape ``*B`` may have several dimensions (:class:`ManoeuvreDistribution`
-    holds one per manoeuvre). Methods take ``manoeuvres`` for the interface they share with
-    :class:`ManoeuvreDistribution`; here there is none, and they are ignored.
-    """
-
-    has_manoeuvre = False
-
-    def __init__(
-        self, cont: DiagGaussian | BinnedGaussian, cats: list[Categorical], cont_index: torch.Tensor, disc: list[tuple[int, torch.Tensor]]
-    ):
-        self.cont, self.cats, self.cont_index, self.disc = cont, cats, cont_index, disc
-
-    def classes(self, actions: torch.Tensor) -> list[torch.Tensor]:
-        """Class index ``[*B]`` of each discrete action column."""
-        return [(actions[..., col, None] - vals.to(actions)).abs().argmin(-1) for col, vals in self.disc]
-
-    def continuous(self, actions: torch.Tensor) -> torch.Tensor:
-        return actions.index_select(-1, self.cont_index.to(actions.device))
-
-    def log_prob_parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None):
-        """The continuous part's log-density ``[*B]``, each categorical's log-prob ``[*B]`` and (none here) the manoeuvre's."""
-        return self.cont.log_prob(self.continuous(actions)), self._discrete_log_probs(actions), None
-
-    def fit_log_prob_parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None):
-        """As ``log_prob_parts``, with the continuous part's behavioural-cloning objective (``fit_log_prob``)."""
-        return self.cont.fit_log_prob(self.continuous(actions)), self._discrete_log_probs(actions), None
-
-    def _discrete_log_probs(self, actions: torch.Tensor) -> list[torch.Tensor]:
-        return [c.log_prob(k) for c, k in zip(self.cats, self.classes(actions), strict=True)]
-
-    def log_prob(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
-        g, parts, _ = self.log_prob_parts(actions)
-        return g + sum(parts, torch.zeros_like(g))
-
-    def entropy(self) -> torch.Tensor:
-        h = self.cont.entropy()
-        return h + sum((c.entropy() for c in self.cats), torch.zeros_like(h))
-
-    def _env(self, cont: torch.Tensor, ks: list[torch.Tensor]) -> torch.Tensor:
-        out = torch.full((*cont.shape[:-1], len(ACTION_NAMES)), HOLD_ACTION, dtype=cont.dtype, device=cont.device)
-        out[..., self.cont_index.to(cont.device)] = cont
-        for (col, vals), k in zip(self.disc, ks, strict=True):
-            out[..., col] = vals.to(cont)[k]
-        return out
-
-    def mode(self) -> torch.Tensor:
-        """The most likely env action ``[*B, 4]`` (the continuous part's mode, each categorical's argmax)."""
-        return self._env(self.cont.mode(), [c.logits.argmax(-1) for c in self.cats])
-
-    def sample(self) -> torch.Tensor:
-        """A sampled env action ``[*B, 4]`` (continuous columns unclipped)."""
-        return self._env(self.cont.sample(), [c.sample() for c in self.cats])
-
-    def _none(self, like: torch.Tensor) -> torch.Tensor:
-        return torch.full(like.shape[:-1], NO_MANOEUVRE, dtype=torch.long, device=like.device)
-
-    def mode_decision(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The mode env action ``[*B, 4]`` and the manoeuvre ``[*B]`` (``NO_MANOEUVRE`` here)."""
-        a = self.mode()
-        return a, self._none(a)
-
-    def sample_decision(self) -> tuple[torch.Tensor, torch.Tensor]:
-        a = self.sample()
-        return a, self._none(a)
-
-    def cont_mode(self, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
-        """The continuous part's mode ``[*B, len(continuous)]``."""
-        return self.cont.mode()
-
-    def discrete_logits(self, manoeuvres: torch.Tensor | None = None) -> list[torch.Tensor]:
-        """Each discrete action's logits ``[*B, n]``."""
-        return [c.logits for c in self.cats]
-
-
-class ManoeuvreDistribution:
-    """A parameterised action: the manoeuvre (categorical over ``M``), then that manoeuvre's action.
-
-    ``heads`` is a :class:`HybridDistribution` of batch shape ``[B, M]``: row ``k`` is the action's
-    distribution under manoeuvre ``k``. The joint density of a decision ``(k, a)`` is
-    ``p(k) p_k(a)``, its entropy ``H(K) + sum_k p(k) H_k``. Acting takes the most likely manoeuvre
-    and that manoeuvre's mode; sampling draws the manoeuvre, then its action. Behavioural cloning
-    fits each manoeuvre's action on the frames where the demonstrator chose it (``fit_log_prob_parts``
-    with the demonstrated manoeuvres) and the manoeuvre head by cross-entropy.
-    """
-
-    has_manoeuvre = True
-
-    def __init__(self, manoeuvre: Categorical, heads: HybridDistribution):
-        self.manoeuvre, self.heads = manoeuvre, heads
-        self.cont_index, self.disc = heads.cont_index, heads.disc
-
-    @staticmethod
-    def _at(x: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """Row ``k[b]`` of ``x[b]``: ``[B, M, ...]`` -> ``[B, ...]``."""
-        idx = k.long().reshape(-1, 1, *([1] * (x.dim() - 2))).expand(-1, 1, *x.shape[2:])
-        return x.gather(1, idx).squeeze(1)
-
-    def _k(self, manoeuvres: torch.Tensor | None) -> torch.Tensor:
-        if manoeuvres is None:
-            raise ValueError("a policy with a manoeuvre head needs the manoeuvres of its actions")
-        k = manoeuvres.long().reshape(-1)
-        if bool((k < 0).any()):
-            raise ValueError("a manoeuvre is missing (NO_MANOEUVRE) where the policy needs one")
-        return k
-
-    def _expand(self, actions: torch.Tensor) -> torch.Tensor:
-        return actions[:, None, :].expand(-1, self.manoeuvre.logits.shape[-1], -1)
-
-    def classes(self, actions: torch.Tensor) -> list[torch.Tensor]:
-        return self.heads.classes(actions)
-
-    def _parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None, fit: bool):
-        k = self._k(manoeuvres)
-        parts = self.heads.fit_log_prob_parts if fit else self.heads.log_prob_parts
-        g, disc, _ = parts(self._expand(actions))
-        return self._at(g, k), [self._at(d, k) for d in disc], self.manoeuvre.log_prob(k)
-
-    def log_prob_parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None):
-        """At the given manoeuvres: the continuous log-density ``[B]``, each categorical's ``[B]``, the manoeuvre's ``[B]``."""
-        return self._parts(actions, manoeuvres, fit=False)
-
-    def fit_log_prob_parts(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None):
-        return self._parts(actions, manoeuvres, fit=True)
-
-    def log_prob(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
-        g, parts, m = self.log_prob_parts(actions, manoeuvres)
-        return g + sum(parts, torch.zeros_like(g)) + m
-
-    def entropy(self) -> torch.Tensor:
-        return self.manoeuvre.entropy() + (self.manoeuvre.probs * self.heads.entropy()).sum(-1)
-
-    def mode_decision(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The most likely manoeuvre ``[B]`` and its mode env action ``[B, 4]``."""
-        k = self.manoeuvre.logits.argmax(-1)
-        return self._at(self.heads.mode(), k), k
-
-    def sample_decision(self) -> tuple[torch.Tensor, torch.Tensor]:
-        k = self.manoeuvre.sample()
-        return self._at(self.heads.sample(), k), k
-
-    def mode(self) -> torch.Tensor:
-        return self.mode_decision()[0]
-
-    def sample(self) -> torch.Tensor:
-        return self.sample_decision()[0]
-
-    def _or_mode(self, manoeuvres: torch.Tensor | None) -> torch.Tensor:
-        return self.manoeuvre.logits.argmax(-1) if manoeuvres is None else manoeuvres.long().reshape(-1)
-
-    def cont_mode(self, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
-        """The continuous mode ``[B, len(continuous)]`` under ``manoeuvres`` (default: the most likely one)."""
-        return self._at(self.heads.cont.mode(), self._or_mode(manoeuvres))
-
-    def discrete_logits(self, manoeuvres: torch.Tensor | None = None) -> list[torch.Tensor]:
-        k = self._or_mode(manoeuvres)
-        return [self._at(c.logits, k) for c in self.heads.cats]
-
-
-PolicyDistribution = HybridDistribution | ManoeuvreDistribution
 
 
 def _slot(key: str) -> str:
@@ -349,35 +102,31 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
     Build with ``ExpertPolicy(policy_config("nav"))``; load with ``ExpertPolicy.load(dir)``.
     """
 
-    def __init__(self, config: dict[str, Any]):
+    def __init__(self, config: PolicyConfig | dict[str, Any]):
         super().__init__()
-        self.config = config
-        self.kind = config["kind"]
-        self.inputs = {k: tuple(s) for k, s in config["inputs"]}
+        config = config if isinstance(config, PolicyConfig) else PolicyConfig.from_dict(config)
+        self._set_config(config)
+        self.kind = config.kind
+        self.inputs = dict(config.inputs)
         self.low_dim = [k for k in self.inputs if k not in IMAGE_KEYS]
         self.norm = nn.ModuleDict({_slot(k): Normaliser(self.inputs[k][0]) for k in self.low_dim})
         feat = 0
         self.lidar = self.camera = None
         self.scan_keys = [k for k in SCAN_KEYS if k in self.inputs]
         if self.scan_keys:
-            self.lidar = LidarCNN(self.inputs[self.scan_keys[0]][0], embed=config["lidar_embed"], in_channels=len(self.scan_keys))
+            self.lidar = LidarCNN(self.inputs[self.scan_keys[0]][0], embed=config.lidar_embed, in_channels=len(self.scan_keys))
             feat += self.lidar.out_dim
         if OBS_IMAGE_FRONT in self.inputs:
-            self.camera = NatureCNN(tuple(self.inputs[OBS_IMAGE_FRONT]), embed=config["image_embed"])  # type: ignore[arg-type]
+            self.camera = NatureCNN(self.inputs[OBS_IMAGE_FRONT], embed=config.image_embed)  # type: ignore[arg-type]
             feat += self.camera.out_dim
         self.vector_keys = [k for k in self.low_dim if k not in self.scan_keys]
         n_vector = sum(self.inputs[k][0] for k in self.vector_keys)
-        # Checkpoints from before this option concatenate the vectors raw.
-        embed = int(config.get("vector_embed", 0))
+        embed = config.vector_embed
         self.vector_encoder = mlp(n_vector, [embed, embed], act=nn.ReLU) if embed and n_vector else None
         feat += embed if self.vector_encoder is not None else n_vector
-        self.action_names = tuple(config["action_names"])
-        unknown = set(self.action_names) - set(ACTION_NAMES)
-        if unknown:
-            raise ValueError(f"unknown action names {sorted(unknown)}; the env's are {ACTION_NAMES}")
-        # Checkpoints from before the discrete heads have every owned action continuous.
-        self.continuous = tuple(config.get("continuous_actions", self.action_names))
-        self.discrete = [(n, tuple(v)) for n, v in config.get("discrete_actions", [])]
+        self.action_names = config.action_names
+        self.continuous = config.continuous_actions
+        self.discrete = list(config.discrete_actions)
         self.register_buffer("action_index", torch.tensor([ACTION_NAMES.index(n) for n in self.action_names]), persistent=False)
         self.register_buffer(
             "cont_index", torch.tensor([ACTION_NAMES.index(n) for n in self.continuous], dtype=torch.long), persistent=False
@@ -385,28 +134,27 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         self._disc = [(ACTION_NAMES.index(n), torch.tensor(v)) for n, v in self.discrete]
         self.n_logits = [len(v) for _, v in self.discrete]
         nc = len(self.continuous)
-        self.n_bins = int(config.get("action_bins", 0)) if nc else 0
+        self.n_bins = config.action_bins if nc else 0
         # The bins' centres are fitted to the training actions (``set_action_bins``) and saved with the weights.
         self.register_buffer("bin_centers", torch.zeros(self.n_bins, nc), persistent=self.n_bins > 0)
         self.n_continuous_out = self.n_bins * (1 + nc) if self.n_bins else nc
-        # Checkpoints from before the manoeuvre heads have none.
-        self.manoeuvres = tuple(config.get("manoeuvres", []))
-        if self.manoeuvres and self.n_bins:
-            raise ValueError("action bins and a manoeuvre head do not combine")
+        self.manoeuvres = config.manoeuvres
         # The actor's output: [manoeuvre logits (M) | M x head] with a manoeuvre head, else [head];
         # a head is [continuous part | each discrete action's logits].
         self.head_dim = self.n_continuous_out + sum(self.n_logits)
         m = len(self.manoeuvres)
-        self.actor = mlp(feat, config["hidden"], m * (1 + self.head_dim) if m else self.head_dim)
-        self.critic = mlp(feat, config["hidden"], 1)
-        self.log_std_param = nn.Parameter(torch.full((len(self.continuous),), float(config["log_std_init"])))
+        self.actor = mlp(feat, list(config.hidden), m * (1 + self.head_dim) if m else self.head_dim)
+        self.critic = mlp(feat, list(config.hidden), 1)
+        self.log_std_param = nn.Parameter(torch.full((len(self.continuous),), config.log_std_init))
         self.feature_dim = feat
 
+    def _set_config(self, config: PolicyConfig) -> None:
+        self.config = config
+        self._hub_mixin_config = config.to_dict()  # what ``save_pretrained`` and ``push_to_hub`` write as config.json
+
     def update_config(self, **changes: Any) -> None:
-        """Change options in the config, and in what ``save`` writes (the hub mixin keeps its own copy)."""
-        self.config.update(changes)
-        if isinstance(self._hub_mixin_config, dict):
-            self._hub_mixin_config.update(changes)
+        """Change network options of the config (validated), and what ``save`` writes with it."""
+        self._set_config(dataclasses.replace(self.config, **changes))
 
     # -- normalisation ------------------------------------------------------------------------------
     def set_normalisation(self, stats: dict[str, dict[str, Any]]) -> None:
@@ -451,7 +199,7 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
 
     @property
     def log_std(self) -> torch.Tensor:
-        return self.log_std_param.clamp_min(float(self.config["log_std_min"]))
+        return self.log_std_param.clamp_min(self.config.log_std_min)
 
     # -- the policy's own actions inside the env's action ---------------------------------------
     def owned(self, env_actions: torch.Tensor) -> torch.Tensor:
@@ -467,12 +215,20 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         f = self.features(obs)
         return self.actor(f), self.critic(f).squeeze(-1)
 
+    def actor_output(self, f: torch.Tensor) -> torch.Tensor:
+        """The actor head's raw output ``[B, D]`` on encoder features ``f`` ``[B, F]`` (``distribution_from_output`` reads it)."""
+        return self.actor(f)
+
+    def value_from_features(self, f: torch.Tensor) -> torch.Tensor:
+        """The critic's value ``[B]`` on encoder features ``f`` ``[B, F]``."""
+        return self.critic(f).squeeze(-1)
+
     def distribution(self, obs: dict[str, torch.Tensor]) -> tuple[PolicyDistribution, torch.Tensor]:
         f = self.features(obs)
         return self.distribution_from_features(f), self.critic(f).squeeze(-1)
 
     def distribution_from_features(self, f: torch.Tensor) -> PolicyDistribution:
-        """The actor's distribution on encoder features ``f`` (PPO detaches them for the critic)."""
+        """The actor's distribution on encoder features ``f``."""
         return self.distribution_from_output(self.actor(f))
 
     def distribution_from_output(self, out: torch.Tensor) -> PolicyDistribution:
@@ -583,24 +339,45 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         full[..., self.action_index.to(actions.device)] = actions
         return full
 
-    def evaluate_actions(
-        self, obs: dict[str, torch.Tensor], actions: torch.Tensor, manoeuvres: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Joint log-probability ``[B]`` and entropy ``[B]`` of ``actions`` (and ``manoeuvres`` ``[B]``), and the value ``[B]``.
+    def evaluate(
+        self,
+        obs: dict[str, torch.Tensor] | None,
+        actions: torch.Tensor,
+        manoeuvres: torch.Tensor | None = None,
+        *,
+        features: torch.Tensor | None = None,
+        value_grad_to_encoder: bool = True,
+    ) -> PolicyEvaluation:
+        """Joint log-probability ``[B]`` and entropy ``[B]`` of decisions, the value ``[B]`` of their states, and the distribution.
 
         ``actions`` are env ``[B, 4]`` or owned ``[B, k]``: a policy has no density over actions it
-        does not own. A policy with a manoeuvre head needs the decisions' manoeuvres.
+        does not own. A policy with a manoeuvre head needs the decisions' ``manoeuvres`` ``[B]``.
+        The states are ``obs``, or ``features``, their encoder features ``[B, F]`` (a frozen
+        encoder's, kept by a rollout). ``value_grad_to_encoder`` False: the value is computed on
+        detached features, so that its loss does not move the encoder the actor shares.
         """
-        dist, value = self.distribution(obs)
-        return dist.log_prob(self._as_env(actions), manoeuvres), dist.entropy(), value
+        f = self.features(obs) if features is None else features
+        dist = self.distribution_from_features(f)
+        value = self.critic(f if value_grad_to_encoder else f.detach()).squeeze(-1)
+        return PolicyEvaluation(dist.log_prob(self._as_env(actions), manoeuvres), dist.entropy(), value, dist)
 
     def log_prob(self, obs: dict[str, torch.Tensor], actions: torch.Tensor, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
         """Joint log-probability ``[B]`` of env ``[B, 4]`` or owned ``[B, k]`` actions (and their manoeuvres)."""
         dist, _ = self.distribution(obs)
         return dist.log_prob(self._as_env(actions), manoeuvres)
 
-    def value(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.critic(self.features(obs)).squeeze(-1)
+    def value(self, obs: dict[str, torch.Tensor] | None = None, *, features: torch.Tensor | None = None) -> torch.Tensor:
+        """The value ``[B]`` of observations, or of their encoder ``features``."""
+        return self.critic(self.features(obs) if features is None else features).squeeze(-1)
+
+    # -- what PPO trains ------------------------------------------------------------------------
+    def critic_parameters(self) -> list[nn.Parameter]:
+        """The critic head's parameters (the rest is the actor's: encoder, actor head, log-std)."""
+        return list(self.critic.parameters())
+
+    def encoder_parameters(self) -> list[nn.Parameter]:
+        """What ``features`` computes with: the scan and image CNNs and the vector MLP."""
+        return [p for m in (self.lidar, self.camera, self.vector_encoder) if m is not None for p in m.parameters()]
 
     # -- one observation from the env --------------------------------------------------------------
     def batch_of_one(self, inputs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
@@ -619,10 +396,25 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
 
     @classmethod
     def load(cls, directory: str | Path, map_location: str = "cpu") -> ExpertPolicy:
+        """A saved policy (``save``); :class:`CheckpointError` naming the file that is not one."""
         directory = Path(directory)
         if not (directory / "config.json").is_file() or not (directory / "model.safetensors").is_file():
             raise FileNotFoundError(f"{directory} is not a saved policy (needs config.json and model.safetensors)")
-        with contextlib.redirect_stdout(io.StringIO()):  # the mixin prints where it loads from
-            policy = cls.from_pretrained(str(directory), map_location=map_location, strict=True)
+        policy = cls(PolicyConfig.load(directory / "config.json"))
+        weights = directory / "model.safetensors"
+        try:
+            safetensors.torch.load_model(policy, weights, strict=True, device=map_location)
+        except (SafetensorError, RuntimeError, OSError) as e:
+            first = (str(e).strip() or type(e).__name__).splitlines()[0]
+            raise CheckpointError(f"{weights}: not the weights of the policy its config.json describes ({first})") from None
         policy.eval()
         return policy
+
+
+class PolicyEvaluation(NamedTuple):
+    """A batch of decisions as the policy sees them now (``ExpertPolicy.evaluate``)."""
+
+    log_prob: torch.Tensor  # [B], joint: continuous, discrete and manoeuvre parts
+    entropy: torch.Tensor  # [B]
+    value: torch.Tensor  # [B]
+    distribution: PolicyDistribution  # for a KL to another policy's

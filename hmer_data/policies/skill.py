@@ -40,7 +40,8 @@ from hmer_data.keys import (
 from hmer_data.planner.fsm import PlannerLog
 from hmer_data.planner.nav import goal_error
 from hmer_data.planner.skill import PipelineSkill, SkillStatus
-from hmer_data.policies.policy import FLAT, INPUTS, ExpertPolicy
+from hmer_data.policies.config import FLAT, INPUTS, PolicyConfig
+from hmer_data.policies.policy import ExpertPolicy
 
 _V = index(STATE_NAMES, "v")
 _H = index(STATE_NAMES, "fork_height")
@@ -68,11 +69,14 @@ def policy_dir(checkpoints: str | Path, kind: str) -> Path:
     """Where a kind's policy lies under an ``--checkpoints`` folder.
 
     ``DIR/kind/deployed`` (hmer-train-bc's choice), ``DIR/kind/best`` (older runs, hmer-dagger's
-    selections), ``DIR/kind`` or ``DIR``.
+    selections), ``DIR/kind`` or ``DIR``. Its ``config.json`` is read here, so that a tool that
+    checks its folders before it starts workers names a corrupt one
+    (:class:`~hmer_data.policies.config.CheckpointError`).
     """
     root = Path(checkpoints)
     for d in (root / kind / "deployed", root / kind / "best", root / kind, root / "deployed", root / "best", root):
         if (d / "config.json").is_file() and (d / "model.safetensors").is_file():
+            PolicyConfig.load(d / "config.json")
             return d
     raise FileNotFoundError(
         f"no saved {kind} policy under {root} (looked for {root / kind / 'deployed'}, {root / kind / 'best'}, {root / kind})"
@@ -80,16 +84,22 @@ def policy_dir(checkpoints: str | Path, kind: str) -> Path:
 
 
 def load_policy(checkpoints: str | Path, kind: str) -> ExpertPolicy:
-    policy = ExpertPolicy.load(policy_dir(checkpoints, kind))
+    """The ``kind`` policy under ``checkpoints`` (``policy_dir``), refused if it was made for another record contract.
+
+    Raises FileNotFoundError where there is none, ``CheckpointError`` (a ValueError) where its
+    files are not a policy's, ValueError where it is of another kind or contract; each names the folder or file.
+    """
+    d = policy_dir(checkpoints, kind)
+    policy = ExpertPolicy.load(d)
     if policy.kind != kind:
-        raise ValueError(f"{policy_dir(checkpoints, kind)} holds a {policy.kind} policy, not {kind}")
+        raise ValueError(f"{d} holds a {policy.kind} policy, not {kind}")
     # A checkpoint from data of another contract would fail deep in a forward pass, or worse, run
     # on inputs it reads differently (a one-hot over other manoeuvres).
-    made_for = ({k: tuple(s) for k, s in policy.config["inputs"]}, list(policy.config.get("manoeuvres", [])))
+    made_for = (dict(policy.config.inputs), list(policy.config.manoeuvres))
     expected = (dict(INPUTS[kind]), list(MANOEUVRES[Expert(kind)]) if kind != FLAT else [])
     if made_for != expected:
         raise ValueError(
-            f"{policy_dir(checkpoints, kind)} was trained on another record contract (manoeuvres {made_for[1]}, "
+            f"{d} was trained on another record contract (manoeuvres {made_for[1]}, "
             f"inputs {sorted(made_for[0])}); this version's {kind} expert has manoeuvres {expected[1]}: "
             "train it again on a collection of this version"
         )
