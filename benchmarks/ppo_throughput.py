@@ -4,7 +4,7 @@ Both on one task (the place sub-task by default) and ``--envs`` sub-environments
 ``SharedMemoryVectorEnv``, reset the way ``hmer-finetune`` resets them (one at a time, with the
 sub-task's options). PPO's figure comes from a real ``hmer-finetune`` run's ``updates.csv``:
 environment steps over the time spent in rollouts plus updates (the evaluations at its start and
-end are left out). The demonstrator-driven figure runs the same vector env of rollout actors,
+end are left out). The demonstrator-driven figure runs the same pool of rollout actors,
 planner and pipelines with the rule-based skills deciding (camera rendered where the planner asks);
 end to end / demonstrator-driven is the ratio the target is about (>= 0.6).
 
@@ -82,29 +82,24 @@ def random_steps_per_s(task: str, envs: int, steps: int) -> float:
 
 
 def demonstrator_steps_per_s(task: str, envs: int, steps: int) -> float:
-    """The same vector env of rollout actors, planner and pipelines, driven by the demonstrator's rule-based skills.
+    """The same pool of rollout actors, planner and pipelines, driven by the demonstrator's rule-based skills.
 
     What PPO's rollouts would cost if the decisions were free of networks: the camera rendered where
     the planner asks for it, the episodes reset by the actors as in ``hmer-finetune``.
     """
-    from gymnasium.vector import AutoresetMode
-
     import hmer_data.envs  # noqa: F401
-    from hmer_data.envs.vector import SharedMemoryVectorEnv
     from hmer_data.finetune.actor import RolloutActor
+    from hmer_data.finetune.pool import ActorPool
     from hmer_data.finetune.run import TRAINING_SEEDS_START
 
     seeds = (TRAINING_SEEDS_START, TRAINING_SEEDS_START + 100_000)
     actors = [functools.partial(RolloutActor, i, envs, task, {}, (), seeds, 0, 0.99, False, 1, True) for i in range(envs)]
-    v = SharedMemoryVectorEnv(actors, autoreset_mode=AutoresetMode.DISABLED)
-    try:
-        v.call("start")
-        v.call("collect", 50)  # past first-use costs (renderers, caches)
+    with ActorPool(actors) as pool:
+        pool.call("start")
+        pool.call("collect", 50)  # past first-use costs (renderers, caches)
         t = time.perf_counter()
-        n = sum(r.env_steps for r in v.call("collect", steps // envs))
+        n = sum(r.env_steps for r in pool.call("collect", steps // envs))
         return n / (time.perf_counter() - t)
-    finally:
-        v.close()
 
 
 def sb3_steps_per_s(cfg: Config) -> float:

@@ -94,7 +94,8 @@ class FinetuneConfig:
     rollout_steps: int = 2048
     """Environment steps per update, all sub-environments together (paper Table I: batch 2048)."""
     from_scratch: bool = False
-    """Fresh networks (the paper's HRL): no critic warm-up, actor ramp or KL anchor; value gradients train the encoder."""
+    """Fresh networks (the paper's HRL): no critic warm-up, actor ramp or KL anchor; value gradients train the encoder.
+    Needs no --checkpoints when PPO trains every expert that acts: --stats-from RUN then gives the inputs' normalisation."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     eval_every: int = 20_480
     """Environment steps between evaluations (and checkpoints; rounded up to whole updates)."""

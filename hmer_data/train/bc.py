@@ -101,10 +101,10 @@ class BCConfig:
     """Floor of the Gaussian's log-std (keeps exploration for PPO later)."""
     log_std_init: float = -0.5
     action_bins: int | None = None
-    """Bins of the continuous actions (0: one Gaussian); default: the kind's (``policies.policy.ACTION_BINS``)."""
+    """Bins of the continuous actions (0: one Gaussian); default: the kind's (``policies.config.PolicyConfig.action_bins``)."""
     vector_embed: int | None = None
     """Width of the MLP that embeds the low-dimensional inputs before they meet the scan or image
-    features (0: concatenated raw); default: the kind's (``policies.policy.VECTOR_EMBED``)."""
+    features (0: concatenated raw); default: the kind's (``policies.config.VECTOR_EMBED``)."""
     init: Path | None = None
     """Start from this saved policy (its weights, normalisation and action bins) instead of a fresh one:
     hmer-dagger continues each round's experts from the previous round's."""
