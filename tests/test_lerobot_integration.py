@@ -128,7 +128,7 @@ def test_env_starts_from_our_subtask_resets_on_evaluation_seeds():
     from hmer_data.lerobot.env import HmerLeRobotEnv
     from hmer_data.seeds import evaluation_seeds
 
-    env = HmerLeRobotEnv("place")
+    env = HmerLeRobotEnv("place", split="evaluation")
     obs, info = env.reset(seed=3)
     ours = ForkliftWarehouseEnv()
     _, ref_info = ours.reset(seed=evaluation_seeds(4)[3], options={"task": "place"})
@@ -172,7 +172,7 @@ def test_lerobot_rollout_success_agrees_with_our_subtask_evaluation(task):
     from hmer_data.lerobot.config import HmerEnv
     from hmer_data.seeds import evaluation_seeds
 
-    envs = HmerEnv(task=task).create_envs(n_envs=2)
+    envs = HmerEnv(task=task, split="evaluation").create_envs(n_envs=2)
     vec = next(iter(next(iter(envs.values())).values()))
     same = lambda x: x  # noqa: E731  (no pre- or post-processing: the demonstrator reads our raw keys)
     out = rollout(vec, DemonstratorPolicy(task), same, same, same, same, seeds=[0, 1])

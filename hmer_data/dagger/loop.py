@@ -42,6 +42,7 @@ from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
 
 EXPERT_TASKS = {"nav": ("nav", "transport"), "pick": ("pick",), "place": ("place",)}
 SEED_BASE = 500_000  # rollout seeds: collection range, far above any demonstration's seed
+SEEDS_PER_RUN, SEEDS_PER_ROUND = 100_000, 1000  # --seed s rolls out from its own block, round k from its own sub-block
 STATE_FILE = "dagger.json"
 
 
@@ -116,6 +117,7 @@ class DaggerConfig:
             raise DaggerError("--rounds, --episodes-per-round, --epochs, --eval-episodes and --workers must be positive")
         if not 0.0 <= self.beta <= 1.0 or not 0.0 <= self.beta_decay <= 1.0:
             raise DaggerError("--beta and --beta-decay must lie in [0, 1]")
+        self._check_seeds()
         from hmer_data.policies.skill import policy_dir
 
         for c in [self.checkpoints] + ([self.baseline_checkpoints] if self.baseline_checkpoints else []):
@@ -124,6 +126,25 @@ class DaggerConfig:
                     policy_dir(c, kind)
                 except FileNotFoundError as e:
                     raise DaggerError(str(e)) from None
+
+    def _check_seeds(self) -> None:
+        from hmer_data.seeds import COLLECTION, check_span
+
+        runs = (COLLECTION.stop - SEED_BASE) // SEEDS_PER_RUN
+        if not 0 <= self.seed < runs:
+            raise DaggerError(
+                f"--seed {self.seed} would take the rollouts out of the collection seed range [{COLLECTION.start:_}, {COLLECTION.stop:_}): give 0 to {runs - 1}"
+            )
+        if self.episodes_per_round > SEEDS_PER_ROUND or self.rounds * SEEDS_PER_ROUND + self.episodes_per_round > SEEDS_PER_RUN:
+            block = SEED_BASE + self.seed * SEEDS_PER_RUN
+            raise DaggerError(
+                f"--rounds {self.rounds} with --episodes-per-round {self.episodes_per_round} leave --seed {self.seed}'s rollout seeds "
+                f"[{block:_}, {block + SEEDS_PER_RUN:_}) (at most {SEEDS_PER_ROUND} episodes per round, {SEEDS_PER_RUN // SEEDS_PER_ROUND - 1} rounds)"
+            )
+        try:
+            check_span("tuning", 0, self.eval_episodes, f"--eval-episodes {self.eval_episodes}")
+        except ValueError as e:
+            raise DaggerError(str(e)) from None
 
     def beta_of(self, k: int) -> float:
         return beta_of_round(self.beta, self.beta_decay, k)
@@ -140,7 +161,7 @@ class DaggerConfig:
         return jobs
 
     def rollout_seeds(self, k: int) -> list[int]:
-        return [SEED_BASE + self.seed * 100_000 + k * 1000 + i for i in range(self.episodes_per_round)]
+        return [SEED_BASE + self.seed * SEEDS_PER_RUN + k * SEEDS_PER_ROUND + i for i in range(self.episodes_per_round)]
 
 
 def beta_of_round(beta: float, decay: float, k: int) -> float:

@@ -15,7 +15,7 @@ import tyro
 from hmer_data.eval import evaluate, report
 from hmer_data.eval.methods import AVAILABLE, LEARNED
 from hmer_data.provenance import provenance, refuse_nonempty
-from hmer_data.seeds import evaluation_seeds, tuning_seeds
+from hmer_data.seeds import check_span, evaluation_seeds, tuning_seeds
 
 logger = logging.getLogger("hmer-eval")
 
@@ -83,6 +83,7 @@ class EvalConfig:
             raise ValueError(f"--split must be 'evaluation' or 'tuning', got {self.split!r}")
         if self.episodes <= 0:
             raise ValueError("--episodes must be positive")
+        check_span(self.split, self.seed, self.episodes, f"--seed {self.seed} with --episodes {self.episodes}")
         if self.workers <= 0:
             raise ValueError("--workers must be positive")
         if self.rerun_episodes <= 0:

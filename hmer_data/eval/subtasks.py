@@ -45,7 +45,7 @@ import tyro
 from hmer_data.eval.stats import wilson_interval
 from hmer_data.progress import progress
 from hmer_data.provenance import provenance, refuse_nonempty
-from hmer_data.seeds import evaluation_seeds, tuning_seeds
+from hmer_data.seeds import check_span, evaluation_seeds, tuning_seeds
 
 TASKS = ("nav", "transport", "pick", "place")
 EXPERT_OF = {"nav": "nav", "transport": "nav", "pick": "pick", "place": "place"}  # the expert each sub-task tests
@@ -263,6 +263,7 @@ class SubtaskConfig:
     def __post_init__(self) -> None:
         if self.episodes <= 0:
             raise ValueError("--episodes must be positive")
+        check_span(self.split, 0, self.episodes, f"--episodes {self.episodes}")
         if self.workers <= 0:
             raise ValueError("--workers must be positive")
         if not self.methods or len(set(self.methods)) != len(self.methods):

@@ -38,7 +38,7 @@ from hmer_data.keys import Expert
 from hmer_data.policies.policy import ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
-from hmer_data.seeds import COLLECTION, tuning_seeds
+from hmer_data.seeds import COLLECTION, check_span, tuning_seeds
 
 EXPERTS = tuple(e.value for e in Expert)
 TRAINING_SEEDS_START = COLLECTION.start + 500_000
@@ -141,6 +141,13 @@ class FinetuneConfig:
             raise FinetuneError(f"--envs ({self.envs}) must be a multiple of --envs-per-process ({self.envs_per_process})")
         if self.rollout_steps % self.envs:
             raise FinetuneError(f"--rollout-steps ({self.rollout_steps}) must be a multiple of --envs ({self.envs})")
+        runs = (COLLECTION.stop - TRAINING_SEEDS_START) // 100_000
+        if not 0 <= self.seed < runs:
+            raise FinetuneError(f"--seed {self.seed} would start PPO's scenarios outside the collection seed range [{COLLECTION.start:_}, {COLLECTION.stop:_}): give 0 to {runs - 1}")
+        try:
+            check_span("tuning", 0, self.eval_episodes, f"--eval-episodes {self.eval_episodes}")
+        except ValueError as e:
+            raise FinetuneError(str(e)) from None
         if self.from_scratch:
             # No BC policy to protect or anchor to (the resolved config records these).
             # The actor at lr: its std starts at the fresh policy's, not at a warm start's 0.01.

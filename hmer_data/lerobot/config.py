@@ -14,7 +14,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
 from hmer_data.keys import ACTION, ACTION_NAMES, OBS_ENV_STATE
-from hmer_data.lerobot.env import LEROBOT_TASKS, SPLITS, env_factory, env_key, input_keys
+from hmer_data.lerobot.env import DEFAULT_SPLIT, LEROBOT_TASKS, SPLITS, env_factory, env_key, input_keys
 from hmer_data.lerobot.quiet import quiet_video_backend_probe
 
 ENV_TYPE = "hmer"
@@ -35,7 +35,9 @@ class HmerEnv(EnvConfig):
     task: str | None = "pick"
     fps: int = 10
     episode_length: int | None = None  # default: 900 steps for a sub-task (as our sub-task evaluation), 2400 for full
-    split: str = "evaluation"  # reset(seed=i) starts scenario i of our evaluation (or tuning) seeds
+    split: str = DEFAULT_SPLIT
+    """reset(seed=i) starts scenario i of our tuning seeds (the default: lerobot-train's evaluation while it trains must
+    not see the scenarios results are reported on) or, with --env.split=evaluation, of our evaluation seeds (for reporting)."""
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 

@@ -20,8 +20,13 @@ and ``pick`` end here when theirs is reached (a LeRobot policy never says it is 
 navigator is done when it stands at the goal pose). ``info["is_success"]`` is that success on every
 step. The reward is the acting expert's (``info["rewards"]``; the env's task reward for ``full``).
 
-Seeds: ``reset(seed=i)`` starts scenario ``i`` of the split (``seeds.evaluation_seeds(1, offset=i)``),
-so ``lerobot-eval --seed=0 --eval.n_episodes=N`` runs the same N scenarios as our evaluation.
+Seeds: ``reset(seed=i)`` starts scenario ``i`` of the split: ``seeds.tuning_seeds(1, offset=i)`` by
+default, ``seeds.evaluation_seeds(1, offset=i)`` with ``split="evaluation"``. The default is tuning
+because ``lerobot-train`` evaluates its policy in the env while it trains (``--eval_freq``): a run
+may look at those scenarios and be chosen by them, so they must not be the ones results are
+reported on. Reporting asks for the evaluation split by name: ``lerobot-eval --env.split=evaluation
+--seed=0 --eval.n_episodes=N`` runs the same N scenarios as our evaluation. A seed past the split's
+range is refused (``ValueError`` naming the range).
 """
 
 from __future__ import annotations
@@ -52,7 +57,8 @@ from hmer_data.policies.skill import LearnedSkillConfig
 from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
 LEROBOT_TASKS = ("nav", "pick", "place", "full")
-SPLITS = {"evaluation": evaluation_seeds, "tuning": tuning_seeds}
+SPLITS = {"tuning": tuning_seeds, "evaluation": evaluation_seeds}
+DEFAULT_SPLIT = "tuning"  # safe for lerobot-train's evaluation while it trains (module docstring)
 FULL_STEPS = 2400  # the env's own truncation (EnvConfig.max_episode_steps)
 _V = index(STATE_NAMES, "v")
 
@@ -111,7 +117,7 @@ class HmerLeRobotEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, task: str = "pick", episode_length: int | None = None, split: str = "evaluation", render_size: tuple[int, int] = (240, 320)):
+    def __init__(self, task: str = "pick", episode_length: int | None = None, split: str = DEFAULT_SPLIT, render_size: tuple[int, int] = (240, 320)):
         if split not in SPLITS:
             raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
         self.keys = input_keys(task)

@@ -27,7 +27,7 @@ def main() -> None:
     policy = make_policy(cfg, env_cfg=HmerEnv(task=task))
     policy.eval()
     pre, post = make_pre_post_processors(cfg, pretrained_path=ckpt, preprocessor_overrides={"device_processor": {"device": "cpu"}})
-    env = HmerLeRobotEnv(task)
+    env = HmerLeRobotEnv(task, split="evaluation")  # the scenarios lerobot-eval --env.split=evaluation ran
     rows = []
     for seed in range(n):  # lerobot-eval --seed=0 runs seeds 0, 1, ...
         policy.reset()
