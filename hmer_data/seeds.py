@@ -28,7 +28,7 @@ def check_span(split: str, offset: int, count: int, what: str | None = None) -> 
     if offset < 0 or offset + count > len(seeds):
         first, last = seeds.start + offset, seeds.start + offset + count - 1
         who = what or f"{count} {split} seeds from offset {offset}"
-        raise ValueError(f"{who}: seeds {first:_} to {last:_} leave the {split} seed range [{seeds.start:_}, {seeds.stop:_})")
+        raise ValueError(f"{who}: seeds {first} to {last} leave the {split} seed range [{seeds.start}, {seeds.stop})")
 
 
 def tuning_seeds(episodes: int, offset: int = 0) -> list[int]:

@@ -140,6 +140,21 @@ def test_env_starts_from_our_subtask_resets_on_evaluation_seeds():
     ours.close()
 
 
+def test_env_defaults_to_tuning_scenarios_so_training_time_evaluation_never_sees_evaluation_ones():
+    """lerobot-train evaluates in the env built from --env (HmerEnv's defaults): tuning scenarios, within their range."""
+    from hmer_data.lerobot.config import HmerEnv
+    from hmer_data.lerobot.env import HmerLeRobotEnv
+    from hmer_data.seeds import EVALUATION, TUNING, tuning_seeds
+
+    assert HmerEnv(task="place").gym_kwargs["split"] == "tuning"
+    env = HmerLeRobotEnv("place")
+    _, info = env.reset(seed=3)
+    assert info["scenario_seed"] == tuning_seeds(4)[3] and info["scenario_seed"] not in EVALUATION
+    with pytest.raises(ValueError, match=f"tuning seed range \\[{TUNING.start}, {TUNING.stop}\\)"):
+        env.reset(seed=len(TUNING))
+    env.close()
+
+
 class DemonstratorPolicy(torch.nn.Module):
     """Our rule-based demonstrator acting on what LeRobot's rollout hands a policy (its batch of inputs)."""
 

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from hmer_data.seeds import COLLECTION
+from hmer_data.seeds import COLLECTION, check_span
 
 DEFAULT_SHARD_SIZE = 50
 DEFAULT_NAV_STARTS = 0.25
@@ -115,8 +115,12 @@ class CollectConfig:
             raise ConfigError(f"--max-seeds ({self.max_seeds}) must be at least --trajectories ({self.trajectories})")
         if self.seed not in COLLECTION:
             raise ConfigError(f"--seed {self.seed} is outside the collection seed range [{COLLECTION.start}, {COLLECTION.stop})")
-        if self.seed + self.trajectories > COLLECTION.stop:
-            raise ConfigError(f"--seed {self.seed} leaves fewer than {self.trajectories} collection seeds")
+        try:
+            check_span(
+                "collection", self.seed - COLLECTION.start, self.trajectories, f"--seed {self.seed} with --trajectories {self.trajectories}"
+            )
+        except ValueError as e:
+            raise ConfigError(str(e)) from None
         if "/" in self.namespace or not self.namespace:
             raise ConfigError(f"--namespace must be a plain name, got {self.namespace!r}")
 

@@ -133,13 +133,13 @@ class DaggerConfig:
         runs = (COLLECTION.stop - SEED_BASE) // SEEDS_PER_RUN
         if not 0 <= self.seed < runs:
             raise DaggerError(
-                f"--seed {self.seed} would take the rollouts out of the collection seed range [{COLLECTION.start:_}, {COLLECTION.stop:_}): give 0 to {runs - 1}"
+                f"--seed {self.seed} would take the rollouts out of the collection seed range [{COLLECTION.start}, {COLLECTION.stop}): give 0 to {runs - 1}"
             )
         if self.episodes_per_round > SEEDS_PER_ROUND or self.rounds * SEEDS_PER_ROUND + self.episodes_per_round > SEEDS_PER_RUN:
             block = SEED_BASE + self.seed * SEEDS_PER_RUN
             raise DaggerError(
                 f"--rounds {self.rounds} with --episodes-per-round {self.episodes_per_round} leave --seed {self.seed}'s rollout seeds "
-                f"[{block:_}, {block + SEEDS_PER_RUN:_}) (at most {SEEDS_PER_ROUND} episodes per round, {SEEDS_PER_RUN // SEEDS_PER_ROUND - 1} rounds)"
+                f"[{block}, {block + SEEDS_PER_RUN}) (at most {SEEDS_PER_ROUND} episodes per round, {SEEDS_PER_RUN // SEEDS_PER_ROUND - 1} rounds)"
             )
         try:
             check_span("tuning", 0, self.eval_episodes, f"--eval-episodes {self.eval_episodes}")

@@ -143,7 +143,7 @@ class FinetuneConfig:
             raise FinetuneError(f"--rollout-steps ({self.rollout_steps}) must be a multiple of --envs ({self.envs})")
         runs = (COLLECTION.stop - TRAINING_SEEDS_START) // 100_000
         if not 0 <= self.seed < runs:
-            raise FinetuneError(f"--seed {self.seed} would start PPO's scenarios outside the collection seed range [{COLLECTION.start:_}, {COLLECTION.stop:_}): give 0 to {runs - 1}")
+            raise FinetuneError(f"--seed {self.seed} would start PPO's scenarios outside the collection seed range [{COLLECTION.start}, {COLLECTION.stop}): give 0 to {runs - 1}")
         try:
             check_span("tuning", 0, self.eval_episodes, f"--eval-episodes {self.eval_episodes}")
         except ValueError as e:
