@@ -35,6 +35,7 @@ import torch
 
 from hmer_data.collect.columns import packed_keys, read_record_table, unpack_stats
 from hmer_data.collect.features import RECOVERY, TRAJECTORY_INDEX
+from hmer_data.info import DatasetInfoError, read_info
 from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, OBS_IMAGE_FRONT
 from hmer_data.policies.policy import FLAT, INPUTS, POLICY_KINDS, policy_config
 
@@ -46,6 +47,14 @@ class BCDataError(Exception):
     """A dataset that cannot train the requested expert: reported as a one-line error."""
 
 
+def dataset_info(root: Path) -> dict[str, Any]:
+    """``root/meta/info.json``, checked (``hmer_data.info.read_info``); a malformed one is a one-line error."""
+    try:
+        return read_info(root)
+    except DatasetInfoError as e:
+        raise BCDataError(str(e)) from None
+
+
 def dataset_dir(run_or_dataset: Path, kind: str) -> Path:
     """``RUN/<dataset of kind>``, or the folder itself if it is a dataset."""
     if kind not in POLICY_KINDS:
@@ -54,7 +63,7 @@ def dataset_dir(run_or_dataset: Path, kind: str) -> Path:
     candidates = [run_or_dataset / DATASET_OF[kind], run_or_dataset]
     if kind == FLAT:  # images in full itself (--full-images), else added by `hmer-collect render`
         full = run_or_dataset / "full" / "meta" / "info.json"
-        if not (full.is_file() and OBS_IMAGE_FRONT in json.loads(full.read_text()).get("features", {})):
+        if not (full.is_file() and OBS_IMAGE_FRONT in dataset_info(full.parent.parent)["features"]):
             candidates.insert(0, run_or_dataset / RENDERED)
     for d in candidates:
         if (d / "meta" / "info.json").is_file():
@@ -212,9 +221,9 @@ def load_bc_data(
         roots = dataset_dirs(source, kind)
         all_roots += roots
         where = roots[0] if len(roots) == 1 else source
-        info = info or json.loads((roots[0] / "meta" / "info.json").read_text())
+        info = info or dataset_info(roots[0])
         for r in roots:
-            check_features(json.loads((r / "meta" / "info.json").read_text()), kind, r)
+            check_features(dataset_info(r), kind, r)
         files = [f for r in roots for f in sorted((r / "data").glob("*/*.parquet"))]
         if not files:
             raise BCDataError(f"{where} has no data files")
@@ -223,7 +232,7 @@ def load_bc_data(
         table = pa.concat_tables([read_record_table([f], cols, _features_of(f, roots)) for f in files])
         keep = np.ones(table.num_rows, bool)
         trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
-        is_round = all("dagger_round" in json.loads((r / "meta" / "info.json").read_text())["features"] for r in roots)
+        is_round = all("dagger_round" in dataset_info(r)["features"] for r in roots)
         if max_trajectories is not None and not is_round:
             m = np.isin(trajectory, np.unique(trajectory)[:max_trajectories])
             _count(dropped, "beyond_max_trajectories", keep & ~m)
@@ -248,7 +257,7 @@ def load_bc_data(
     root = all_roots[0] if len(all_roots) == 1 else (sources[0] if len(sources) == 1 else Path(", ".join(str(s) for s in sources)))
     stats = pooled_stats(
         [
-            unpack_stats(json.loads((r / "meta" / "stats.json").read_text()), json.loads((r / "meta" / "info.json").read_text())["features"])
+            unpack_stats(_stats(r), dataset_info(r)["features"])
             if (r / "meta" / "stats.json").is_file()
             else {}
             for r in all_roots
@@ -283,7 +292,18 @@ def load_bc_data(
 def _features_of(file: Path, roots: list[Path]) -> dict[str, Any]:
     """The features of the dataset (one of ``roots``) that holds parquet ``file``."""
     root = next(r for r in roots if r in file.parents)
-    return json.loads((root / "meta" / "info.json").read_text())["features"]
+    return dataset_info(root)["features"]
+
+
+def _stats(root: Path) -> dict[str, Any]:
+    path = root / "meta" / "stats.json"
+    try:
+        stats = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise BCDataError(f"{path} is not valid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
+    if not isinstance(stats, dict) or not all(isinstance(v, dict) for v in stats.values()):
+        raise BCDataError(f"{path} must map each feature name to its statistics")
+    return stats
 
 
 def _blobs(col: pa.ChunkedArray) -> np.ndarray:
