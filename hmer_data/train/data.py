@@ -256,12 +256,7 @@ def load_bc_data(
         keeps.append(keep)
     root = all_roots[0] if len(all_roots) == 1 else (sources[0] if len(sources) == 1 else Path(", ".join(str(s) for s in sources)))
     stats = pooled_stats(
-        [
-            unpack_stats(_stats(r), dataset_info(r)["features"])
-            if (r / "meta" / "stats.json").is_file()
-            else {}
-            for r in all_roots
-        ]
+        [unpack_stats(_stats(r), dataset_info(r)["features"]) if (r / "meta" / "stats.json").is_file() else {} for r in all_roots]
     )
     trajectory = np.concatenate(trajectories)
     idx = np.flatnonzero(np.concatenate(keeps))
