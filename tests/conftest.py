@@ -6,8 +6,14 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set before mujoco is imported
 
+import faulthandler
 import json
 import math
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -26,6 +32,54 @@ NOISE_OFF = {"lidar_noise_std": 0.0, "lidar_dropout": 0.0}
 
 ALL_NOISE_OFF = {**NOISE_OFF, "pose_noise_m": 0.0, "pose_noise_rad": 0.0}
 """Env overrides that remove every source of observation noise."""
+
+
+# -- hangs: caught, never a speed check ---------------------------------------------------------------
+HANG_S = float(os.environ.get("HMER_TEST_HANG_S", 3600))
+"""When one test (its setup, call and teardown together) counts as hung: the whole process is
+stopped with every thread's traceback. Not a measure of speed: the longest test item,
+hmer-collect --backend=ray, takes 81 s on a quiet machine and ran past 600 s on a busy two-core
+one; an hour is some forty times the quiet time, so only a test that stopped making progress gets
+there. No test carries a limit of its own."""
+
+_hang_out: list = []  # the real stderr, kept before capture redirects it: where a hang is reported
+
+
+def pytest_configure(config) -> None:
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, ValueError):  # xdist's worker replaces sys.stderr with an object without a descriptor
+        fd = sys.__stderr__.fileno()
+    _hang_out.append(os.fdopen(os.dup(fd), "w"))
+
+
+def _hung(nodeid: str) -> None:
+    out = _hang_out[0]
+    out.write(f"\n{nodeid} ran past HMER_TEST_HANG_S={HANG_S:.0f} s: hung; the tracebacks of every thread follow\n")
+    out.flush()
+    faulthandler.dump_traceback(out, all_threads=True)
+    out.flush()
+    os._exit(1)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    watchdog = threading.Timer(HANG_S, _hung, args=(item.nodeid,))
+    watchdog.daemon = True
+    watchdog.start()
+    try:
+        yield
+    finally:
+        watchdog.cancel()
+
+
+def wait_for(done: Callable[[], bool], proc: subprocess.Popen, what: str, poll_s: float = 0.05) -> None:
+    """Poll ``done()`` until it holds while ``proc`` runs; fail if ``proc`` exits first (a hang is ``HANG_S``'s)."""
+    while not done():
+        if proc.poll() is not None:
+            err = proc.stderr.read().decode()[-3000:] if proc.stderr else ""
+            pytest.fail(f"the process exited ({proc.returncode}) before {what}\n{err}")
+        time.sleep(poll_s)
 
 
 @pytest.fixture

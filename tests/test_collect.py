@@ -13,11 +13,11 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import wait_for
 
 from hmer_data.collect.config import (
     DEFAULT_SHARD_SIZE,
@@ -592,11 +592,7 @@ def test_kill_9_then_resume_equals_an_uninterrupted_run(reference_run, tmp_path)
     args = [PY, "-m", "hmer_data.collect.cli", f"--out={out}", f"--trajectories={N_REF}", "--shard-size=1", "--seed=0", "--nav-starts=0.5", "--no-progress"]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_env(), cwd=tmp_path, start_new_session=True)
     first = out / "shards" / "shard-00000" / "shard.json"
-    deadline = time.time() + 300
-    while not first.exists():
-        assert proc.poll() is None, proc.stderr.read().decode()[-3000:]
-        assert time.time() < deadline, "no shard committed in time"
-        time.sleep(0.05)
+    wait_for(first.exists, proc, "the first shard was committed")
     os.killpg(proc.pid, signal.SIGKILL)  # the whole process tree, as a crash would
     proc.wait()
     assert not (out / "full").exists() and not (out / "shards" / "shard-00001").exists()

@@ -10,12 +10,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import wait_for
 
 from hmer_data.keys import ACTION, Expert
 
@@ -209,9 +209,7 @@ def test_a_round_killed_then_resumed_equals_an_uninterrupted_run(bc_run, trained
     args += ["--workers", "1", "--no-progress"]
     env = {**os.environ, "MUJOCO_GL": "egl"}
     proc = subprocess.Popen(args, env=env, cwd=ROOT, start_new_session=True)
-    deadline = time.time() + 600
-    while not (parts / "round-1" / "place" / "resume.pt").exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
+    wait_for((parts / "round-1" / "place" / "resume.pt").exists, proc, "the round's BC saved its first epoch", poll_s=0.2)
     os.killpg(proc.pid, signal.SIGKILL)  # killed in the round's BC, its data committed
     proc.wait()
     assert not (parts / "round-1" / "round.json").exists()

@@ -283,11 +283,8 @@ def test_resume_after_kill_equals_an_uninterrupted_run(trained, tmp_path):
     assert main(_args(trained, whole, **kw)) == 0
     env = {**os.environ, "MUJOCO_GL": "egl"}
     proc = subprocess.Popen([sys.executable, "-m", "hmer_data.finetune.cli", *_args(trained, parts, **kw)], env=env, start_new_session=True)
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if (parts / "evals.csv").exists() and len(_rows(parts / "evals.csv")) >= 2:
-            break
-        time.sleep(0.05)
+    while proc.poll() is None and not ((parts / "evals.csv").exists() and len(_rows(parts / "evals.csv")) >= 2):
+        time.sleep(0.05)  # killed after its first evaluation, or resumed once it finished (a hang is conftest.HANG_S's)
     if proc.poll() is None:
         os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
