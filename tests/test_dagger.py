@@ -12,6 +12,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -92,6 +93,26 @@ def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
     assert prov["dagger"]["round"] == 1 and prov["dagger"]["beta"] == 0.5 and len(prov["dagger"]["init_hash"]) == 16
 
 
+def _assert_score_interval(k: int, n: int, interval: tuple[float, float]) -> None:
+    """``interval`` is the 95% Wilson score interval of ``k`` successes in ``n``, by its definition.
+
+    Its ends are the proportions p the score test just fails to reject: (k/n - p)^2 = z^2 p (1 - p) / n.
+    """
+    z = 1.959963984540054  # the two-sided 95% normal quantile
+    lo, hi = interval
+    assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, interval)
+    for p in (lo, hi):
+        assert (k / n - p) ** 2 == pytest.approx(z * z * p * (1 - p) / n, abs=1e-12), (k, n, interval, p)
+    assert lo < hi
+
+
+@pytest.mark.parametrize(("k", "n"), [(0, 1), (1, 1), (0, 20), (7, 20), (20, 20), (25, 100)])
+def test_the_success_interval_is_the_wilson_score_interval(k, n):
+    from hmer_data.eval.stats import wilson_interval
+
+    _assert_score_interval(k, n, wilson_interval(k, n))
+
+
 def test_the_curve_report_evaluates_each_round_once_and_continues(dagger_run, trained, tmp_path):
     from hmer_data.dagger.curve import CurveConfig, evaluate
 
@@ -100,7 +121,8 @@ def test_the_curve_report_evaluates_each_round_once_and_continues(dagger_run, tr
     )
     rows = evaluate(cfg)
     assert [(r["round"], r["task"]) for r in rows] == [(0, "place"), (1, "place")]
-    assert all(r["ci95_low"] <= r["success_rate"] <= r["ci95_high"] for r in rows)
+    for r in rows:
+        _assert_score_interval(round(r["success_rate"] * r["episodes"]), r["episodes"], (r["ci95_low"], r["ci95_high"]))
     assert rows[1]["labelled_frames"] > 0 == rows[0]["labelled_frames"]
     first = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "curve" / dagger_run.name).glob("round-*.json")}
     assert evaluate(cfg) == rows  # a second report reuses every round's result
@@ -152,8 +174,46 @@ def test_a_full_task_round_labels_each_expert_while_it_acts_under_the_planner(bc
                     assert int(np.argmax(seg.records[t + 1][OBS_PREV_MANOEUVRE])) == manoeuvre
     by = [b for seg in segments for b in seg.by_demonstrator]
     assert 0 < sum(by) < len(by)  # beta 0.5 mixes both controllers
-    # only the last segment can have ended the episode; every earlier one was ended by its skill
-    assert not any(seg.outcome["collision"] for seg in segments[:-1])
+
+
+class _CollisionIn(gym.Wrapper):
+    """The env, with a collision that ends the episode on the ``n``-th step the planner takes in ``state``."""
+
+    def __init__(self, env, planner, state: str, n: int):
+        super().__init__(env)
+        self.planner, self.state, self.n, self.steps_in_state = planner, state, n, 0
+
+    def step(self, action):
+        obs, reward, term, trunc, info = self.env.step(action)
+        if self.planner.state.value == self.state:
+            self.steps_in_state += 1
+            if self.steps_in_state == self.n:
+                info = {**info, "collision": True, "is_success": False, "failure_reason": "collision"}
+                term = True
+        return obs, reward, term, trunc, info
+
+
+def test_a_collision_marks_the_full_task_segment_it_happened_in_and_no_earlier_one(trained):
+    from hmer_data.dagger.rollout import run_dagger_full_episode
+    from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
+    from hmer_data.policies.skill import learned_skills
+
+    torch.set_num_threads(1)
+    base = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
+    cfg = base.unwrapped.cfg
+    planner = SemanticTaskPlanner(learned_skills(trained, cfg), cfg, PlannerConfig(mode="fsm"))
+    env = _CollisionIn(base, planner, "pick", n=5)
+    try:
+        # beta 1: the demonstrator drives, so the truck reaches the pallet and the pick segment begins
+        segments = run_dagger_full_episode(env, planner, 500_001, 1.0, ("nav", "pick", "place"), np.random.default_rng(0))
+    finally:
+        env.close()
+    assert env.steps_in_state == 5, "the planner never took five steps in pick"
+    *earlier, last = segments
+    assert earlier and last.task == "pick"
+    assert last.outcome == {"success": False, "collision": True, "ended": "collision"}
+    for seg in earlier:  # ended by their skills, not by the episode: done or given up, never collided
+        assert seg.outcome["collision"] is False and seg.outcome["success"] == (seg.outcome["ended"] == "done"), seg.outcome
 
 
 def test_with_beta_one_a_rounds_frames_are_the_demonstration(bc_run, trained):

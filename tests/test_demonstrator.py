@@ -98,17 +98,19 @@ def test_the_live_demonstrator_acts_on_its_record_and_a_rerun_repeats_it():
     assert all(np.array_equal(a1, a2) for (a1, _), (a2, _) in zip(s1, s2, strict=True))
 
 
-def test_the_demonstrator_has_no_memory():
-    # The same record gives the same action whatever came before it.
-    rec = {k: np.zeros(s, dtype=np.uint8 if k == OBS_IMAGE_FRONT else np.float32) for k, s in RECORD_KEYS[Expert.PLACE].items()}
-    first = demonstrator_action("place", rec)
-    for dx in np.linspace(-2.0, 0.0, 7):
-        other = {k: v.copy() for k, v in rec.items()}
-        other["observation.pose_error_filtered"][0] = dx
-        other["observation.pose_error_filtered"][-1] = 1.0
-        other[OBS_STATE][_CLAMP_STATE] = 1.0
-        demonstrator_action("place", other)
-    assert np.array_equal(demonstrator_action("place", rec), first)
+def test_the_demonstrator_has_no_memory(bc_run):
+    """Every recorded frame of every expert, asked in a shuffled order with the experts interleaved,
+    gets the recorded action and manoeuvre: nothing of an earlier call carries over into a later one."""
+    frames = {e: (_frames(bc_run, e), _manoeuvres(bc_run, e)) for e in Expert}
+    calls = [(e, i) for e, ((_, _, recovery), _) in frames.items() for i in np.flatnonzero(~recovery)]
+    assert {e for e, _ in calls} == set(Expert)
+    for j in np.random.default_rng(0).permutation(len(calls)):
+        e, i = calls[j]
+        (obs, actions, _), manoeuvres = frames[e]
+        action, manoeuvre = demonstrator_decision(e, {k: v[i] for k, v in obs.items()})
+        assert np.array_equal(action, actions[i]), (e.value, int(i))
+        assert manoeuvre == (manoeuvres[i] if MANOEUVRES[e] else NO_MANOEUVRE), (e.value, int(i))
+    rec = {k: v[0] for k, v in frames[Expert.PLACE][0][0].items()}
     with pytest.raises(ValueError, match="expert must be one of"):
         demonstrator_action("forklift", rec)
 

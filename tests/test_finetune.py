@@ -246,10 +246,20 @@ def test_a_short_warm_started_run_on_place_does_not_fall_below_its_bc_success(tr
     assert main(_args(trained, out, **{"steps": 1024, "ppo.actor-ramp-updates": 10})) == 0
     evals = _rows(out / "evals.csv")
     assert [int(r["step"]) for r in evals] == [0, 256, 512, 768, 1024]
-    start, end = float(evals[0]["place"]), float(evals[-1]["place"])
-    assert end >= start, evals
-    # A successful evaluation set the load down: its placement error is reported.
-    assert all(float(r["place_placement_cm"]) >= 0.0 for r in evals if float(r["place"]) > 0), evals
+    # The BC placer succeeds on these tuning episodes, and no evaluation of the run falls below it.
+    start = float(evals[0]["place"])
+    assert start > 0 and all(float(r["place"]) >= start for r in evals), evals
+    # The reported placement error is the mean over the evaluation's set-downs in the slot [cm],
+    # and every success set the load down within the slot's tolerance.
+    from hmer_data.envs.forklift_env import EnvConfig
+    from hmer_data.eval.subtasks import run as evaluate_subtasks
+    from hmer_data.seeds import tuning_seeds
+
+    episodes = evaluate_subtasks("bc", tuning_seeds(4), str(out / "step-00001024"), 1, ("place",), show_progress=False)
+    releases = [rel[0] for r in episodes for rel in r["releases"]]
+    assert float(evals[-1]["place_placement_cm"]) == pytest.approx(np.mean(releases), rel=1e-9), (evals[-1], releases)
+    assert float(evals[-1]["place"]) == np.mean([r["success"] for r in episodes])
+    assert all(min(rel[0] for rel in r["releases"]) <= 100 * EnvConfig().tolerances.slot_pos_m for r in episodes if r["success"]), episodes
     # Not vacuous: after the warm-up the actor did change.
     a, b = load_policy(out / "step-00000000", "place"), load_policy(out / "step-00001024", "place")
     assert not torch.equal(a.actor[0].weight, b.actor[0].weight)
