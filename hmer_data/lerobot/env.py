@@ -57,7 +57,7 @@ from hmer_data.policies.skill import LearnedSkillConfig
 from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
 LEROBOT_TASKS = ("nav", "pick", "place", "full")
-SPLITS = {"tuning": tuning_seeds, "evaluation": evaluation_seeds}
+SPLITS = {"evaluation": evaluation_seeds, "tuning": tuning_seeds}
 DEFAULT_SPLIT = "tuning"  # safe for lerobot-train's evaluation while it trains (module docstring)
 FULL_STEPS = 2400  # the env's own truncation (EnvConfig.max_episode_steps)
 _V = index(STATE_NAMES, "v")
