@@ -114,6 +114,18 @@ def test_hmer_dagger_takes_its_last_seed_block_whole(tmp_path, capsys):
     assert max(DaggerConfig.rollout_seeds(last, 99)) == COLLECTION.stop - 1
 
 
+def test_the_dagger_curve_refuses_more_episodes_than_its_split_holds(tmp_path, capsys, monkeypatch):
+    from hmer_data.dagger import curve
+
+    args = ["--runs", str(tmp_path), "--out", str(tmp_path / "out"), "--episodes", str(len(EVALUATION) + 1)]
+    monkeypatch.setattr(sys, "argv", ["curve", *args])
+    with pytest.raises(SystemExit) as e:
+        curve.main()
+    assert e.value.code == 2
+    _one_line_error(capsys, "hmer_data.dagger.curve", f"evaluation seed range [{EVALUATION.start}, {EVALUATION.stop})")
+    assert not (tmp_path / "out").exists()
+
+
 # -- hmer-finetune -----------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("args", "words"),
