@@ -128,7 +128,7 @@ def test_env_starts_from_our_subtask_resets_on_evaluation_seeds():
     from hmer_data.lerobot.env import HmerLeRobotEnv
     from hmer_data.seeds import evaluation_seeds
 
-    env = HmerLeRobotEnv("place")
+    env = HmerLeRobotEnv("place", split="evaluation")
     obs, info = env.reset(seed=3)
     ours = ForkliftWarehouseEnv()
     _, ref_info = ours.reset(seed=evaluation_seeds(4)[3], options={"task": "place"})
@@ -138,6 +138,21 @@ def test_env_starts_from_our_subtask_resets_on_evaluation_seeds():
     assert env.observation_space.contains(obs)
     env.close()
     ours.close()
+
+
+def test_env_defaults_to_tuning_scenarios_so_training_time_evaluation_never_sees_evaluation_ones():
+    """lerobot-train evaluates in the env built from --env (HmerEnv's defaults): tuning scenarios, within their range."""
+    from hmer_data.lerobot.config import HmerEnv
+    from hmer_data.lerobot.env import HmerLeRobotEnv
+    from hmer_data.seeds import EVALUATION, TUNING, tuning_seeds
+
+    assert HmerEnv(task="place").gym_kwargs["split"] == "tuning"
+    env = HmerLeRobotEnv("place")
+    _, info = env.reset(seed=3)
+    assert info["scenario_seed"] == tuning_seeds(4)[3] and info["scenario_seed"] not in EVALUATION
+    with pytest.raises(ValueError, match=f"tuning seed range \\[{TUNING.start}, {TUNING.stop}\\)"):
+        env.reset(seed=len(TUNING))
+    env.close()
 
 
 class DemonstratorPolicy(torch.nn.Module):
@@ -172,7 +187,7 @@ def test_lerobot_rollout_success_agrees_with_our_subtask_evaluation(task):
     from hmer_data.lerobot.config import HmerEnv
     from hmer_data.seeds import evaluation_seeds
 
-    envs = HmerEnv(task=task).create_envs(n_envs=2)
+    envs = HmerEnv(task=task, split="evaluation").create_envs(n_envs=2)
     vec = next(iter(next(iter(envs.values())).values()))
     same = lambda x: x  # noqa: E731  (no pre- or post-processing: the demonstrator reads our raw keys)
     out = rollout(vec, DemonstratorPolicy(task), same, same, same, same, seeds=[0, 1])

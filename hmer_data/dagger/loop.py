@@ -43,6 +43,7 @@ from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
 EXPERTS = ("nav", "pick", "place")
 EXPERT_TASKS = {"nav": ("nav", "transport"), "pick": ("pick",), "place": ("place",)}
 SEED_BASE = 500_000  # rollout seeds: collection range, far above any demonstration's seed
+SEEDS_PER_RUN, SEEDS_PER_ROUND = 100_000, 1000  # --seed s rolls out from its own block, round k from its own sub-block
 STATE_FILE = "dagger.json"
 
 
@@ -128,6 +129,7 @@ class DaggerConfig:
             check_backend(self.backend)
         except ValueError as e:
             raise DaggerError(str(e)) from None
+        self._check_seeds()
         from hmer_data.policies.skill import policy_dir
 
         # Only the experts this run acts with: a placer can be improved before a navigator is trained.
@@ -141,6 +143,25 @@ class DaggerConfig:
     def acting_experts(self) -> tuple[str, ...]:
         """The experts the rollouts and evaluations load: the improved ones alone on their sub-tasks, all three on the full task."""
         return EXPERTS if self.tasks == "full" else tuple(e for e in EXPERTS if e in self.experts)
+
+    def _check_seeds(self) -> None:
+        from hmer_data.seeds import COLLECTION, check_span
+
+        runs = (COLLECTION.stop - SEED_BASE) // SEEDS_PER_RUN
+        if not 0 <= self.seed < runs:
+            raise DaggerError(
+                f"--seed {self.seed} would take the rollouts out of the collection seed range [{COLLECTION.start}, {COLLECTION.stop}): give 0 to {runs - 1}"
+            )
+        if self.episodes_per_round > SEEDS_PER_ROUND or self.rounds * SEEDS_PER_ROUND + self.episodes_per_round > SEEDS_PER_RUN:
+            block = SEED_BASE + self.seed * SEEDS_PER_RUN
+            raise DaggerError(
+                f"--rounds {self.rounds} with --episodes-per-round {self.episodes_per_round} leave --seed {self.seed}'s rollout seeds "
+                f"[{block}, {block + SEEDS_PER_RUN}) (at most {SEEDS_PER_ROUND} episodes per round, {SEEDS_PER_RUN // SEEDS_PER_ROUND - 1} rounds)"
+            )
+        try:
+            check_span("tuning", 0, self.eval_episodes, f"--eval-episodes {self.eval_episodes}")
+        except ValueError as e:
+            raise DaggerError(str(e)) from None
 
     def beta_of(self, k: int) -> float:
         return beta_of_round(self.beta, self.beta_decay, k)
@@ -157,7 +178,7 @@ class DaggerConfig:
         return jobs
 
     def rollout_seeds(self, k: int) -> list[int]:
-        return [SEED_BASE + self.seed * 100_000 + k * 1000 + i for i in range(self.episodes_per_round)]
+        return [SEED_BASE + self.seed * SEEDS_PER_RUN + k * SEEDS_PER_ROUND + i for i in range(self.episodes_per_round)]
 
 
 def beta_of_round(beta: float, decay: float, k: int) -> float:

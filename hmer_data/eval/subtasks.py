@@ -47,7 +47,7 @@ from hmer_data.eval.stats import wilson_interval
 from hmer_data.pool import check_backend, map_jobs
 from hmer_data.progress import progress
 from hmer_data.provenance import provenance, refuse_nonempty
-from hmer_data.seeds import evaluation_seeds, tuning_seeds
+from hmer_data.seeds import check_span, evaluation_seeds, tuning_seeds
 
 TASKS = ("nav", "transport", "pick", "place")
 EXPERT_OF = {"nav": "nav", "transport": "nav", "pick": "pick", "place": "place"}  # the expert each sub-task tests
@@ -269,6 +269,7 @@ class SubtaskConfig:
     def __post_init__(self) -> None:
         if self.episodes <= 0:
             raise ValueError("--episodes must be positive")
+        check_span(self.split, 0, self.episodes, f"--episodes {self.episodes}")
         if self.workers <= 0:
             raise ValueError("--workers must be positive")
         check_backend(self.backend)
