@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -52,3 +53,21 @@ def test_a_collected_dataset_records_this_contract_and_bc_refuses_one_of_another
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(old) in err[0] and f"contract v{CONTRACT_VERSION - 1}" in err[0]
     assert not (tmp_path / "bc").exists() or not any((tmp_path / "bc").iterdir())
+
+
+def test_a_checkpoint_of_a_contract_before_todays_records_is_refused_by_name(tmp_path):
+    from hmer_data.policies.skill import checkpoint_contract, load_policy
+
+    pretrained = Path(__file__).resolve().parent.parent / "pretrained"
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(pretrained / "place", ckpt / "place")
+    assert load_policy(ckpt, "place").kind == "place"  # recorded before versions were: read
+    prov_path = ckpt / "place" / "provenance.json"
+    prov = json.loads(prov_path.read_text())
+    for v in (SAME_RECORDS_SINCE, CONTRACT_VERSION):
+        prov_path.write_text(json.dumps({**prov, "contract_version": v}))
+        assert checkpoint_contract(ckpt / "place") == v
+        assert load_policy(ckpt, "place").kind == "place"
+    prov_path.write_text(json.dumps({**prov, "contract_version": SAME_RECORDS_SINCE - 1}))
+    with pytest.raises(ContractError, match=f"{ckpt / 'place'}: a checkpoint of contract v{SAME_RECORDS_SINCE - 1}"):
+        load_policy(ckpt, "place")

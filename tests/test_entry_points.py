@@ -7,7 +7,7 @@ import shutil
 
 import pytest
 
-from hmer_data.info import DatasetInfoError, read_info
+from hmer_data.dataset_io import DatasetInfoError, read_info
 
 MALFORMED_INFO = {
     "features-not-a-mapping": '{"features": 3}',

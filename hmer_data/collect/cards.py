@@ -39,6 +39,7 @@ from hmer_data.collect.features import (
 from hmer_data.dataset_io import (
     PROVENANCE_FILE,
     packed_keys,
+    read_info,
 )
 from hmer_data.keys import (
     ACTION,
@@ -300,7 +301,7 @@ def data_figures(root: Path, name: str) -> str:
     from hmer_data.dataset_io import read_columns
     from hmer_data.keys import MANOEUVRE, NO_MANOEUVRE
 
-    info = json.loads((Path(root) / "meta" / "info.json").read_text())
+    info = read_info(root)
     feats = info["features"]
     keys = [k for k in (TRAJECTORY_INDEX, RECOVERY, RESET_TASK, MANOEUVRE) if k in feats]
     cols = read_columns(root, keys)

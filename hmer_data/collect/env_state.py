@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 
 from hmer_data.collect.config import CollectError, ConfigError, EnvStateConfig
 from hmer_data.collect.features import PHASES, env_state_feature
+from hmer_data.dataset_io import read_info
 from hmer_data.keys import OBS_ENV_STATE, Expert
 from hmer_data.records import ENV_STATE_KEYS
 
@@ -25,7 +26,7 @@ EXTRA_META = ("hmer_provenance.json",)  # our files in meta/ that LeRobot's copy
 
 
 def _expert_of(root: Path) -> Expert:
-    features = json.loads((root / "meta" / "info.json").read_text())["features"]
+    features = read_info(root)["features"]
     matches = [e for e in PHASES if all(k in features for k in ENV_STATE_KEYS[Expert(e)])]
     if len(matches) != 1:
         raise ConfigError(f"{root} is not a phase dataset (its features match none of {', '.join(PHASES)})")
@@ -49,7 +50,7 @@ def add_environment_state(src: Path, dst: Path) -> Path:
 
     if not (src / "meta" / "info.json").is_file():
         raise ConfigError(f"{src} is not a LeRobot dataset (no meta/info.json)")
-    info = json.loads((src / "meta" / "info.json").read_text())
+    info = read_info(src)
     if OBS_ENV_STATE in info["features"]:
         raise ConfigError(f"{src} already has {OBS_ENV_STATE}")
     if dst.exists():

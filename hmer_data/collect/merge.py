@@ -19,13 +19,14 @@ which concatenates the mp4s.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from hmer_data.dataset_io import read_info
 
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -64,7 +65,7 @@ def _chunk_file(n: int, chunks_size: int) -> tuple[int, int]:
 def _plan(roots: Sequence[Path]) -> tuple[list[_Source], list[str], dict]:
     import pyarrow.parquet as pq
 
-    infos = [json.loads((Path(r) / "meta" / "info.json").read_text()) for r in roots]
+    infos = [read_info(r) for r in roots]
     base = infos[0]
     for r, info in zip(roots, infos, strict=True):
         for key in ("features", "fps", "robot_type", "codebase_version"):
@@ -212,7 +213,7 @@ def _restate_task_stats(table, tasks: list[str]):
 
 def has_videos(root: Path) -> bool:
     """Whether the dataset at ``root`` stores a feature as video (those merge with ``aggregate_datasets``)."""
-    features = json.loads((Path(root) / "meta" / "info.json").read_text())["features"]
+    features = read_info(root)["features"]
     return any(f.get("dtype") == "video" for f in features.values())
 
 

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from hmer_data.collect.manifest import MANIFEST, RECORD, dataset_dirs, manifest_files, read_manifest, sha256
+from hmer_data.dataset_io import read_info
 
 DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
@@ -94,7 +95,7 @@ def check_checksums(run: Path) -> Check:
 
 # -- the data -------------------------------------------------------------------------------------------
 def _info(root: Path) -> dict[str, Any]:
-    return json.loads((root / "meta" / "info.json").read_text())
+    return read_info(root)
 
 
 def _parquet_rows(files: Iterable[Path]) -> int:

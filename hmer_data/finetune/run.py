@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hmer_data.dataset_io import read_info
 from hmer_data.finetune.actor import RolloutActor, merge, policy_spec
 from hmer_data.finetune.pool import ActorPool
 from hmer_data.finetune.ppo import PPOConfig, make_optimizer, ppo_update, set_std
@@ -229,7 +230,7 @@ def dataset_stats(root: Path, expert: str) -> dict[str, Any]:
     for path in (Path(root) / expert / "meta" / "stats.json", Path(root) / "meta" / "stats.json"):
         if path.is_file():
             try:
-                features = json.loads((path.parent / "info.json").read_text())["features"]
+                features = read_info(path.parent.parent)["features"]
                 return unpack_stats(json.loads(path.read_text()), features)
             except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
                 raise FinetuneError(

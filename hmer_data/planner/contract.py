@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from hmer_data.dataset_io import RECOVERY, column_array, decode_png, unpack_record_fields
+from hmer_data.dataset_io import RECOVERY, column_array, decode_png, read_info, unpack_record_fields
 from hmer_data.keys import ACTION, MANOEUVRE, MANOEUVRES, NO_MANOEUVRE, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.demonstrator import demonstrator_decision
 from hmer_data.progress import progress
@@ -34,7 +34,7 @@ def check_expert(dataset: Path, expert: Expert) -> dict[str, float]:
     files = sorted(dataset.glob("data/*/*.parquet"))
     if not files:
         raise FileNotFoundError(f"{dataset} holds no data files")
-    features = json.loads((dataset / "meta" / "info.json").read_text())["features"]
+    features = read_info(dataset)["features"]
     tab = unpack_record_fields(pa.concat_tables([pq.read_table(f) for f in files]), features)
     # Whole columns at once: to_pylist makes a Python float of every value (tens of GB for 1,000 trajectories' scans).
     recovery = column_array(tab[RECOVERY]).astype(bool).reshape(-1)

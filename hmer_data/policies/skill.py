@@ -19,6 +19,7 @@ localisation: the learned experts see only their sensors.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,8 +41,9 @@ from hmer_data.keys import (
 from hmer_data.planner.fsm import PlannerLog
 from hmer_data.planner.nav import goal_error
 from hmer_data.planner.skill import PipelineSkill, SkillStatus
-from hmer_data.policies.config import FLAT, INPUTS, PolicyConfig
+from hmer_data.policies.config import FLAT, INPUTS, CheckpointError, PolicyConfig
 from hmer_data.policies.policy import ExpertPolicy
+from hmer_data.records import check_contract
 
 _V = index(STATE_NAMES, "v")
 _H = index(STATE_NAMES, "fork_height")
@@ -103,7 +105,20 @@ def load_policy(checkpoints: str | Path, kind: str) -> ExpertPolicy:
             f"inputs {sorted(made_for[0])}); this version's {kind} expert has manoeuvres {expected[1]}: "
             "train it again on a collection of this version"
         )
+    check_contract(checkpoint_contract(d), str(d), "checkpoint")
     return policy
+
+
+def checkpoint_contract(directory: str | Path) -> int | None:
+    """The ``contract_version`` a checkpoint's ``provenance.json`` records; None where it records none (older)."""
+    path = Path(directory) / "provenance.json"
+    if not path.is_file():
+        return None
+    try:
+        prov = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: not readable JSON ({e})") from None
+    return prov.get("contract_version") if isinstance(prov, dict) else None
 
 
 class LearnedSkill(PipelineSkill):

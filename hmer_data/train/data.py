@@ -35,14 +35,15 @@ from hmer_data.dataset_io import (
     RECOVERY,
     TRAJECTORY_INDEX,
     DatasetError,
+    DatasetInfoError,
     check_dataset_contract,
     decode_many,
     decode_png,
     packed_keys,
+    read_info,
     read_record_table,
     unpack_stats,
 )
-from hmer_data.info import DatasetInfoError, read_info
 from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRE, OBS_IMAGE_FRONT
 from hmer_data.policies.policy import FLAT, INPUTS, POLICY_KINDS, policy_config
 
@@ -55,7 +56,7 @@ class BCDataError(DatasetError):
 
 
 def dataset_info(root: Path) -> dict[str, Any]:
-    """``root/meta/info.json``, checked (``hmer_data.info.read_info``); a malformed one is a one-line error."""
+    """``root/meta/info.json``, checked (``dataset_io.read_info``); a malformed one is a one-line error."""
     try:
         return read_info(root)
     except DatasetInfoError as e:
