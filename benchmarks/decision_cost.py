@@ -57,8 +57,8 @@ def measure(cfg: Config) -> dict[str, dict[str, float]]:
     from hmer_data.envs.forklift_env import EnvConfig
     from hmer_data.finetune.rollout import SampledSkill
     from hmer_data.keys import OBS_PLACE_MEMORY, OBS_STATE, Expert
+    from hmer_data.policies.learned import LearnedSkill, load_policy
     from hmer_data.policies.policy import ExpertPolicy, policy_config
-    from hmer_data.policies.skill import LearnedSkill, load_policy
 
     torch.set_num_threads(1)
     rng = np.random.default_rng(0)

@@ -241,12 +241,12 @@ def _resolve(argv: Sequence[str]) -> tuple[Command, list[str]]:
 def _checkpoints_anywhere() -> Iterator[None]:
     """Let a config name checkpoint folders that do not exist here.
 
-    Configs look their checkpoints up in ``__post_init__`` with ``policies.skill.policy_dir`` (imported
+    Configs look their checkpoints up in ``__post_init__`` with ``policies.learned.policy_dir`` (imported
     at call time); a command in the docs names folders of the machine it ran on.
     """
     from unittest import mock
 
-    with mock.patch("hmer_data.policies.skill.policy_dir", lambda checkpoints, kind: Path(checkpoints)):
+    with mock.patch("hmer_data.policies.learned.policy_dir", lambda checkpoints, kind: Path(checkpoints)):
         yield
 
 

@@ -56,7 +56,7 @@ def test_a_collected_dataset_records_this_contract_and_bc_refuses_one_of_another
 
 
 def test_a_checkpoint_of_a_contract_before_todays_records_is_refused_by_name(tmp_path):
-    from hmer_data.policies.skill import checkpoint_contract, load_policy
+    from hmer_data.policies.learned import checkpoint_contract, load_policy
 
     pretrained = Path(__file__).resolve().parent.parent / "pretrained"
     ckpt = tmp_path / "ckpt"

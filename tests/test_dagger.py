@@ -78,7 +78,7 @@ def test_round_datasets_load_and_their_labels_are_the_demonstrators(dagger_run):
     curve = (dagger_run / "curve.csv").read_text().splitlines()
     assert curve[0].startswith("round,") and len(curve) == 3  # rounds 0 and 1, the place sub-task
     assert (dagger_run / "curve.png").stat().st_size > 0
-    from hmer_data.policies.skill import load_policy
+    from hmer_data.policies.learned import load_policy
 
     for k in (0, 1):
         for e in ("nav", "pick", "place"):
@@ -196,7 +196,7 @@ class _CollisionIn(gym.Wrapper):
 def test_a_collision_marks_the_full_task_segment_it_happened_in_and_no_earlier_one(trained):
     from hmer_data.dagger.rollout import run_dagger_full_episode
     from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
-    from hmer_data.policies.skill import learned_skills
+    from hmer_data.policies.learned import learned_skills
 
     torch.set_num_threads(1)
     base = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
@@ -225,7 +225,7 @@ def test_with_beta_one_a_rounds_frames_are_the_demonstration(bc_run, trained):
     from hmer_data.eval.subtasks import start_subtask
     from hmer_data.planner.demonstrator import DemonstratorSkill
     from hmer_data.planner.runner import skill_obs
-    from hmer_data.policies.skill import learned_skills
+    from hmer_data.policies.learned import learned_skills
 
     torch.set_num_threads(1)
     env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)

@@ -237,7 +237,7 @@ def _args(trained, out, **kw) -> list[str]:
 
 def test_a_short_warm_started_run_on_place_does_not_fall_below_its_bc_success(trained, tmp_path):
     from hmer_data.finetune.cli import main
-    from hmer_data.policies.skill import load_policy
+    from hmer_data.policies.learned import load_policy
 
     out = tmp_path / "ft"
     # The default actor ramp (10 updates): its first steps are what a warm start must survive.
@@ -284,7 +284,7 @@ def test_a_short_run_from_scratch_on_place_improves_on_its_first_evaluation(trai
 
 def test_resume_after_kill_equals_an_uninterrupted_run(trained, tmp_path):
     from hmer_data.finetune.cli import main
-    from hmer_data.policies.skill import load_policy
+    from hmer_data.policies.learned import load_policy
 
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     kw = {"steps": 768, "eval-every": 512, "eval-episodes": 1}
@@ -322,7 +322,7 @@ def test_experts_that_never_act_in_the_tasks_are_refused(trained, tmp_path, caps
 def test_the_finetuned_methods_run_the_experts_under_the_planner_or_in_sequence(trained):
     from hmer_data.envs.forklift_env import EnvConfig
     from hmer_data.eval.methods import make_planner
-    from hmer_data.policies.skill import LearnedSkill
+    from hmer_data.policies.learned import LearnedSkill
 
     for method, mode in (("hmer", "fsm"), ("hrl", "fsm"), ("seq-hybrid", "sequential"), ("hbc", "fsm")):
         planner = make_planner(method, EnvConfig(), trained)
@@ -401,7 +401,7 @@ def test_a_run_saved_before_newer_settings_resumes_at_their_defaults_and_refuses
 
 def test_from_scratch_needs_no_checkpoints_its_inputs_normalised_by_the_collection(bc_run, tmp_path):
     from hmer_data.finetune.cli import main
-    from hmer_data.policies.skill import load_policy
+    from hmer_data.policies.learned import load_policy
 
     out = tmp_path / "hrl"
     args = [x for x in _args(None, out, steps=256, **{"eval-every": 256, "eval-episodes": 2}) if x not in ("--checkpoints", "None")]
@@ -443,7 +443,7 @@ def test_batched_decisions_are_the_batch_of_one_decisions_drawn_in_slot_order(tr
     from hmer_data.finetune.broker import DecisionBroker, SubEnvThread
     from hmer_data.finetune.rollout import SampledSkill
     from hmer_data.keys import Expert
-    from hmer_data.policies.skill import load_policy
+    from hmer_data.policies.learned import load_policy
     from hmer_data.train.data import load_bc_data
 
     policy = load_policy(trained, kind)

@@ -22,7 +22,7 @@ import torch
 from hmer_data.keys import ACTION, ACTION_NAMES, MANOEUVRES, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.runner import skill_obs
 from hmer_data.policies import HOLD_ACTION, INPUTS, OWNED_ACTIONS, POLICY_KINDS, CheckpointError, ExpertPolicy, PolicyConfig, policy_config
-from hmer_data.policies.skill import LearnedSkill, load_policy, policy_dir
+from hmer_data.policies.learned import LearnedSkill, load_policy, policy_dir
 from hmer_data.seeds import TUNING
 from hmer_data.train.data import BCDataError, load_bc_data
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from hmer_data.keys import MANOEUVRES, Expert
-from hmer_data.policies.skill import load_policy, policy_dir
+from hmer_data.policies.learned import load_policy, policy_dir
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "pretrained"
 

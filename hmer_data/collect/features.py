@@ -90,7 +90,7 @@ def reset_options(reset_task: str | int) -> dict[str, str] | None:
 BASE_POSE_NAMES = ("x", "y", "yaw")  # world frame [m, m, rad]
 CARGO_POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")  # pallet body in the world frame [m], unit quaternion
 
-TASKS = {
+TASK_STRINGS = {
     Expert.NAV.value: "nav: drive to the goal pose given in observation.goal without touching anything",
     Expert.PICK.value: "pick: insert the forks into the pallet pockets, lift the load and latch the clamp",
     Expert.PLACE.value: "place: set the carried load down in the target slot and withdraw the forks",

@@ -25,7 +25,7 @@ from hmer_data.collect.features import (
     RESET_TASK,
     ROBOT_TYPE,
     SEED,
-    TASKS,
+    TASK_STRINGS,
     full_features,
     reset_options,
 )
@@ -132,7 +132,7 @@ def render(cfg: RenderConfig) -> Path:
                 for t in range(b - a):
                     frame: dict[str, Any] = {k: _cell(rows[k][t], out_feats[k]) for k in keys if k in out_feats}
                     frame[OBS_IMAGE_FRONT] = images[t]
-                    frame["task"] = TASKS["full"]
+                    frame["task"] = TASK_STRINGS["full"]
                     ds.add_frame(frame)
                 ds.save_episode()
                 if bar is not None:

@@ -33,7 +33,7 @@ from hmer_data.collect.features import (
     SEED,
     SEGMENT_INDEX,
     SEGMENT_OUTCOME,
-    TASKS,
+    TASK_STRINGS,
     TRAJECTORY_INDEX,
     TRAJECTORY_SUCCESS,
     features_for,
@@ -112,7 +112,7 @@ def full_frames(traj: Trajectory, trajectory_index: int, images: np.ndarray | No
                 IMAGE_RENDERED: _b(traj.image_rendered[t]),
                 PRIV_BASE_POSE: traj.base_pose[t],
                 PRIV_CARGO_POSE: traj.cargo_pose[t],
-                "task": TASKS["full"],
+                "task": TASK_STRINGS["full"],
             }
         )
         yield frame
@@ -143,7 +143,7 @@ def phase_episodes(traj: Trajectory, trajectory_index: int, frame_offset: int):
                     **tags[t],
                     FULL_INDEX: _i(frame_offset + t),
                     FULL_FRAME_INDEX: _i(t),
-                    "task": TASKS[seg.expert],
+                    "task": TASK_STRINGS[seg.expert],
                 }
             )
             frames.append(frame)

@@ -36,6 +36,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from hmer_data.envs import ENV_ID
 from hmer_data.pool import check_backend, map_jobs
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
@@ -130,7 +131,7 @@ class DaggerConfig:
         except ValueError as e:
             raise DaggerError(str(e)) from None
         self._check_seeds()
-        from hmer_data.policies.skill import policy_dir
+        from hmer_data.policies.learned import policy_dir
 
         # Only the experts this run acts with: a placer can be improved before a navigator is trained.
         for c in [self.checkpoints] + ([self.baseline_checkpoints] if self.baseline_checkpoints else []):
@@ -203,7 +204,7 @@ def _file_hash(path: Path) -> str:
 
 def saved_experts(ckpt: Path) -> tuple[str, ...]:
     """The experts with a saved policy in ``ckpt``."""
-    from hmer_data.policies.skill import policy_dir
+    from hmer_data.policies.learned import policy_dir
 
     def saved(kind: str) -> bool:
         try:
@@ -216,7 +217,7 @@ def saved_experts(ckpt: Path) -> tuple[str, ...]:
 
 
 def checkpoint_hashes(ckpt: Path) -> dict[str, str]:
-    from hmer_data.policies.skill import policy_dir
+    from hmer_data.policies.learned import policy_dir
 
     return {k: _file_hash(policy_dir(ckpt, k) / "model.safetensors") for k in saved_experts(ckpt)}
 
@@ -232,7 +233,7 @@ def dataset_fingerprints(datasets: tuple[Path, ...]) -> list[dict[str, Any]]:
 
 
 def _copy_policy(src_ckpt: Path, kind: str, dst: Path) -> None:
-    from hmer_data.policies.skill import policy_dir
+    from hmer_data.policies.learned import policy_dir
 
     if not (dst / "best" / "model.safetensors").is_file():
         shutil.rmtree(dst, ignore_errors=True)
@@ -253,10 +254,10 @@ def _init(checkpoints: str, experts: tuple[str, ...] = (), full: bool = True) ->
     from hmer_data.eval.methods import make_planner
     from hmer_data.keys import Expert
     from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
-    from hmer_data.policies.skill import LearnedSkill, learned_skills, load_policy
+    from hmer_data.policies.learned import LearnedSkill, learned_skills, load_policy
 
     torch.set_num_threads(1)
-    env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
+    env = gym.make(ENV_ID, camera=True)
     cfg = env.unwrapped.cfg
     if full:
         skills = learned_skills(checkpoints, cfg)
@@ -274,14 +275,14 @@ def _close() -> None:
 def _episode(job: tuple[str, int, float, int, int]) -> list:
     """The labelled episodes of one job: one for a sub-task, one per FSM segment of a full-task run."""
     from hmer_data.dagger.rollout import run_dagger_episode, run_dagger_full_episode
-    from hmer_data.eval.subtasks import EXPERT_OF
+    from hmer_data.eval.subtasks import EXPERT_OF_SUBTASK
 
     task, seed, beta, k, run_seed = job
     if task == "full":
         rng = np.random.default_rng([run_seed, k, seed, 9])
         return run_dagger_full_episode(_w["env"], _w["hbc"], seed, beta, _w["experts"], rng)
-    rng = np.random.default_rng([run_seed, k, seed, list(EXPERT_TASKS[EXPERT_OF[task]]).index(task)])
-    ep = run_dagger_episode(_w["env"], _w["skills"][EXPERT_OF[task]], task, seed, beta, _w["handover"], rng)
+    rng = np.random.default_rng([run_seed, k, seed, list(EXPERT_TASKS[EXPERT_OF_SUBTASK[task]]).index(task)])
+    ep = run_dagger_episode(_w["env"], _w["skills"][EXPERT_OF_SUBTASK[task]], task, seed, beta, _w["handover"], rng)
     return [] if ep is None else [ep]
 
 
@@ -345,7 +346,7 @@ def _train_round(cfg: DaggerConfig, k: int, prev: Path, prov: dict[str, Any]) ->
         if (dst / "summary.json").is_file():
             continue
         rounds = [round_dir(cfg.out, j) / "data" for j in range(1, k + 1) if (round_dir(cfg.out, j) / "data" / e).is_dir()]
-        from hmer_data.policies.skill import policy_dir
+        from hmer_data.policies.learned import policy_dir
 
         bc = BCConfig(
             dataset=(*cfg.dataset, *rounds),
@@ -378,7 +379,7 @@ def curve_rows(experts: tuple[str, ...], beta_of, states: list[dict[str, Any]]) 
     ``states`` are rounds in order, each with its ``round``, the round's ``datasets`` counts (none
     for round 0) and ``eval.summary`` (``eval.subtasks.summarise``); ``beta_of(k)`` is round k's beta.
     """
-    from hmer_data.eval.subtasks import EXPERT_OF
+    from hmer_data.eval.subtasks import EXPERT_OF_SUBTASK
 
     rows = []
     labelled = dict.fromkeys(experts, 0)
@@ -392,7 +393,7 @@ def curve_rows(experts: tuple[str, ...], beta_of, states: list[dict[str, Any]]) 
                     "round": k,
                     "beta": beta_of(k) if k else 1.0,
                     "task": task,
-                    "labelled_frames": labelled[EXPERT_OF[task]],
+                    "labelled_frames": labelled[EXPERT_OF_SUBTASK[task]],
                     "episodes": s["episodes"],
                     "success_rate": s["success_rate"],
                     "ci95_low": s["success_ci95"][0],

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from hmer_data.eval.subtasks import EXPERT_OF, MAX_STEPS, start_subtask, starts_at_handover, subtask_goal, subtask_outcome
+from hmer_data.eval.subtasks import EXPERT_OF_SUBTASK, MAX_STEPS, start_subtask, starts_at_handover, subtask_goal, subtask_outcome
 from hmer_data.keys import NO_MANOEUVRE, Expert
 from hmer_data.planner.demonstrator import demonstrator_decision
 from hmer_data.planner.pipeline import stored
@@ -43,7 +43,7 @@ class DaggerEpisode:
 
     @property
     def expert(self) -> str:
-        return EXPERT_OF[self.task]
+        return EXPERT_OF_SUBTASK[self.task]
 
     @property
     def steps(self) -> int:
@@ -70,11 +70,11 @@ def _execute(skill, proposed: np.ndarray, label: np.ndarray, label_manoeuvre: in
 
 
 def run_dagger_episode(env, skill, task: str, seed: int, beta: float, handover_planner, rng: np.random.Generator) -> DaggerEpisode | None:
-    """Roll out ``skill`` (a :class:`~hmer_data.policies.skill.LearnedSkill`) on ``task`` from ``seed``.
+    """Roll out ``skill`` (a :class:`~hmer_data.policies.learned.LearnedSkill`) on ``task`` from ``seed``.
 
     ``None`` when a transport episode never reaches its start (the rule-based hand-over failed).
     """
-    expert = Expert(EXPERT_OF[task])
+    expert = Expert(EXPERT_OF_SUBTASK[task])
     env_cfg = env.unwrapped.cfg
     obs, info = start_subtask(env, task, seed, handover_planner)
     if obs is None:
@@ -130,7 +130,7 @@ def run_dagger_full_episode(
         """End a segment: by a state change (its skill done or failed) or with the episode (``last``)."""
         if seg is None:
             return
-        status = planner.skills[Expert(EXPERT_OF[seg.task])].status
+        status = planner.skills[Expert(EXPERT_OF_SUBTASK[seg.task])].status
         collided = last and bool(info.get("collision", False))
         succeeded = (bool(status.done) or (last and bool(info.get("is_success", False)))) and not collided
         seg.outcome = {

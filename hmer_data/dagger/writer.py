@@ -37,7 +37,7 @@ from hmer_data.collect.features import (
     SEED,
     SEGMENT_INDEX,
     SEGMENT_OUTCOME,
-    TASKS,
+    TASK_STRINGS,
     TRAJECTORY_INDEX,
     TRAJECTORY_SUCCESS,
     phase_features,
@@ -104,7 +104,7 @@ def episode_frames(ep: DaggerEpisode, round_index: int, trajectory_index: int):
                 DAGGER_ROUND: _i(round_index),
                 EXECUTED_BY: _i(int(ep.by_demonstrator[t])),
                 EXECUTED_ACTION: ep.executed[t],
-                "task": TASKS[expert],
+                "task": TASK_STRINGS[expert],
             }
         )
         yield frame

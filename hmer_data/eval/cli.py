@@ -82,7 +82,7 @@ class EvalConfig:
         unknown = set(self.checkpoints_of) - set(self.method)
         if unknown:
             raise ValueError(f"--checkpoints-of names methods not in --method: {sorted(unknown)}")
-        from hmer_data.policies.skill import policy_dir
+        from hmer_data.policies.learned import policy_dir
 
         for m in [m for m in self.method if m in LEARNED]:
             d = self.checkpoints_for(m)

@@ -9,6 +9,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from hmer_data.envs import ENV_ID
 from hmer_data.eval.stats import mean_interval, paired_successes, wilson_interval
 from hmer_data.planner.runner import EpisodeResult
 from hmer_data.pool import map_jobs
@@ -27,7 +28,7 @@ def _init_worker(method: str, env_kwargs: dict[str, Any], checkpoints: str | Non
     import hmer_data.envs  # noqa: F401 - registers the env
     from hmer_data.eval.methods import make_planner
 
-    env = gym.make("hmer/ForkliftWarehouse-v0", camera=True, **env_kwargs)
+    env = gym.make(ENV_ID, camera=True, **env_kwargs)
     _worker["env"] = env
     _worker["planner"] = make_planner(method, env.unwrapped.cfg, checkpoints)
 

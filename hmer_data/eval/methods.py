@@ -43,7 +43,7 @@ def make_planner(method: str, env_cfg: EnvConfig, checkpoints: str | Path | None
             raise ValueError(f"method {method!r} needs --checkpoints (a folder of hmer-train-bc outputs)")
         import torch
 
-        from hmer_data.policies.skill import FlatController, learned_skills, load_policy
+        from hmer_data.policies.learned import FlatController, learned_skills, load_policy
 
         torch.set_num_threads(1)  # one episode per process; the networks are small
         if method in UNDER_PLANNER:

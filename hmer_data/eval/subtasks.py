@@ -43,14 +43,15 @@ from pathlib import Path
 from typing import Any, Literal
 
 from hmer_data.command_line import parse, run_command
+from hmer_data.envs import ENV_ID
 from hmer_data.eval.stats import wilson_interval
 from hmer_data.pool import check_backend, map_jobs
 from hmer_data.progress import progress
 from hmer_data.provenance import provenance, refuse_nonempty
 from hmer_data.seeds import check_span, evaluation_seeds, tuning_seeds
 
-TASKS = ("nav", "transport", "pick", "place")
-EXPERT_OF = {"nav": "nav", "transport": "nav", "pick": "pick", "place": "place"}  # the expert each sub-task tests
+EXPERT_SUBTASKS = ("nav", "transport", "pick", "place")
+EXPERT_OF_SUBTASK = {"nav": "nav", "transport": "nav", "pick": "pick", "place": "place"}  # the expert each sub-task tests
 GOAL_OF = {"nav": "pick_approach", "transport": "slot_approach", "pick": None, "place": None}
 MAX_STEPS = {"nav": 900, "transport": 900, "pick": 900, "place": 900}
 HANDOVER_STEPS = 2400  # the rule-based planner's budget to reach nav_to_slot in a transport episode
@@ -66,7 +67,7 @@ def _init(method: str, checkpoints: str | None, experts: tuple[str, ...] = ("nav
     from hmer_data.eval.methods import make_planner
     from hmer_data.planner.rule_based import rule_based_skills
 
-    env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)
+    env = gym.make(ENV_ID, camera=True)
     cfg = env.unwrapped.cfg
     _w["handover"] = make_planner("rule-based-fsm", cfg)  # brings the load to the transport start
     if method == "rule-based":
@@ -75,7 +76,7 @@ def _init(method: str, checkpoints: str | None, experts: tuple[str, ...] = ("nav
         import torch
 
         from hmer_data.keys import Expert
-        from hmer_data.policies.skill import LearnedSkill, load_policy
+        from hmer_data.policies.learned import LearnedSkill, load_policy
 
         torch.set_num_threads(1)
         # Only the experts the sub-tasks test: a navigator can be evaluated before a picker is trained.
@@ -87,7 +88,7 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
     from hmer_data.planner.runner import skill_obs
 
     task, seed = args
-    env, skill = _w["env"], _w["skills"][EXPERT_OF[task]]
+    env, skill = _w["env"], _w["skills"][EXPERT_OF_SUBTASK[task]]
     obs, info = start_subtask(env, task, seed, _w["handover"])
     if obs is None:
         return {"task": task, "seed": seed, "start": "handover", "success": False, "collision": False, "steps": 0, "return": 0.0,
@@ -100,7 +101,7 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
             break
         obs, _, term, trunc, info = env.step(a)
         steps += 1
-        ret += float(info["rewards"][EXPERT_OF[task]])
+        ret += float(info["rewards"][EXPERT_OF_SUBTASK[task]])
         if term or trunc:
             break
     # ``return``: the expert's own reward summed over the episode (what PPO maximises, undiscounted);
@@ -203,13 +204,13 @@ def run(
     seeds: list[int],
     checkpoints: str | None,
     workers: int,
-    tasks: tuple[str, ...] = TASKS,
+    tasks: tuple[str, ...] = EXPERT_SUBTASKS,
     show_progress: bool = True,
     backend: str = "local",
 ) -> list[dict]:
     """Every episode of ``method`` on ``tasks`` x ``seeds`` over ``workers`` workers (``hmer_data.pool``'s ``backend``), sorted."""
     jobs = [(t, s) for t in tasks for s in seeds]
-    experts = tuple(sorted({EXPERT_OF[t] for t in tasks}))
+    experts = tuple(sorted({EXPERT_OF_SUBTASK[t] for t in tasks}))
     bar = progress(len(jobs), desc=f"{method} sub-tasks", unit="ep", disable=not show_progress)
     out = []
     for r in map_jobs(_init, (method, checkpoints, experts), _episode, jobs, workers, backend, teardown=_close):
@@ -221,7 +222,7 @@ def run(
 
 def summarise(results: list[dict]) -> dict[str, dict[str, Any]]:
     out = {}
-    for task in TASKS:
+    for task in EXPERT_SUBTASKS:
         rs = [r for r in results if r["task"] == task]
         if not rs:
             continue
@@ -259,7 +260,7 @@ class SubtaskConfig:
     (``local``: a private instance; unset: a running local cluster, else a new one), as hmer-collect does."""
     methods: tuple[Literal["rule-based", "bc"], ...] = ("rule-based", "bc")
     """Which experts: the rule-based skills, the BC policies, or both."""
-    tasks: tuple[Literal["nav", "transport", "pick", "place"], ...] = TASKS
+    tasks: tuple[Literal["nav", "transport", "pick", "place"], ...] = EXPERT_SUBTASKS
     """Which sub-tasks."""
     out: Path = Path("reports/subtasks")
     """Output folder; refused if it exists and is not empty, unless --force."""
@@ -280,10 +281,10 @@ class SubtaskConfig:
         if "bc" in self.methods:
             if self.checkpoints is None:
                 raise ValueError("method bc needs --checkpoints (a folder of hmer-train-bc outputs)")
-            from hmer_data.policies.skill import policy_dir
+            from hmer_data.policies.learned import policy_dir
 
             # Checked here: a policy missing inside a worker process would only surface there.
-            for kind in sorted({EXPERT_OF[t] for t in self.tasks}):
+            for kind in sorted({EXPERT_OF_SUBTASK[t] for t in self.tasks}):
                 try:
                     policy_dir(self.checkpoints, kind)
                 except FileNotFoundError as e:

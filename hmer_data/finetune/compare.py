@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hmer_data.command_line import parse, run_command
-from hmer_data.finetune.rollout import TASKS
+from hmer_data.finetune.rollout import FINETUNE_TASKS
 
 
 @dataclass
@@ -45,7 +45,7 @@ def read_evals(run: Path) -> list[dict[str, float]]:
 def peaks(evals: list[dict[str, float]]) -> dict[str, tuple[int, float]]:
     """Per task: (step, success) of the first evaluation with the run's best success."""
     out = {}
-    for t in TASKS:
+    for t in FINETUNE_TASKS:
         if evals and t in evals[0]:
             best = max(r[t] for r in evals)
             first = next(r for r in evals if r[t] == best)
@@ -66,7 +66,7 @@ def compare(cfg: CompareConfig) -> dict[str, dict[str, tuple[int, float]]]:
     result = {}
     for i, (run, label) in enumerate(zip(cfg.runs, labels, strict=True)):
         evals = read_evals(run)
-        for t in TASKS:
+        for t in FINETUNE_TASKS:
             if evals and t in evals[0]:
                 steps = [r["step"] for r in evals]
                 ax.plot(steps, [100 * r[t] for r in evals], marker="o", color=f"C{i}", label=f"{label}: {t} success")

@@ -27,6 +27,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from hmer_data.envs import ENV_ID
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.eval.subtasks import MAX_STEPS, subtask_goal, subtask_outcome
 from hmer_data.finetune.gae import gae
@@ -35,14 +36,13 @@ from hmer_data.keys import NO_MANOEUVRE, Expert
 from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.runner import skill_obs
 from hmer_data.planner.skill import SkillStatus
+from hmer_data.policies.learned import LearnedSkill, LearnedSkillConfig
 from hmer_data.policies.policy import ExpertPolicy
-from hmer_data.policies.skill import LearnedSkill, LearnedSkillConfig
 
 if TYPE_CHECKING:
     from hmer_data.finetune.broker import DecisionBroker
 
-ENV_ID = "hmer/ForkliftWarehouse-v0"
-TASKS = ("full", "nav", "pick", "place")
+FINETUNE_TASKS = ("full", "nav", "pick", "place")
 FULL_MAX_STEPS = 2400  # the env's own limit on the full task (truncation)
 
 

@@ -36,7 +36,7 @@ from hmer_data.dataset_io import read_info
 from hmer_data.finetune.actor import RolloutActor, merge, policy_spec
 from hmer_data.finetune.pool import ActorPool
 from hmer_data.finetune.ppo import PPOConfig, make_optimizer, ppo_update, set_std
-from hmer_data.finetune.rollout import TASKS, Rollout
+from hmer_data.finetune.rollout import FINETUNE_TASKS, Rollout
 from hmer_data.keys import Expert
 from hmer_data.policies.policy import ExpertPolicy, policy_config, resolve_device
 from hmer_data.progress import progress
@@ -125,9 +125,9 @@ class FinetuneConfig:
         bad = [e for e in self.experts if e not in EXPERTS]
         if bad or not self.experts:
             raise FinetuneError(f"--experts must be some of {', '.join(EXPERTS)}, got {list(self.experts)}")
-        bad = [t for t in self.tasks if t not in TASKS]
+        bad = [t for t in self.tasks if t not in FINETUNE_TASKS]
         if bad or not self.tasks:
-            raise FinetuneError(f"--tasks must be some of {', '.join(TASKS)}, got {list(self.tasks)}")
+            raise FinetuneError(f"--tasks must be some of {', '.join(FINETUNE_TASKS)}, got {list(self.tasks)}")
         idle = set(self.experts) - set(self.acting)
         if idle:
             raise FinetuneError(f"--experts {sorted(idle)} never act in --tasks {list(self.tasks)}")
@@ -185,7 +185,7 @@ class FinetuneConfig:
 
 def load_start(cfg: FinetuneConfig) -> dict[str, ExpertPolicy]:
     """The experts that act in --tasks, as PPO starts: the BC checkpoints, or fresh networks with their statistics."""
-    from hmer_data.policies.skill import load_policy
+    from hmer_data.policies.learned import load_policy
 
     fresh = set(cfg.experts) if cfg.from_scratch else set()
     try:
@@ -307,7 +307,7 @@ def _plot(evals: list[dict[str, Any]], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    for t in TASKS:
+    for t in FINETUNE_TASKS:
         if evals and t in evals[0]:
             ax.plot([r["step"] for r in evals], [100 * r[t] for r in evals], marker="o", label=t)
     ax.set_xlabel("environment steps")

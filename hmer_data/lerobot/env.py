@@ -38,7 +38,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from hmer_data.collect.features import TASKS
+from hmer_data.collect.features import TASK_STRINGS
 from hmer_data.envs.forklift_env import ForkliftWarehouseEnv
 from hmer_data.eval.subtasks import MAX_STEPS, subtask_goal, subtask_outcome
 from hmer_data.keys import (
@@ -52,8 +52,8 @@ from hmer_data.keys import (
 from hmer_data.planner.pipeline import make_pipeline
 from hmer_data.planner.runner import skill_obs
 from hmer_data.planner.skill import SkillStatus
+from hmer_data.policies.learned import LearnedSkillConfig
 from hmer_data.policies.policy import FLAT, INPUTS
-from hmer_data.policies.skill import LearnedSkillConfig
 from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS, environment_state
 from hmer_data.seeds import evaluation_seeds, tuning_seeds
 
@@ -123,7 +123,7 @@ class HmerLeRobotEnv(gym.Env):
             raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {split!r}")
         self.keys = input_keys(task)
         self.task = task
-        self.task_description = TASKS[task]
+        self.task_description = TASK_STRINGS[task]
         self.split = split
         self._max_episode_steps = int(episode_length or (FULL_STEPS if task == "full" else MAX_STEPS[task]))
         if self._max_episode_steps <= 0:

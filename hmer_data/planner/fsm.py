@@ -52,7 +52,7 @@ class FsmState(StrEnum):
     ABANDONED = "abandoned"
 
 
-EXPERT_OF = {
+EXPERT_OF_STATE = {
     FsmState.NAV_TO_PICK: Expert.NAV,
     FsmState.PICK: Expert.PICK,
     FsmState.NAV_TO_SLOT: Expert.NAV,
@@ -142,7 +142,7 @@ class SemanticTaskPlanner:
         if self.state == FsmState.BACKOFF:
             assert self.backoff is not None
             return self.backoff.expert
-        return EXPERT_OF.get(self.state)
+        return EXPERT_OF_STATE.get(self.state)
 
     @property
     def finished(self) -> bool:
@@ -162,7 +162,7 @@ class SemanticTaskPlanner:
     def _enter(self, state: FsmState) -> None:
         self.state = state
         self.log.add(self.t, f"enter:{state.value}")
-        expert = EXPERT_OF.get(state)
+        expert = EXPERT_OF_STATE.get(state)
         if expert is not None:
             self.skills[expert].reset(self._goal(state))
 
@@ -202,7 +202,7 @@ class SemanticTaskPlanner:
             assert self.backoff is not None
             self.skills[self.backoff.expert].observe(obs)  # the record of the expert being recovered
             return self.backoff.act(obs), self.backoff.expert
-        expert = EXPERT_OF[self.state]
+        expert = EXPERT_OF_STATE[self.state]
         return self.skills[expert].act(obs), expert
 
     @property
@@ -223,7 +223,7 @@ class SemanticTaskPlanner:
         if self.state == FsmState.BACKOFF:
             assert self.backoff is not None
             return self.backoff.status
-        return self.skills[EXPERT_OF[self.state]].status
+        return self.skills[EXPERT_OF_STATE[self.state]].status
 
     def _transition_sequential(self) -> None:
         st = self._status()

@@ -15,7 +15,7 @@ improves it like the other discrete heads.
 The same object serves BC (``fit_log_prob_parts`` of dataset actions and manoeuvres), PPO
 (``evaluate``: log-prob, entropy and value of a batch of decisions; ``actor_output`` and
 ``value_from_features`` for the rollouts) and the planner (deterministic ``mode_one`` inside a
-:class:`~hmer_data.policies.skill.LearnedSkill`).
+:class:`~hmer_data.policies.learned.LearnedSkill`).
 
 Inputs are the datasets' feature keys (``hmer_data.keys``); low-dimensional inputs are normalised
 by statistics stored in the model (buffers, so they travel in ``model.safetensors``), images are

@@ -175,7 +175,7 @@ class BCConfig:
             raise BCDataError("--other-previous-share must be >= 0")
 
 
-DEPLOYED = "deployed"  # the checkpoint loaders use (policies.skill.policy_dir): a copy of last/ or best/
+DEPLOYED = "deployed"  # the checkpoint loaders use (policies.learned.policy_dir): a copy of last/ or best/
 
 
 def _publish(src: Path, dst: Path) -> None:

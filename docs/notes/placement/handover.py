@@ -20,7 +20,7 @@ from hmer_data.eval import subtasks as st
 from hmer_data.keys import OBS_POSE_ERROR, Expert
 from hmer_data.planner.rule_based import rule_based_skills
 from hmer_data.planner.runner import skill_obs
-from hmer_data.policies.skill import LearnedSkill, load_policy
+from hmer_data.policies.learned import LearnedSkill, load_policy
 from hmer_data.seeds import tuning_seeds
 
 

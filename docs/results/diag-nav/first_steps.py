@@ -16,7 +16,7 @@ from hmer_data.keys import NAV_MANOEUVRES, OBS_CLEARANCE, OBS_PATH, OBS_PREV_MAN
 from hmer_data.planner.demonstrator import demonstrator_decision
 from hmer_data.planner.nav import goal_error
 from hmer_data.planner.runner import skill_obs
-from hmer_data.policies.skill import LearnedSkill, load_policy
+from hmer_data.policies.learned import LearnedSkill, load_policy
 
 torch.set_num_threads(1)
 env = gym.make("hmer/ForkliftWarehouse-v0", camera=True)

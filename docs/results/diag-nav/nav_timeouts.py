@@ -19,7 +19,7 @@ from hmer_data.keys import NAV_MANOEUVRES, Expert
 from hmer_data.planner.demonstrator import demonstrator_decision
 from hmer_data.planner.nav import goal_error
 from hmer_data.planner.runner import skill_obs
-from hmer_data.policies.skill import LearnedSkill, load_policy
+from hmer_data.policies.learned import LearnedSkill, load_policy
 from hmer_data.seeds import tuning_seeds
 
 torch.set_num_threads(1)

@@ -17,7 +17,7 @@ import torch
 from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.keys import NAV_MANOEUVRES, OBS_OBSTACLES, OBS_PREV_MANOEUVRE, OBS_STATE, STATE_NAMES, index
 from hmer_data.planner import nav
-from hmer_data.policies.skill import load_policy
+from hmer_data.policies.learned import load_policy
 from hmer_data.train.data import load_bc_data
 
 torch.set_num_threads(1)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hmer_data.policies.skill import load_policy
+from hmer_data.policies.learned import load_policy
 from hmer_data.train.data import batches, load_bc_data
 
 
