@@ -760,7 +760,8 @@ def test_the_cards_contents_count_the_frames_no_expert_decided(tmp_path):
     (root / "data" / "chunk-000").mkdir(parents=True)
     (root / "meta").mkdir()
     names = ["drive", "wait"]
-    feats = {TRAJECTORY_INDEX: {}, RECOVERY: {}, RESET_TASK: {}, MANOEUVRE: {"names": names}}
+    scalar = {"dtype": "int64", "shape": [1], "names": None}
+    feats = {TRAJECTORY_INDEX: scalar, RECOVERY: {**scalar, "dtype": "bool"}, RESET_TASK: scalar, MANOEUVRE: {**scalar, "names": names}}
     (root / "meta" / "info.json").write_text(json.dumps({"features": feats, "total_frames": 5, "total_episodes": 2}))
     table = {TRAJECTORY_INDEX: [0, 0, 0, 1, 1], RECOVERY: [False, True, False, False, False], RESET_TASK: [0, 0, 0, 1, 1], MANOEUVRE: [0, NO_MANOEUVRE, 1, 1, 1]}
     pq.write_table(pa.table(table), root / "data" / "chunk-000" / "file-000.parquet")

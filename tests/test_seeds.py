@@ -118,11 +118,8 @@ def test_the_dagger_curve_refuses_more_episodes_than_its_split_holds(tmp_path, c
     from hmer_data.dagger import curve
 
     args = ["--runs", str(tmp_path), "--out", str(tmp_path / "out"), "--episodes", str(len(EVALUATION) + 1)]
-    monkeypatch.setattr(sys, "argv", ["curve", *args])
-    with pytest.raises(SystemExit) as e:
-        curve.main()
-    assert e.value.code == 2
-    _one_line_error(capsys, "hmer_data.dagger.curve", f"evaluation seed range [{EVALUATION.start}, {EVALUATION.stop})")
+    assert curve.main(args) == 2
+    _one_line_error(capsys, "hmer-dagger curve", f"evaluation seed range [{EVALUATION.start}, {EVALUATION.stop})")
     assert not (tmp_path / "out").exists()
 
 

@@ -46,6 +46,7 @@ from hmer_data.dagger.loop import (
     write_selected,
 )
 from hmer_data.pool import check_backend
+from hmer_data.seeds import check_span
 
 
 @dataclass
@@ -150,6 +151,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _run(args: list[str]) -> None:
     cfg = parse(CurveConfig, args, PROG)
+    check_span(cfg.split, 0, cfg.episodes, f"--episodes {cfg.episodes}")  # refused before any run is read
     rows = evaluate(cfg)
     for r in rows:
         print(f"{r['run']} round {r['round']} {r['task']}: {r['success_rate']:.0%} of {r['episodes']}")
