@@ -112,7 +112,7 @@ def _quiet() -> None:
 
 
 def measure(cfg: Config) -> dict:
-    from hmer_data.collect.config import CollectConfig
+    from hmer_data.collect.config import CollectConfig, reset_task_of
     from hmer_data.collect.recorder import TrajectoryRecorder, make_env
     from hmer_data.collect.run import collect
     from hmer_data.collect.writer import write_trajectories
@@ -155,7 +155,7 @@ def measure(cfg: Config) -> dict:
         trajs, sim_frames_all = [], 0
         t0 = time.perf_counter()
         for s in seeds:
-            traj = rec.record(s)
+            traj = rec.record(s, reset_task_of(s, ccfg.nav_starts))  # how the workers began it (a share starts where nav does)
             sim_frames_all += traj.steps
             if s in kept:
                 trajs.append(traj)
