@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -57,3 +58,18 @@ def test_read_info_returns_a_collected_dataset_info_as_stored(bc_run, dataset):
 def test_read_info_names_a_missing_file(tmp_path):
     with pytest.raises(DatasetInfoError, match="meta/info.json does not exist"):
         read_info(tmp_path)
+
+
+def test_hmer_eval_names_a_corrupt_checkpoint_in_one_line_before_it_starts(tmp_path, capsys):
+    from hmer_data.eval.cli import main
+
+    pretrained = Path(__file__).resolve().parent.parent / "pretrained"
+    ckpt = tmp_path / "ckpt"
+    for e in ("nav", "pick", "place"):
+        shutil.copytree(pretrained / e, ckpt / e)
+    (ckpt / "pick" / "config.json").write_text("{not json")
+    out = tmp_path / "out"
+    assert main(["--method", "hbc", "--checkpoints", str(ckpt), "--episodes", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("hmer-eval: error:") and str(ckpt / "pick" / "config.json") in err[0], err
+    assert not out.exists()

@@ -340,7 +340,7 @@ def test_eval_takes_per_method_checkpoints_and_refuses_unknown_ones(trained, tmp
     with pytest.raises(ValueError, match="needs --checkpoints"):
         EvalConfig(method=["hmer"])
     with pytest.raises(ValueError, match="no saved"):
-        EvalConfig(method=["hmer"], checkpoints_of={"hmer": tmp_path})
+        EvalConfig(method=["hmer"], checkpoints_of={"hmer": tmp_path}).check_checkpoints()
 
 
 def test_the_kl_anchor_keeps_an_update_closer_to_the_starting_policy():

@@ -75,6 +75,22 @@ class EvalConfig:
     def checkpoints_for(self, method: str) -> Path | None:
         return self.checkpoints_of.get(method, self.checkpoints)
 
+    def check_checkpoints(self) -> None:
+        """Every learned method's experts there and readable, before any worker starts.
+
+        One missing in a worker would surface only as a hang; a missing or corrupt one is a ValueError
+        naming its folder or file. Checked after parsing, not in ``__post_init__``, so that the command
+        reports it in one line.
+        """
+        from hmer_data.policies.learned import policy_dir
+
+        for m in [m for m in self.method if m in LEARNED]:
+            for kind in ("flat",) if m == "flat-bc" else ("nav", "pick", "place"):
+                try:
+                    policy_dir(self.checkpoints_for(m), kind)
+                except FileNotFoundError as e:
+                    raise ValueError(str(e)) from None
+
     def __post_init__(self) -> None:
         for m in self.method:
             if m not in AVAILABLE:
@@ -82,18 +98,9 @@ class EvalConfig:
         unknown = set(self.checkpoints_of) - set(self.method)
         if unknown:
             raise ValueError(f"--checkpoints-of names methods not in --method: {sorted(unknown)}")
-        from hmer_data.policies.learned import policy_dir
-
         for m in [m for m in self.method if m in LEARNED]:
-            d = self.checkpoints_for(m)
-            if d is None:
+            if self.checkpoints_for(m) is None:
                 raise ValueError(f"{m} needs --checkpoints (or --checkpoints-of {m} DIR)")
-            # Checked here: a policy missing inside a worker process would only surface as a hang.
-            for kind in ("flat",) if m == "flat-bc" else ("nav", "pick", "place"):
-                try:
-                    policy_dir(d, kind)
-                except FileNotFoundError as e:
-                    raise ValueError(str(e)) from None
         if len(set(self.method)) != len(self.method):
             raise ValueError("each method once")
         if self.split not in ("evaluation", "tuning"):
@@ -111,6 +118,7 @@ class EvalConfig:
 
 
 def run(cfg: EvalConfig) -> dict:
+    cfg.check_checkpoints()
     out = cfg.out
     refuse_nonempty(out, cfg.force)
     out.mkdir(parents=True, exist_ok=True)
