@@ -35,7 +35,6 @@ from hmer_data.dataset_io import (
     RECOVERY,
     TRAJECTORY_INDEX,
     DatasetError,
-    DatasetInfoError,
     check_dataset_contract,
     decode_many,
     decode_png,
@@ -55,14 +54,6 @@ class BCDataError(DatasetError):
     """A dataset that cannot train the requested expert: reported as a one-line error."""
 
 
-def dataset_info(root: Path) -> dict[str, Any]:
-    """``root/meta/info.json``, checked (``dataset_io.read_info``); a malformed one is a one-line error."""
-    try:
-        return read_info(root)
-    except DatasetInfoError as e:
-        raise BCDataError(str(e)) from None
-
-
 def dataset_dir(run_or_dataset: Path, kind: str) -> Path:
     """``RUN/<dataset of kind>``, or the folder itself if it is a dataset."""
     if kind not in POLICY_KINDS:
@@ -71,7 +62,7 @@ def dataset_dir(run_or_dataset: Path, kind: str) -> Path:
     candidates = [run_or_dataset / DATASET_OF[kind], run_or_dataset]
     if kind == FLAT:  # images in full itself (--full-images), else added by `hmer-collect render`
         full = run_or_dataset / "full" / "meta" / "info.json"
-        if not (full.is_file() and OBS_IMAGE_FRONT in dataset_info(full.parent.parent)["features"]):
+        if not (full.is_file() and OBS_IMAGE_FRONT in read_info(full.parent.parent)["features"]):
             candidates.insert(0, run_or_dataset / RENDERED)
     for d in candidates:
         if (d / "meta" / "info.json").is_file():
@@ -209,25 +200,25 @@ def load_bc_data(
     all_roots: list[Path] = []
     tables, trajectories, keeps = [], [], []
     dropped: dict[str, int] = {}
-    info: dict[str, Any] = {}
+    infos: dict[Path, dict[str, Any]] = {}  # each dataset's meta/info.json, read (and checked) once
     offset = 0
     for source in sources:
         roots = dataset_dirs(source, kind)
         all_roots += roots
         where = roots[0] if len(roots) == 1 else source
-        info = info or dataset_info(roots[0])
         for r in roots:
             check_dataset_contract(r)
-            check_features(dataset_info(r), kind, r)
+            infos[r] = read_info(r)
+            check_features(infos[r], kind, r)
         files = [f for r in roots for f in sorted((r / "data").glob("*/*.parquet"))]
         if not files:
             raise BCDataError(f"{where} has no data files")
         labels = [ACTION, MANOEUVRE] if has_manoeuvre(kind) else [ACTION]
         cols = [*keys, *labels, TRAJECTORY_INDEX, RECOVERY]
-        table = pa.concat_tables([read_record_table([f], cols, _features_of(f, roots)) for f in files])
+        table = pa.concat_tables([read_record_table([f], cols, infos[next(r for r in roots if r in f.parents)]["features"]) for f in files])
         keep = np.ones(table.num_rows, bool)
         trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
-        is_round = all("dagger_round" in dataset_info(r)["features"] for r in roots)
+        is_round = all("dagger_round" in infos[r]["features"] for r in roots)
         if max_trajectories is not None and not is_round:
             m = np.isin(trajectory, np.unique(trajectory)[:max_trajectories])
             _count(dropped, "beyond_max_trajectories", keep & ~m)
@@ -251,7 +242,7 @@ def load_bc_data(
         keeps.append(keep)
     root = all_roots[0] if len(all_roots) == 1 else (sources[0] if len(sources) == 1 else Path(", ".join(str(s) for s in sources)))
     stats = pooled_stats(
-        [unpack_stats(_stats(r), dataset_info(r)["features"]) if (r / "meta" / "stats.json").is_file() else {} for r in all_roots]
+        [unpack_stats(_stats(r), infos[r]["features"]) if (r / "meta" / "stats.json").is_file() else {} for r in all_roots]
     )
     trajectory = np.concatenate(trajectories)
     idx = np.flatnonzero(np.concatenate(keeps))
@@ -274,15 +265,9 @@ def load_bc_data(
         trajectory=trajectory[idx],
         manoeuvres=np.concatenate([t[MANOEUVRE] for t in tables])[idx] if has_manoeuvre(kind) else None,
         stats=stats,
-        info=info,
+        info=infos[all_roots[0]],
         dropped=dropped,
     )
-
-
-def _features_of(file: Path, roots: list[Path]) -> dict[str, Any]:
-    """The features of the dataset (one of ``roots``) that holds parquet ``file``."""
-    root = next(r for r in roots if r in file.parents)
-    return dataset_info(root)["features"]
 
 
 def _stats(root: Path) -> dict[str, Any]:
