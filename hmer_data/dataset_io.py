@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from hmer_data.keys import EXPERTS, OBS_ENV_STATE, Expert
-from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS, ContractError, check_contract, split_environment_state
+from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS, ContractError, check_contract, recorded_contract, split_environment_state
 
 PROVENANCE_FILE = "hmer_provenance.json"  # meta/<this>: what made the dataset (``hmer_data.provenance``)
 
@@ -83,14 +83,10 @@ def _is_count(n: Any) -> bool:
 
 def dataset_contract(root: str | Path) -> int | None:
     """The ``contract_version`` a dataset's provenance records; None where it records none (older, or a shard)."""
-    path = Path(root) / "meta" / PROVENANCE_FILE
-    if not path.is_file():
-        return None
     try:
-        prov = json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise DatasetError(f"{path} is not readable JSON ({e})") from None
-    return prov.get("contract_version") if isinstance(prov, dict) else None
+        return recorded_contract(Path(root) / "meta" / PROVENANCE_FILE)
+    except ContractError as e:
+        raise DatasetError(str(e)) from None
 
 
 def check_dataset_contract(root: str | Path) -> None:

@@ -8,6 +8,9 @@ contract check need nothing from the planner to read a dataset.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 from hmer_data.keys import (
@@ -56,6 +59,17 @@ today's records, and runs under today's planner."""
 
 class ContractError(ValueError):
     """A dataset or checkpoint of a contract version this code does not read."""
+
+
+def recorded_contract(provenance: Path) -> int | None:
+    """The ``contract_version`` a provenance file records; None where there is none, or it records none (older)."""
+    if not provenance.is_file():
+        return None
+    try:
+        prov = json.loads(provenance.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ContractError(f"{provenance}: not readable JSON ({e})") from None
+    return prov.get("contract_version") if isinstance(prov, dict) else None
 
 
 def check_contract(found: object, where: str, what: str = "dataset") -> None:

@@ -19,7 +19,6 @@ localisation: the learned experts see only their sensors.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,9 +40,9 @@ from hmer_data.keys import (
 from hmer_data.planner.fsm import PlannerLog
 from hmer_data.planner.nav import goal_error
 from hmer_data.planner.skill import PipelineSkill, SkillStatus
-from hmer_data.policies.config import FLAT, INPUTS, CheckpointError, PolicyConfig
+from hmer_data.policies.config import FLAT, INPUTS, PolicyConfig
 from hmer_data.policies.policy import ExpertPolicy
-from hmer_data.records import check_contract
+from hmer_data.records import check_contract, recorded_contract
 
 _V = index(STATE_NAMES, "v")
 _H = index(STATE_NAMES, "fork_height")
@@ -111,14 +110,7 @@ def load_policy(checkpoints: str | Path, kind: str) -> ExpertPolicy:
 
 def checkpoint_contract(directory: str | Path) -> int | None:
     """The ``contract_version`` a checkpoint's ``provenance.json`` records; None where it records none (older)."""
-    path = Path(directory) / "provenance.json"
-    if not path.is_file():
-        return None
-    try:
-        prov = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{path}: not readable JSON ({e})") from None
-    return prov.get("contract_version") if isinstance(prov, dict) else None
+    return recorded_contract(Path(directory) / "provenance.json")
 
 
 class LearnedSkill(PipelineSkill):
