@@ -31,6 +31,9 @@ def append_csv(path: str | Path, row: Mapping[str, Any]) -> None:
     """Add one row to the table at ``path`` (its header first if the table is new), flushed to disk."""
     path = Path(path)
     new = not path.exists() or path.stat().st_size == 0
+    if not new and set(row) - set(_header(path)):  # a column the table lacks (a resumed run of a newer version): rewrite it whole
+        write_csv(path, [*read_csv(path), row])
+        return
     with path.open("a", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(row) if new else _header(path), restval="")
         if new:

@@ -29,3 +29,9 @@ def test_appended_rows_follow_the_existing_header(tmp_path):
     write_csv(path, read_csv(path)[:1])
     append_csv(path, {"epoch": 2, "loss": 0.125})
     assert [r["epoch"] for r in read_csv(path)] == ["1", "2"]
+
+
+def test_a_row_with_a_column_the_table_lacks_grows_the_table_instead_of_shifting_its_cells(tmp_path):
+    path = write_csv(tmp_path / "t.csv", [{"update": 1, "loss": 0.5}])
+    append_csv(path, {"update": 2, "loss": 0.25, "kl": 0.01})
+    assert read_csv(path) == [{"update": "1", "loss": "0.5", "kl": ""}, {"update": "2", "loss": "0.25", "kl": "0.01"}]

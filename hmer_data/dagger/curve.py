@@ -21,7 +21,6 @@ On tuning seeds (``--split tuning``) the report also picks each expert's best ro
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import sys
@@ -47,6 +46,7 @@ from hmer_data.dagger.loop import (
 )
 from hmer_data.pool import check_backend
 from hmer_data.seeds import check_span
+from hmer_data.tables import write_csv
 
 
 @dataclass
@@ -130,10 +130,7 @@ def evaluate(cfg: CurveConfig) -> list[dict[str, Any]]:
     baseline = None
     if cfg.baseline_checkpoints is not None:
         baseline = once(cfg.out / "baseline.json", cfg.baseline_checkpoints, tuple(all_tasks))["summary"]
-    with (cfg.out / "curve.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(cfg.out / "curve.csv", rows)
     plot_curve(rows, baseline, cfg.out / "curve.png", split=cfg.split)
     if cfg.split == "tuning":
         for e in saved_experts(round_dir(cfg.runs[0], 0)):

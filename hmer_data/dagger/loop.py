@@ -25,7 +25,6 @@ DIR/round-k`` runs any round's experts under the planner.
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
 import os
@@ -40,6 +39,7 @@ from hmer_data.envs import ENV_ID
 from hmer_data.pool import check_backend, map_jobs
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
+from hmer_data.tables import write_csv
 
 EXPERTS = ("nav", "pick", "place")
 EXPERT_TASKS = {"nav": ("nav", "transport"), "pick": ("pick",), "place": ("place",)}
@@ -538,8 +538,5 @@ def select_rounds(cfg: DaggerConfig, rows: list[dict[str, Any]]) -> dict[str, in
 
 
 def _write_curve(out: Path, rows: list[dict[str, Any]], baseline: dict[str, Any] | None) -> None:
-    with (out / "curve.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
+    write_csv(out / "curve.csv", rows)
     plot_curve(rows, baseline, out / "curve.png")

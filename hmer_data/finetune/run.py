@@ -19,7 +19,6 @@ every evaluation, so ``--resume`` continues from the last one exactly as an unin
 from __future__ import annotations
 
 import copy
-import csv
 import functools
 import json
 import math
@@ -42,6 +41,7 @@ from hmer_data.policies.policy import ExpertPolicy, policy_config, resolve_devic
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
 from hmer_data.seeds import COLLECTION, check_span, tuning_seeds
+from hmer_data.tables import append_csv, read_csv, write_csv
 
 EXPERTS = tuple(e.value for e in Expert)
 TRAINING_SEEDS_START = COLLECTION.start + 500_000
@@ -320,35 +320,15 @@ def _plot(evals: list[dict[str, Any]], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as f:
-        # Every row's columns, in order of appearance: a run resumed from an older version gains columns.
-        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)), restval="")
-        w.writeheader()
-        w.writerows(rows)
-    tmp.replace(path)
-
-
 def _truncate_updates(path: Path, updates: int) -> None:
     """Drop ``updates.csv`` rows of updates after the last checkpoint (a resumed run redoes them)."""
     if not path.exists():
         return
-    with path.open(newline="") as f:
-        rows = [r for r in csv.DictReader(f) if int(r["update"]) < updates]
+    rows = [r for r in read_csv(path) if int(r["update"]) < updates]
     if rows:
-        _write_csv(path, rows)
+        write_csv(path, rows)
     else:
         path.unlink()
-
-
-def _append_csv(path: Path, row: dict[str, Any]) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            w.writeheader()
-        w.writerow(row)
 
 
 @dataclass
@@ -475,7 +455,7 @@ def _checkpoint(out: Path, cfg: FinetuneConfig, run: Learners, pool: ActorPool, 
     if not step_dir.exists():
         _save_step(step_dir, run.policies, cfg, run.step)
     run.evals.append({"step": run.step, "update": run.update, **evaluate(step_dir, cfg)})
-    _write_csv(out / "evals.csv", run.evals)
+    write_csv(out / "evals.csv", run.evals)
     chosen = {**select_checkpoint(run.evals, cfg.tasks), "episodes": cfg.eval_episodes, "rule": SELECTION_RULE}
     (out / "selected.json").write_text(json.dumps(chosen, indent=2))
     _plot(run.evals, out / "curves.png", f"PPO {'from scratch' if cfg.from_scratch else 'from BC'}: {', '.join(cfg.experts)}")
@@ -534,7 +514,7 @@ def finetune(cfg: FinetuneConfig) -> dict[str, Any]:
             row["update_s"] = time.perf_counter() - t_upd
             row["episodes"] = len(rollout.episodes)
             row["episode_success"] = float(np.mean([ep.success for ep in rollout.episodes])) if rollout.episodes else float("nan")
-            _append_csv(out / "updates.csv", row)
+            append_csv(out / "updates.csv", row)
             run.update += 1
             bar.update(rollout.env_steps)
             bar.set_postfix(success=f"{row['episode_success']:.2f}", refresh=False)
