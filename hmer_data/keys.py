@@ -17,7 +17,7 @@ OBS_GOAL = "observation.goal"
 OBS_POSE_ERROR = "observation.pose_error"
 ACTION = "action"
 # LeRobot's policies (ACT, Diffusion) read only observation.state, observation.images.* and this key;
-# each phase dataset also stores the rest of its expert's record here, concatenated (planner.pipeline.ENV_STATE_KEYS).
+# each phase dataset also stores the rest of its expert's record here, concatenated (records.ENV_STATE_KEYS).
 OBS_ENV_STATE = "observation.environment_state"
 
 # Fields of the observation pipeline (``hmer_data.planner.pipeline``): what perception and memory add

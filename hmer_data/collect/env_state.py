@@ -2,7 +2,7 @@
 
 LeRobot's ACT and Diffusion read only ``observation.state``, ``observation.images.*`` and
 ``observation.environment_state``. Phase datasets now store the rest of the expert's record in the
-last (``planner.pipeline.ENV_STATE_KEYS``); an older run's datasets lack it, and this writes a copy
+last (``records.ENV_STATE_KEYS``); an older run's datasets lack it, and this writes a copy
 of each with the column computed from the record columns it already holds (nothing re-simulated),
 its statistics beside the others' in ``meta/stats.json``.
 """

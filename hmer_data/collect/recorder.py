@@ -25,9 +25,9 @@ from hmer_data.collect.features import (
 )
 from hmer_data.keys import EXPERTS, OBS_IMAGE_FRONT, Expert
 from hmer_data.planner.fsm import FsmState, SemanticTaskPlanner
-from hmer_data.planner.pipeline import stored
 from hmer_data.planner.rule_based import rule_based_planner
 from hmer_data.planner.runner import run_episode
+from hmer_data.records import stored
 
 PLANNER_METHODS = {"fsm": "rule-based-fsm", "sequential": "rule-based"}
 

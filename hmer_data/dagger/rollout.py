@@ -19,8 +19,8 @@ import numpy as np
 from hmer_data.eval.subtasks import EXPERT_OF_SUBTASK, MAX_STEPS, start_subtask, starts_at_handover, subtask_goal, subtask_outcome
 from hmer_data.keys import NO_MANOEUVRE, Expert
 from hmer_data.planner.demonstrator import demonstrator_decision
-from hmer_data.planner.pipeline import stored
 from hmer_data.planner.runner import skill_obs
+from hmer_data.records import stored
 
 EXECUTED_BY = ("learner", "demonstrator")  # codes of the `executed_by` column
 

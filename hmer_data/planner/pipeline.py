@@ -69,9 +69,6 @@ from hmer_data.keys import (
 from hmer_data.planner import motion, nav, pick
 from hmer_data.planner.grid import OccupancyGrid, simplify
 
-# The record contract lives below the planner (the dataset readers need it without the planner); named here too.
-from hmer_data.records import ENV_STATE_KEYS, RECORD_KEYS, environment_state, split_environment_state, stored  # noqa: F401
-
 _V = index(STATE_NAMES, "v")
 _OMEGA = index(STATE_NAMES, "omega")
 _LOAD = index(STATE_NAMES, "load_kg")

@@ -33,7 +33,7 @@ from hmer_data.keys import (
     STATE_NAMES,
     Expert,
 )
-from hmer_data.planner.pipeline import RECORD_KEYS
+from hmer_data.records import RECORD_KEYS
 
 FLAT = "flat"
 POLICY_KINDS = ("nav", "pick", "place", FLAT)
