@@ -10,8 +10,10 @@ One run measures, in this order and in this process:
 2. **simulation alone**: ``TrajectoryRecorder.record`` (the recorder the workers use, same env
    settings) on every seed the collection used, kept in memory, nothing written;
 3. **writing alone**: ``write_trajectories`` (the shard writer the workers use, same settings: same
-   video / image flags, same ``fast_embed``) of the successful trajectories recorded in step 2 (the
-   same episodes the collection wrote) into a fresh temporary folder, including ``finalize``.
+   video / image flags, same writer) of the successful trajectories recorded in step 2 (the
+   same episodes the collection wrote) into a fresh temporary folder, including ``finalize``;
+4. **writing alone with LeRobot's writer** (``--writer lerobot``: ``add_frame``/``save_episode``),
+   the same episodes, for the ratio of the two writers (``--no-lerobot-writer`` skips it).
 
 Frames are control steps of the ``full`` dataset (each is also in exactly one of nav/pick/place, so
 a trajectory of T steps writes 2T rows). The ratios:
@@ -74,6 +76,8 @@ class Config:
     warmup: bool = True
     """Before timing, record and write one trajectory untimed (first-use costs: renderer, imports, caches),
     so that the collection, measured first, does not pay them alone."""
+    lerobot_writer: bool = True
+    """Also time writing the same episodes with LeRobot's own writer (``--writer lerobot``)."""
     project_workers: int = 2
     """Workers assumed in the 10,000-trajectory projection."""
     tmp_dir: Path | None = None
@@ -169,10 +173,18 @@ def measure(cfg: Config) -> dict:
         root = base / "write_only"
         root.mkdir()
         t0 = time.perf_counter()
-        counts = write_trajectories(root, ccfg.repo_prefix, trajs, 0, 0, cfg.video)
+        counts = write_trajectories(root, ccfg.repo_prefix, trajs, 0, 0, cfg.video, writer=ccfg.writer)
         t_write = time.perf_counter() - t0
         if counts["full"]["frames"] != frames:
             raise RuntimeError(f"writing alone wrote {counts['full']['frames']} full frames, the collection {frames}")
+        # 4. the same with LeRobot's own frame-by-frame writer (the reference the table writer replaces)
+        t_write_lerobot = None
+        if cfg.lerobot_writer:
+            root = base / "write_only_lerobot"
+            root.mkdir()
+            t0 = time.perf_counter()
+            write_trajectories(root, ccfg.repo_prefix, trajs, 0, 0, cfg.video, writer="lerobot")
+            t_write_lerobot = time.perf_counter() - t0
     finally:
         shutil.rmtree(base, ignore_errors=True)
 
@@ -189,6 +201,7 @@ def measure(cfg: Config) -> dict:
         "t_env": t_env,
         "t_sim": t_sim,
         "t_write": t_write,
+        "t_write_lerobot": t_write_lerobot,
     }
 
 
@@ -226,6 +239,14 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
         f"| {sim_per_traj:.2f} |",
         f"| writing alone (`write_trajectories` + finalize, same episodes) | {m['t_write']:.1f} | {n / m['t_write']:.3f} | {fps_w:.0f} "
         f"| {write_per_traj:.2f} |",
+        *(
+            [
+                f"| writing alone, LeRobot's own writer (`--writer lerobot`, same episodes) | {m['t_write_lerobot']:.1f} "
+                f"| {n / m['t_write_lerobot']:.3f} | {f / m['t_write_lerobot']:.0f} | {m['t_write_lerobot'] / n:.2f} |"
+            ]
+            if m.get("t_write_lerobot")
+            else []
+        ),
         "",
         "| ratio | value | definition |",
         "|---|---:|---|",
@@ -234,6 +255,11 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
         f"| collection / writing alone, `--no-overlap-writes` | {fps_c0 / fps_w:.2f} | the same without the writer thread |",
         f"| collection / simulation alone | {ratio_s:.2f} | collection frames/s / simulation-alone frames/s, per worker "
         f"{ratio_s / cfg.workers:.2f} (target >= 0.8 per worker: the simulator sets the pace) |",
+        *(
+            [f"| LeRobot's writer / table writer | {m['t_write_lerobot'] / m['t_write']:.2f} | writing-alone seconds, the same episodes |"]
+            if m.get("t_write_lerobot")
+            else []
+        ),
         f"| collection / (simulation + writing) | {(m['t_sim'] + m['t_write']) / m['t_collect']:.2f} "
         f"| (sim-alone s + write-alone s) / collection s: 1.0 means no cost beyond the two parts |",
         "",

@@ -132,6 +132,13 @@ def environment_state(expert: Expert, record: dict[str, np.ndarray]) -> np.ndarr
     return np.concatenate([np.asarray(record[k], dtype=np.float32).reshape(-1) for k in ENV_STATE_KEYS[Expert(expert)]])
 
 
+def environment_states(expert: Expert, records: dict[str, np.ndarray]) -> np.ndarray:
+    """``environment_state`` of many records at once: ``{key: [N, *shape]}`` -> ``[N, D]``, the same values."""
+    keys = ENV_STATE_KEYS[Expert(expert)]
+    n = len(records[keys[0]])
+    return np.concatenate([np.asarray(records[k], dtype=np.float32).reshape(n, -1) for k in keys], axis=1)
+
+
 def split_environment_state(expert: Expert, env_state: np.ndarray) -> dict[str, np.ndarray]:
     """The fields ``environment_state`` concatenates, cut apart again, bit for bit: ``[..., D]`` -> ``{key: [..., *shape]}``."""
     es = np.asarray(env_state, dtype=np.float32)

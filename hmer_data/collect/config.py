@@ -99,6 +99,11 @@ class CollectConfig:
     """Write a finished shard in a background thread of its worker while the worker simulates the
     next one (MuJoCo, the renderer and the PNG/parquet encoders release the GIL). Faster when there
     are cores to spare beyond one per worker; the datasets are the same either way."""
+    writer: Literal["tables", "lerobot"] = "tables"
+    """How shards are written. tables: each episode as one Arrow table, LeRobot's statistics computed
+    vectorised (collect.table_writer); lerobot: LeRobot's own add_frame/save_episode, frame by frame,
+    several times slower. The datasets hold the same values either way (tests); videos always go
+    through LeRobot's writer."""
 
     def validate(self) -> None:
         if self.trajectories <= 0:

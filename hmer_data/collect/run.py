@@ -86,6 +86,7 @@ def worker_settings(cfg: CollectConfig) -> dict[str, Any]:
         "repo_prefix": cfg.repo_prefix,
         "fingerprint": cfg.fingerprint(),
         "overlap_writes": cfg.overlap_writes,
+        "writer": cfg.writer,
     }
 
 

@@ -42,7 +42,7 @@ class ShardWorker:
 
     def __init__(self, out: str | Path, settings: dict[str, Any]):
         self.out = Path(out)
-        self.settings = settings  # planner, full_images, video, keep_failures, nav_starts, max_episode_steps, repo_prefix, fingerprint
+        self.settings = settings  # planner, full_images, video, keep_failures, nav_starts, max_episode_steps, repo_prefix, ...; see run.worker_settings
         self._recorder = None
         self.held: dict[int, tuple[ShardSpec, list, list[dict[str, Any]]]] = {}
         # One writer thread, so shards are written in the order they are planned.
@@ -98,7 +98,13 @@ class ShardWorker:
         tmp.mkdir(parents=True)
         if chosen:
             counts = write_trajectories(
-                tmp, self.settings["repo_prefix"], chosen, plan.trajectory_offset, plan.frame_offset, self.settings["video"]
+                tmp,
+                self.settings["repo_prefix"],
+                chosen,
+                plan.trajectory_offset,
+                plan.frame_offset,
+                self.settings["video"],
+                writer=self.settings.get("writer", "tables"),
             )
         else:
             counts = {name: {"episodes": 0, "frames": 0} for name in ("nav", "pick", "place", "full")}
