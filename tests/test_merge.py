@@ -1,4 +1,11 @@
-"""The collection's merge against LeRobot's own ``aggregate_datasets`` on the same shards."""
+"""The collection's merges: against LeRobot's own ``aggregate_datasets`` on the same shards, and the
+linked merge of shards numbered in the run against LeRobot's writer writing the run as one dataset.
+
+Three recorded trajectories are written three ways once per module: each as a dataset of its own
+(rows from 0: what ``merge_datasets`` and ``aggregate_datasets`` take), each as a part numbered
+where it begins in the run (what the collection's table writer writes and ``link_datasets``
+takes), and all three as one dataset by LeRobot's own writer (what a merge should amount to).
+"""
 
 from __future__ import annotations
 
@@ -11,9 +18,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from hmer_data.collect.features import DATASETS
-from hmer_data.collect.merge import MergeError, merge_datasets
-from hmer_data.collect.shards import shards_root
+from hmer_data.collect.merge import MergeError, link_datasets, merge_datasets
 from hmer_data.dataset_io import column_array
+
+SEEDS = (0, 1, 2)
 
 # Columns that say which file an episode's rows are in: the two merges group files differently.
 FILE_POINTERS = ("data/chunk_index", "data/file_index", "meta/episodes/chunk_index", "meta/episodes/file_index")
@@ -32,13 +40,52 @@ def _aggregate(roots, dst):
     restate_index_stats(dst)
 
 
+@pytest.fixture(scope="module")
+def parts(tmp_path_factory):
+    """``{"own": [roots], "numbered": [roots], "whole": root}`` per dataset name (see the module doc)."""
+    from hmer_data.collect.recorder import TrajectoryRecorder, make_env
+    from hmer_data.collect.writer import write_trajectories
+
+    base = tmp_path_factory.mktemp("parts")
+    env = make_env()
+    try:
+        rec = TrajectoryRecorder(env)
+        trajs = [rec.record(s) for s in SEEDS]
+    finally:
+        env.close()
+    assert all(t.success for t in trajs)
+    offsets = {n: [0, 0] for n in DATASETS}
+    frames = 0
+    for k, t in enumerate(trajs):
+        write_trajectories(base / f"own-{k}", "x", [t], k, frames, video=False)
+        write_trajectories(base / f"numbered-{k}", "x", [t], k, frames, video=False, offsets={n: tuple(v) for n, v in offsets.items()})
+        for n, (e, f) in t.dataset_counts().items():
+            offsets[n][0] += e
+            offsets[n][1] += f
+        frames += t.steps
+    write_trajectories(base / "whole", "x", trajs, 0, 0, video=False, writer="lerobot")
+    from hmer_data.collect.upstream import restate_index_stats
+
+    for name in DATASETS:  # as every merge states them: exact, from the data
+        restate_index_stats(base / "whole" / name)
+    return {
+        name: {
+            "own": [base / f"own-{k}" / name for k in range(len(SEEDS))],
+            "numbered": [base / f"numbered-{k}" / name for k in range(len(SEEDS))],
+            "whole": base / "whole" / name,
+        }
+        for name in DATASETS
+    }
+
+
 @pytest.mark.parametrize("name", DATASETS)
-def test_merge_equals_lerobots_aggregation_frame_for_frame(bc_run, tmp_path, name):
+def test_merge_equals_lerobots_aggregation_frame_for_frame(parts, tmp_path, name):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    roots = sorted(p / name for p in shards_root(bc_run).iterdir() if (p / name / "meta" / "info.json").is_file())
+    roots = parts[name]["own"]
     assert len(roots) >= 2  # a merge of several shards, each with its own index numbering
-    ours = bc_run / name  # what hmer-collect merged
+    ours = tmp_path / "ours"
+    merge_datasets(roots, ours)
     theirs = tmp_path / "theirs"
     _aggregate(roots, theirs)
 
@@ -74,25 +121,68 @@ def test_merge_equals_lerobots_aggregation_frame_for_frame(bc_run, tmp_path, nam
             assert bool((x[k] == y[k]).all()) if hasattr(y[k], "shape") else x[k] == y[k], (i, k)
 
 
-def test_merge_refuses_datasets_of_other_features_and_an_existing_output(bc_run, tmp_path):
-    shard = sorted(shards_root(bc_run).iterdir())[0]
+@pytest.mark.parametrize("name", DATASETS)
+def test_linked_parts_are_the_run_written_as_one_dataset(parts, tmp_path, name):
+    """Parts numbered in the run, linked: what LeRobot's writer writes when it records the run in one go."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ours, theirs = tmp_path / "linked", parts[name]["whole"]
+    counts = link_datasets(parts[name]["numbered"], ours)
+    a, b = _table(ours, "data"), _table(theirs, "data")
+    assert a.column_names == b.column_names and a.num_rows == b.num_rows == counts["frames"]
+    for c in b.column_names:
+        if pa.types.is_struct(b[c].type):  # images: the same PNG bytes
+            assert [x["bytes"] for x in a[c].to_pylist()] == [y["bytes"] for y in b[c].to_pylist()], c
+        else:
+            x, y = column_array(a[c]), column_array(b[c])
+            assert x.dtype == y.dtype and np.array_equal(x, y), c
+    ea, eb = _table(ours, "meta/episodes"), _table(theirs, "meta/episodes")
+    assert ea.column_names == eb.column_names
+    assert [c for c in eb.column_names if c not in FILE_POINTERS and not ea[c].equals(eb[c])] == []
+    # every data file is one of the parts' own files, not a copy
+    inodes = {f.stat().st_ino for r in parts[name]["numbered"] for f in (r / "data").glob("*/*.parquet")}
+    assert {f.stat().st_ino for f in (ours / "data").glob("*/*.parquet")} == inodes
+    sa, sb = (json.loads((r / "meta" / "stats.json").read_text()) for r in (ours, theirs))
+    assert sa.keys() == sb.keys()
+    for k in sb:  # aggregated per part then over the parts, against over the episodes in one go: float32 rounding apart
+        for s in sb[k]:
+            assert np.allclose(sa[k][s], sb[k][s], rtol=1e-6, atol=1e-9), (k, s)
+    ia, ib = (json.loads((r / "meta" / "info.json").read_text()) for r in (ours, theirs))
+    assert ia == ib
+    da, db = LeRobotDataset("x", root=ours), LeRobotDataset("x", root=theirs)
+    assert len(da) == len(db) and da.num_episodes == db.num_episodes
+    for i in sorted({0, len(db) // 2, len(db) - 1}):
+        x, y = da[i], db[i]
+        for k in y:
+            assert bool((x[k] == y[k]).all()) if hasattr(y[k], "shape") else x[k] == y[k], (i, k)
+
+
+def test_each_merge_refuses_the_other_merges_parts(parts, tmp_path):
+    with pytest.raises(MergeError, match=r"own-1/nav: its rows begin at episode 0, frame 0; the parts before it end at"):
+        link_datasets(parts["nav"]["own"], tmp_path / "a")
+    with pytest.raises(MergeError, match=r"numbered-1/nav: its rows begin at episode 2, frame \d+, not 0"):
+        merge_datasets(parts["nav"]["numbered"], tmp_path / "b")
+    with pytest.raises(MergeError, match=r"numbered-2/nav: its rows begin at episode 4"):  # a part left out
+        link_datasets([parts["nav"]["numbered"][0], parts["nav"]["numbered"][2]], tmp_path / "c")
+
+
+def test_merge_refuses_datasets_of_other_features_and_an_existing_output(parts, tmp_path):
     with pytest.raises(MergeError, match="features"):
-        merge_datasets([shard / "nav", shard / "pick"], tmp_path / "x")
+        merge_datasets([parts["nav"]["own"][0], parts["pick"]["own"][0]], tmp_path / "x")
     (tmp_path / "y").mkdir()
     with pytest.raises(MergeError, match="exists"):
-        merge_datasets([shard / "nav"], tmp_path / "y")
+        merge_datasets([parts["nav"]["own"][0]], tmp_path / "y")
     with pytest.raises(MergeError, match="nothing"):
         merge_datasets([], tmp_path / "z")
 
 
-def test_merge_renumbers_tasks_that_differ_between_sources(bc_run, tmp_path):
+def test_merge_renumbers_tasks_that_differ_between_sources(parts, tmp_path):
     """A source whose task table numbers tasks otherwise gets the merged numbers in data and stats."""
     import pandas as pd
 
-    shards = sorted(shards_root(bc_run).iterdir())
     a, b = tmp_path / "a", tmp_path / "b"
-    shutil.copytree(shards[0] / "pick", a)
-    shutil.copytree(shards[1] / "pick", b)
+    shutil.copytree(parts["pick"]["own"][0], a)
+    shutil.copytree(parts["pick"]["own"][1], b)
     # b gets a second task ahead of its own, so its own becomes task 1 there
     own = pq.read_table(b / "meta" / "tasks.parquet").to_pydict()["task"][0]
     pd.DataFrame({"task_index": [0, 1]}, index=pd.Index(["another task", own], name="task")).to_parquet(b / "meta" / "tasks.parquet")

@@ -15,10 +15,16 @@ The result loads with plain ``LeRobotDataset`` and holds what ``aggregate_datase
 for frame and episode for episode (tests); only the grouping into files differs (one data file per
 source file, not packed up to 100 MB). Datasets with videos are left to ``aggregate_datasets``,
 which concatenates the mp4s.
+
+A collection's table writer numbers each shard's rows where they begin in the run
+(``ShardPlan.datasets``); such parts need no rewriting at all: :func:`link_datasets` hard-links
+their data files into the result (a copy where the file system cannot link) and writes only the
+metadata, so the merge's cost no longer grows with the data and no byte is stored twice on disk.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -129,6 +135,32 @@ def _copy_data(src: _Source, dst: Path, chunks_size: int) -> None:
         tmp.rename(path)
 
 
+def _first_rows(src: _Source) -> tuple[int, int]:
+    """``(episode_index, dataset_from_index)`` of ``src``'s first episode."""
+    import pyarrow.parquet as pq
+
+    first = sorted((src.root / "meta" / "episodes").glob("*/*.parquet"))[0]
+    t = pq.read_table(first, columns=["episode_index", "dataset_from_index"]).slice(0, 1).to_pydict()
+    return int(t["episode_index"][0]), int(t["dataset_from_index"][0])
+
+
+def _link_data(src: _Source, dst: Path, chunks_size: int) -> None:
+    """Hard-link ``src``'s data files into ``dst`` under the merged file numbers (copy if linking fails)."""
+    import shutil
+
+    for k, (c, f) in enumerate(src.data_files):
+        dc, df = _chunk_file(src.first_file + k, chunks_size)
+        path = dst / DATA_PATH.format(chunk_index=dc, file_index=df)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        source = src.root / DATA_PATH.format(chunk_index=c, file_index=f)
+        try:
+            os.link(source, path)
+        except OSError:  # another file system, or one without hard links
+            tmp = path.with_name(path.name + ".tmp")
+            shutil.copyfile(source, tmp)
+            tmp.rename(path)
+
+
 def _write_by_episode(table, path: Path) -> None:
     """Write ``table`` with one row group per episode, as LeRobot's writer does.
 
@@ -147,8 +179,12 @@ def _write_by_episode(table, path: Path) -> None:
             w.write_table(table.slice(a, b - a))
 
 
-def _episodes(src: _Source, chunks_size: int, tasks: list[str]):
-    """``src``'s episodes metadata with the merged indices (its rows, in episode order)."""
+def _episodes(src: _Source, chunks_size: int, tasks: list[str], shift: bool = True):
+    """``src``'s episodes metadata with the merged indices (its rows, in episode order).
+
+    ``shift``: the source numbers its rows from 0 (shift them by its offsets); else they are
+    numbered in the result already and only the data files' numbers change.
+    """
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -158,6 +194,8 @@ def _episodes(src: _Source, chunks_size: int, tasks: list[str]):
     chunk_file = np.asarray([_chunk_file(n, chunks_size) for n in merged], dtype=np.int64).reshape(-1, 2)
     table = _shift_column(table, "data/chunk_index", chunk_file[:, 0])
     table = _shift_column(table, "data/file_index", chunk_file[:, 1])
+    if not shift:
+        return table
     for name, off in (("episode_index", src.episode_offset), ("dataset_from_index", src.frame_offset), ("dataset_to_index", src.frame_offset)):
         table = _shift_column(table, name, table[name].to_numpy() + off)
     for name, off in (("episode_index", src.episode_offset), ("index", src.frame_offset)):
@@ -221,8 +259,24 @@ def merge_datasets(roots: Sequence[Path], dst: Path, threads: int = 2) -> dict[s
     """Write the concatenation of the datasets ``roots`` (in order) to ``dst``; returns its counts.
 
     ``dst`` must not exist. Refused (MergeError) unless every source has the same features, fps and
-    robot type, and for datasets with videos (whose mp4s this merge does not concatenate).
+    robot type, and numbers its rows from 0 (a dataset of its own), and for datasets with videos
+    (whose mp4s this merge does not concatenate).
     """
+    return _merge(roots, dst, threads, link=False)
+
+
+def link_datasets(roots: Sequence[Path], dst: Path) -> dict[str, int]:
+    """The concatenation of dataset parts ``roots`` whose rows are numbered in it already, without rewriting them.
+
+    Each part's ``episode_index`` and ``index`` must begin where the parts before it end (refused
+    otherwise, MergeError), and every part must hold the same tasks in the same order. The data
+    files are hard-linked into ``dst`` (copied where the file system cannot link); the episodes'
+    metadata, tasks, ``info.json`` and ``stats.json`` are written as :func:`merge_datasets` writes them.
+    """
+    return _merge(roots, dst, 1, link=True)
+
+
+def _merge(roots: Sequence[Path], dst: Path, threads: int, link: bool) -> dict[str, int]:
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -239,12 +293,25 @@ def merge_datasets(roots: Sequence[Path], dst: Path, threads: int = 2) -> dict[s
     if dst.exists():
         raise MergeError(f"{dst} exists")
     sources, tasks, base = _plan([Path(r) for r in roots])
+    for src in sources:
+        first = _first_rows(src)
+        if link:
+            if first != (src.episode_offset, src.frame_offset):
+                raise MergeError(
+                    f"{src.root}: its rows begin at episode {first[0]}, frame {first[1]}; the parts before it end at "
+                    f"{src.episode_offset}, {src.frame_offset} (only parts numbered in the result are linked)"
+                )
+            if not np.array_equal(src.task_map, np.arange(len(src.task_map))):
+                raise MergeError(f"{src.root}: its tasks differ from {sources[0].root}'s; parts that are linked share them")
+        elif first != (0, 0):
+            raise MergeError(f"{src.root}: its rows begin at episode {first[0]}, frame {first[1]}, not 0: a part of a larger dataset (link_datasets)")
     chunks_size = int(base.get("chunks_size", 1000))
     dst.mkdir(parents=True)
+    place = _link_data if link else _copy_data
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        for _ in pool.map(lambda s: _copy_data(s, dst, chunks_size), sources):
+        for _ in pool.map(lambda s: place(s, dst, chunks_size), sources):
             pass
-        episodes = list(pool.map(lambda s: _episodes(s, chunks_size, tasks), sources))
+        episodes = list(pool.map(lambda s: _episodes(s, chunks_size, tasks, shift=not link), sources))
     meta = pa.concat_tables([t.replace_schema_metadata(episodes[0].schema.metadata) for t in episodes])
     n_eps = meta.num_rows
     files = range(0, n_eps, EPISODES_PER_FILE)

@@ -86,7 +86,17 @@ class Trajectory:
             "failure_phase": self.failure_phase,
             "cycle_time_s": self.cycle_time_s,
             "retries": dict(self.retries),
+            "datasets": self.dataset_counts(),
         }
+
+    def dataset_counts(self) -> dict[str, list[int]]:
+        """``{dataset: [episodes, frames]}`` this trajectory writes (one phase episode per expert segment)."""
+        counts = {e: [0, 0] for e in EXPERTS}
+        for seg in self.segments:
+            counts[seg.expert][0] += 1
+            counts[seg.expert][1] += seg.stop - seg.start
+        counts["full"] = [int(self.steps > 0), self.steps]
+        return counts
 
 
 def split_segments(expert: np.ndarray, recovery: np.ndarray, success: bool) -> list[Segment]:

@@ -196,7 +196,7 @@ class Scheduler:
 
     def run(self):
         while True:
-            sel = select(self.outcomes, self.cfg.trajectories, self.cfg.keep_failures)
+            sel = select(self.outcomes, self.cfg.trajectories, self.cfg.keep_failures, number_in_run=numbers_in_run(self.cfg))
             if self._apply(sel):
                 return sel
             busy = set(self.simulating)
@@ -242,9 +242,19 @@ class Scheduler:
 
 
 # -- merge ----------------------------------------------------------------------------------------------
+def numbers_in_run(cfg: CollectConfig) -> bool:
+    """Whether this run's shards number their rows in the run (the table writer, no videos): see ``writer.numbered_in_run``."""
+    return cfg.writer == "tables" and not cfg.video
+
+
 def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict[str, dict[str, int]]:
-    """Concatenate the planned shards into OUT/.merge-tmp/{nav,pick,place,full} (``merge.merge_datasets``)."""
-    from hmer_data.collect.merge import has_videos, merge_datasets
+    """Concatenate the planned shards into OUT/.merge-tmp/{nav,pick,place,full}.
+
+    Shards whose rows are numbered in the run are linked (``merge.link_datasets``: their files as
+    they are); shards numbered from 0 (LeRobot's writer, a run begun by an earlier version) are
+    rewritten (``merge.merge_datasets``); videos go through ``aggregate_datasets``.
+    """
+    from hmer_data.collect.merge import has_videos, link_datasets, merge_datasets
 
     out = cfg.out
     tmp = out / ".merge-tmp"
@@ -261,10 +271,15 @@ def merge(cfg: CollectConfig, sel, committed: dict[int, dict[str, Any]]) -> dict
         if not roots:
             logger.warning("no %s episodes in this run: %s is not written", name, out / name)
             continue
+        rows = {committed[i].get("rows", "shard") for i in order}
         if has_videos(roots[0]):
             _aggregate(cfg, name, roots, tmp)
-        else:
+        elif rows == {"run"}:
+            link_datasets(roots, tmp / name)
+        elif rows == {"shard"}:
             merge_datasets(roots, tmp / name, threads=cfg.workers)
+        else:
+            raise CollectError(f"{out}: some shards number their rows in the run, others from 0; collect it anew (or --resume with its first settings)")
     shutil.rmtree(tmp / ".hf-cache", ignore_errors=True)
     return counts
 

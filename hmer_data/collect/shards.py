@@ -22,6 +22,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from hmer_data.dataset_io import DATASETS
+
 MANIFEST = "shard.json"
 SHARDS_DIR = "shards"
 MANIFEST_FORMAT = 1
@@ -49,21 +51,44 @@ def shard_spec(seed: int, shard_size: int, index: int, seed_limit: int) -> Shard
 
 @dataclass(frozen=True)
 class ShardPlan:
-    """What one shard writes: which of its seeds, at which global trajectory and frame offsets."""
+    """What one shard writes: which of its seeds, at which global trajectory and frame offsets.
+
+    ``datasets``: where the shard's episodes and frames begin in each of the run's datasets,
+    ``((name, episode_offset, frame_offset), ...)``; the shard numbers its rows from there, so the
+    run's datasets take its files as they are (``merge.link_datasets``). None for outcomes recorded
+    without per-dataset counts (runs begun by an earlier version): such shards number their rows
+    from 0 and the merge rewrites them.
+    """
 
     index: int
     keep_seeds: tuple[int, ...]
     trajectory_offset: int
     frame_offset: int
+    datasets: tuple[tuple[str, int, int], ...] | None = None
+
+    def offsets(self, name: str) -> tuple[int, int]:
+        """``(episode_offset, frame_offset)`` of dataset ``name`` ((0, 0) when the plan numbers from 0)."""
+        for n, e, f in self.datasets or ():
+            if n == name:
+                return e, f
+        return 0, 0
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["keep_seeds"] = list(self.keep_seeds)
+        d["datasets"] = None if self.datasets is None else [list(x) for x in self.datasets]
         return d
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> ShardPlan:
-        return cls(int(d["index"]), tuple(int(s) for s in d["keep_seeds"]), int(d["trajectory_offset"]), int(d["frame_offset"]))
+        ds = d.get("datasets")
+        return cls(
+            int(d["index"]),
+            tuple(int(s) for s in d["keep_seeds"]),
+            int(d["trajectory_offset"]),
+            int(d["frame_offset"]),
+            None if ds is None else tuple((str(n), int(e), int(f)) for n, e, f in ds),
+        )
 
 
 @dataclass
@@ -79,10 +104,19 @@ class Selection:
     kept: list[dict[str, Any]]  # outcome + trajectory_index of every kept trajectory, in order
 
 
-def select(outcomes: Mapping[int, Sequence[Mapping[str, Any]]], trajectories: int, keep_failures: bool) -> Selection:
-    """Decide, in seed order, which trajectories are kept; ``outcomes[i]`` lists shard i's seeds."""
+def select(
+    outcomes: Mapping[int, Sequence[Mapping[str, Any]]], trajectories: int, keep_failures: bool, number_in_run: bool = True
+) -> Selection:
+    """Decide, in seed order, which trajectories are kept; ``outcomes[i]`` lists shard i's seeds.
+
+    ``number_in_run``: plan each shard's rows where they begin in the run's datasets
+    (``ShardPlan.datasets``); False for writers that number every shard from 0.
+    """
     sel = Selection({}, [], 0, False, None, [], [])
     frames = 0
+    # Running (episodes, frames) of each dataset over the kept trajectories; None once an outcome
+    # lacks its per-dataset counts (then every later shard numbers its rows from 0).
+    totals: dict[str, list[int]] | None = {} if number_in_run else None
     i = 0
     while i in outcomes:
         if sel.done:
@@ -91,6 +125,7 @@ def select(outcomes: Mapping[int, Sequence[Mapping[str, Any]]], trajectories: in
             continue
         keep: list[int] = []
         traj_offset, frame_offset = len(sel.kept), frames
+        starts = None if totals is None else tuple((n, *totals.get(n, (0, 0))) for n in DATASETS)
         for o in outcomes[i]:
             if sel.done:
                 break
@@ -99,11 +134,18 @@ def select(outcomes: Mapping[int, Sequence[Mapping[str, Any]]], trajectories: in
                 keep.append(int(o["seed"]))
                 sel.kept.append({**o, "trajectory_index": len(sel.kept), "frame_offset": frames})
                 frames += int(o["steps"])
+                if totals is not None and "datasets" in o:
+                    for n, (e, f) in o["datasets"].items():
+                        t = totals.setdefault(n, [0, 0])
+                        t[0] += int(e)
+                        t[1] += int(f)
+                elif totals is not None:
+                    totals, starts = None, None
             if o["success"]:
                 sel.successes += 1
                 if sel.successes >= trajectories:
                     sel.done, sel.last_shard = True, i
-        sel.plans[i] = ShardPlan(i, tuple(keep), traj_offset, frame_offset)
+        sel.plans[i] = ShardPlan(i, tuple(keep), traj_offset, frame_offset, starts)
         i += 1
     return sel
 

@@ -60,8 +60,23 @@ class TableDataset:
     """One dataset, written an episode at a time; :meth:`finalize` closes its files (always call it)."""
 
     def __init__(
-        self, root: Path, repo_id: str, fps: int, features: dict[str, dict], robot_type: str, data_files_size_in_mb: int | None = None
+        self,
+        root: Path,
+        repo_id: str,
+        fps: int,
+        features: dict[str, dict],
+        robot_type: str,
+        data_files_size_in_mb: int | None = None,
+        episode_offset: int = 0,
+        frame_offset: int = 0,
     ):
+        """A new dataset at ``root``, or a part of a larger one.
+
+        ``episode_offset``, ``frame_offset``: where this part's episodes and frames begin in the
+        larger dataset (a collection shard: its ``episode_index``, ``index`` and the episodes'
+        ``dataset_from_index`` are numbered in the run, so that the run's datasets can take its
+        files as they are). A part that does not begin at 0 is not a dataset of its own.
+        """
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
         from lerobot.datasets.feature_utils import get_hf_features_from_features
 
@@ -83,7 +98,9 @@ class TableDataset:
         self._path: Path | None = None
         self._chunk = self._file = 0
         self._file_frames = 0  # frames in the open data file
-        self._frames = 0
+        self._frames = 0  # written by this part
+        self.episode_offset, self.frame_offset = int(episode_offset), int(frame_offset)
+        self._episodes: list[dict[str, Any]] = []  # rows of the episodes table
 
     def _data_path(self) -> Path:
         return self.root / self.meta.data_path.format(chunk_index=self._chunk, file_index=self._file)
@@ -121,14 +138,15 @@ class TableDataset:
         n = len(next(iter(columns.values())))
         if n == 0:
             return 0
-        episode = self.meta.total_episodes
+        episode = self.episode_offset + self.meta.total_episodes
+        first = self.frame_offset + self._frames
         self.meta.save_episode_tasks([task])
         # As LeRobot's buffer holds them: timestamps are Python floats (float64) until stored.
         cols: dict[str, np.ndarray] = {
             "timestamp": np.arange(n) / self.meta.fps,
             "frame_index": np.arange(n, dtype=np.int64),
             "episode_index": np.full(n, episode, dtype=np.int64),
-            "index": np.arange(self._frames, self._frames + n, dtype=np.int64),
+            "index": np.arange(first, first + n, dtype=np.int64),
             "task_index": np.full(n, self.meta.get_task_index(task), dtype=np.int64),
         }
         for key, ft in self.features.items():
@@ -154,8 +172,8 @@ class TableDataset:
         metadata = {
             "data/chunk_index": self._chunk,
             "data/file_index": self._file,
-            "dataset_from_index": self._frames,
-            "dataset_to_index": self._frames + n,
+            "dataset_from_index": first,
+            "dataset_to_index": first + n,
         }
         self._save_episode_metadata(episode, n, task, stats, metadata)
         self._frames += n
@@ -163,22 +181,36 @@ class TableDataset:
         return n
 
     def _save_episode_metadata(self, episode: int, n: int, task: str, stats: dict, metadata: dict) -> None:
-        """``LeRobotDatasetMetadata.save_episode``, its ``info.json`` and ``stats.json`` written once at the end.
+        """What ``LeRobotDatasetMetadata.save_episode`` records, with the episodes table written once at the end.
 
-        LeRobot rewrites both files after every episode (a third of this writer's time on a
-        shard's nav dataset); the episodes table, the running stats and the counts are its own.
+        LeRobot rewrites ``info.json`` and ``stats.json`` after every episode (a third of this
+        writer's time on a shard's nav dataset) and numbers the episodes' frames from 0; the
+        row, the running stats (``aggregate_stats``) and the counts are its own.
         """
         from lerobot.datasets.compute_stats import aggregate_stats
         from lerobot.utils.utils import flatten_dict
 
         meta = self.meta
-        row = {"episode_index": episode, "tasks": [task], "length": n, **metadata, **flatten_dict({"stats": stats})}
-        meta._save_episode_metadata(row)
+        self._episodes.append({"episode_index": episode, "tasks": [task], "length": n, **metadata, **flatten_dict({"stats": stats})})
         meta.info.total_episodes += 1
         meta.info.total_frames += n
         meta.info.total_tasks = len(meta.tasks)
         meta.info.splits = {"train": f"0:{meta.info.total_episodes}"}
         meta.stats = aggregate_stats([meta.stats, stats]) if meta.stats is not None else stats
+
+    def _write_episodes(self) -> None:
+        """The episodes table, as LeRobot's metadata writer lays it out (one file: a shard's few hundred rows)."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+        from lerobot.datasets.utils import DEFAULT_EPISODES_PATH
+
+        columns: dict[str, list] = {}
+        for row in self._episodes:
+            for key, value in {**row, "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}.items():
+                columns.setdefault(key, []).append(value.tolist() if isinstance(value, np.ndarray) else value)
+        path = self.root / DEFAULT_EPISODES_PATH.format(chunk_index=0, file_index=0)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.Table.from_pydict(columns), path, compression="snappy", use_dictionary=True)
 
     def finalize(self) -> None:
         from lerobot.datasets.io_utils import write_info, write_stats
@@ -187,6 +219,8 @@ class TableDataset:
             if self._writer is not None:
                 self._writer.close()
                 self._writer = None
+            if self._episodes:
+                self._write_episodes()
             write_info(self.meta.info, self.root)
             if self.meta.stats is not None:
                 write_stats(self.meta.stats, self.root)

@@ -84,7 +84,7 @@ class ShardWorker:
         """Write the planned trajectories of a held shard as LeRobot datasets and commit it."""
         import lerobot.datasets.lerobot_dataset  # noqa: F401  (loads torch: pin its threads now)
 
-        from hmer_data.collect.writer import write_trajectories
+        from hmer_data.collect.writer import numbered_in_run, write_trajectories
 
         pin_threads()
         spec, trajs, outcomes = self.held.pop(plan.index)
@@ -96,6 +96,8 @@ class ShardWorker:
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir(parents=True)
+        writer = self.settings.get("writer", "tables")
+        offsets = None if plan.datasets is None else {name: plan.offsets(name) for name, _, _ in plan.datasets}
         if chosen:
             counts = write_trajectories(
                 tmp,
@@ -104,7 +106,8 @@ class ShardWorker:
                 plan.trajectory_offset,
                 plan.frame_offset,
                 self.settings["video"],
-                writer=self.settings.get("writer", "tables"),
+                writer=writer,
+                offsets=offsets,
             )
         else:
             counts = {name: {"episodes": 0, "frames": 0} for name in ("nav", "pick", "place", "full")}
@@ -115,6 +118,9 @@ class ShardWorker:
             "outcomes": outcomes,
             "plan": plan.to_dict(),
             "datasets": counts,
+            # "run": episode_index and index numbered where the shard begins in the run's datasets
+            # (the merge links its files as they are); "shard": from 0 (the merge rewrites them).
+            "rows": "run" if numbered_in_run(writer, self.settings["video"], offsets) else "shard",
         }
         commit(tmp, self.out, spec, manifest)
         return manifest

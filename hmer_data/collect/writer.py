@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -153,16 +153,39 @@ WRITERS = ("tables", "lerobot")
 own ``add_frame``/``save_episode``, frame by frame (the reference the tests compare with; videos)."""
 
 
+def numbered_in_run(writer: str, video: bool, offsets: Mapping[str, tuple[int, int]] | None) -> bool:
+    """Whether a shard written so numbers its rows (``episode_index``, ``index``) where they begin in the run.
+
+    Only the table writer takes offsets; LeRobot's writer (also every dataset with videos) numbers
+    each dataset from 0, and the merge then rewrites the shard's files with the run's numbers.
+    """
+    return writer == "tables" and not video and offsets is not None
+
+
 class DatasetSet:
     """The four datasets of one shard (or of a re-render), created lazily and always finalized."""
 
-    def __init__(self, root: Path, repo_prefix: str, full_images: bool, video: bool, writer: str = "tables"):
+    def __init__(
+        self,
+        root: Path,
+        repo_prefix: str,
+        full_images: bool,
+        video: bool,
+        writer: str = "tables",
+        offsets: Mapping[str, tuple[int, int]] | None = None,
+    ):
+        """The datasets of ``root``, each opened at its first episode.
+
+        ``offsets``: ``{dataset: (episode_offset, frame_offset)}`` to number the rows from (see
+        :func:`numbered_in_run`).
+        """
         if writer not in WRITERS:
             raise ValueError(f"writer must be one of {WRITERS}, got {writer!r}")
         quiet_library_bars()
         self.root, self.repo_prefix = root, repo_prefix
         self.full_images, self.video = full_images, video
         self.writer = "lerobot" if video else writer
+        self.offsets = dict(offsets or {}) if numbered_in_run(writer, video, offsets) else {}
         self.open: dict[str, Any] = {}
         self.counts = {name: {"episodes": 0, "frames": 0} for name in (*PHASES, "full")}
 
@@ -171,7 +194,8 @@ class DatasetSet:
             features = features_for(name, images=self.full_images, video=self.video)
             repo_id = f"{self.repo_prefix}_{name}"
             if self.writer == "tables":
-                self.open[name] = TableDataset(self.root / name, repo_id, FPS, features, ROBOT_TYPE)
+                episodes, frames = self.offsets.get(name, (0, 0))
+                self.open[name] = TableDataset(self.root / name, repo_id, FPS, features, ROBOT_TYPE, episode_offset=episodes, frame_offset=frames)
             else:
                 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -217,10 +241,15 @@ def write_trajectories(
     frame_offset: int,
     video: bool,
     writer: str = "tables",
+    offsets: Mapping[str, tuple[int, int]] | None = None,
 ) -> dict:
-    """Write kept trajectories (in seed order) into ``root/{nav,pick,place,full}``; returns counts."""
+    """Write kept trajectories (in seed order) into ``root/{nav,pick,place,full}``; returns counts.
+
+    ``offsets``: ``{dataset: (episode_offset, frame_offset)}`` where the rows begin in the run (see
+    :func:`numbered_in_run`).
+    """
     full_images = any(t.full_images is not None for t in trajs)
-    out = DatasetSet(root, repo_prefix, full_images=full_images, video=video, writer=writer)
+    out = DatasetSet(root, repo_prefix, full_images=full_images, video=video, writer=writer, offsets=offsets)
     try:
         frames = frame_offset
         for k, traj in enumerate(trajs):
