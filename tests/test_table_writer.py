@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hmer_data.collect.episode_stats import BINS, _edges, episode_stats
+from hmer_data.collect.episode_stats import BINS, Edges, episode_stats
 
 RNG = np.random.default_rng(7)
 
@@ -74,10 +74,10 @@ def test_histogram_edges_are_numpys_per_dimension():
     for dtype in (np.float32, np.float64):
         lo = np.concatenate([RNG.normal(size=20), [0.0, 5.0, -2.5, 1e-30]]).astype(dtype)
         hi = np.concatenate([lo[:20] + RNG.random(20) * 10, [0.0, 5.0, -2.5, 2e-30]]).astype(dtype)
-        edges = _edges(lo, hi)
+        edges = Edges(lo, hi).at(np.repeat(np.arange(BINS + 1)[:, None], len(lo), axis=1))  # (BINS + 1, dims)
         for i in range(len(lo)):
             ref = np.linspace(lo[i] - 1e-10, hi[i] + 1e-10, BINS + 1)
-            assert edges.dtype == ref.dtype and np.array_equal(edges[i], ref), (dtype, i)
+            assert edges.dtype == ref.dtype and np.array_equal(edges[:, i], ref), (dtype, i)
 
 
 def _record(tmp_path: Path):

@@ -45,11 +45,11 @@ def _vector_stats(batch: np.ndarray) -> dict[str, np.ndarray]:
     mean, mean_sq = batch_mean.copy(), batch_mean_sq.copy()
     mean += (batch_mean - mean) * (n / n)
     mean_sq += (batch_mean_sq - mean_sq) * (n / n)
-    edges = _edges(lo, hi)
+    edges = Edges(lo, hi)
     if weights is not None:  # a value's bin depends on the value alone: 256 of them
         bins = _bin_of(np.clip(np.arange(256, dtype=batch.dtype)[:, None], lo, hi), edges)  # absent values weigh 0
     else:
-        bins = np.sort(_bin_of(batch, edges), axis=0)  # each value's histogram bin, sorted per dimension
+        ordered = np.sort(batch, axis=0)
     stats = {
         "min": lo.copy(),
         "max": hi.copy(),
@@ -57,67 +57,80 @@ def _vector_stats(batch: np.ndarray) -> dict[str, np.ndarray]:
         "std": np.sqrt(np.maximum(0, mean_sq - mean**2)),
         "count": np.array([n]),
     }
-    cols = np.arange(dims)
-    cum = None if weights is None else np.cumsum(weights, axis=0)
-    for key, q in zip(QUANTILE_KEYS, QUANTILES, strict=True):
-        # LeRobot: the first bin whose cumulative count reaches q * n, interpolated inside it. That
-        # bin holds the ceil(q * n)-th smallest value; the counts before and in it are exact integers.
-        target = q * n
-        need = max(math.ceil(target), 1)
-        if weights is None:
-            b = bins[need - 1]
-            before = (bins < b).sum(axis=0).astype(np.float64)
-            in_bin = (bins == b).sum(axis=0).astype(np.float64)
-        else:
-            b = bins[np.argmax(cum >= need, axis=0), cols]
-            before = (weights * (bins < b)).sum(axis=0).astype(np.float64)
-            in_bin = (weights * (bins == b)).sum(axis=0).astype(np.float64)
-        e_lo, e_hi = edges[cols, b], edges[cols, b + 1]
-        value = np.where(b == 0, edges[:, 0], e_lo + (target - before) / in_bin * (e_hi - e_lo))
+    # LeRobot: per quantile q, the first bin whose cumulative count reaches q * n, interpolated
+    # inside it. That bin holds the ceil(q * n)-th smallest value; the counts before and in it are
+    # exact integers. All five quantiles at once (rows), every dimension at once (columns).
+    targets = np.array([q * n for q in QUANTILES])[:, None]
+    needs = np.array([max(math.ceil(q * n), 1) for q in QUANTILES])
+    if weights is None:
+        # Bins rise with the values: bin(x) < b exactly where x < edges[b], and the last bin is
+        # closed, so the counts come from the sorted values and two edges per dimension.
+        b = _bin_of(ordered[needs - 1], edges)
+        e_lo, e_hi = edges.at(b), edges.at(b + 1)
+        before = (ordered[None] < e_lo[:, None]).sum(axis=1)
+        upto = np.where(b == BINS - 1, n, (ordered[None] < e_hi[:, None]).sum(axis=1))
+    else:
+        cum = np.cumsum(weights, axis=0)
+        b = bins[np.argmax(cum[None] >= needs[:, None, None], axis=1), np.arange(dims)]
+        e_lo, e_hi = edges.at(b), edges.at(b + 1)
+        before = (weights[None] * (bins[None] < b[:, None])).sum(axis=1)
+        upto = before + (weights[None] * (bins[None] == b[:, None])).sum(axis=1)
+    before, in_bin = before.astype(np.float64), (upto - before).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value = np.where(b == 0, edges.at(np.zeros_like(b)), e_lo + (targets - before) / in_bin * (e_hi - e_lo))
+    for k, key in enumerate(QUANTILE_KEYS):
         # LeRobot builds the array from one scalar per dimension: an edge (the data's float type)
         # or an interpolated value (float64); float64 when any dimension was interpolated.
-        stats[key] = value if np.any(b > 0) else value.astype(edges.dtype)
+        stats[key] = value[k] if np.any(b[k] > 0) else value[k].astype(edges.dtype)
     return stats
 
 
-def _edges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Each dimension's ``np.linspace(lo[i] - 1e-10, hi[i] + 1e-10, BINS + 1)``, bit for bit: (dims, BINS + 1).
+class Edges:
+    """Each dimension's ``np.linspace(lo[i] - 1e-10, hi[i] + 1e-10, BINS + 1)``, bit for bit, edge by edge.
 
-    In the data's float type (NumPy 2 keeps a Python float weak). Not one linspace over arrays: that
-    takes the zero-step formula for every row as soon as one row's step is zero, and rounds the
-    others differently; here each row takes its own scalar call's formula.
+    In the data's float type (NumPy 2 keeps a Python float weak), with linspace's own operations:
+    edge j is ``j * step + start`` (``(j / BINS) * delta + start`` where the step is zero), the last
+    one ``stop``. Each dimension takes its own scalar call's formula (one linspace over arrays takes
+    the zero-step formula for every row once one row needs it, and rounds the others differently).
+    Only the edges asked for are computed: not a (dims, BINS + 1) table per feature.
     """
-    start, stop = lo - 1e-10, hi + 1e-10
-    delta = stop - start
-    step = delta / BINS
-    r = np.arange(BINS + 1, dtype=delta.dtype)[None, :]
-    y = np.where((step == 0)[:, None], (r / BINS) * delta[:, None], r * step[:, None])
-    y += start[:, None]
-    y[:, -1] = stop
-    return y
+
+    def __init__(self, lo: np.ndarray, hi: np.ndarray):
+        self.start, self.stop = lo - 1e-10, hi + 1e-10
+        self.delta = self.stop - self.start
+        self.step = self.delta / BINS
+        self.zero = self.step == 0
+        self.dtype = self.delta.dtype
+
+    def at(self, j: np.ndarray) -> np.ndarray:
+        """Edge ``j[..., i]`` of dimension i (``j``'s last axis runs over the dimensions)."""
+        r = np.asarray(j).astype(self.dtype)
+        with np.errstate(invalid="ignore", over="ignore"):
+            y = np.where(self.zero, (r / BINS) * self.delta, r * self.step)
+            y += self.start
+        return np.where(np.asarray(j) == BINS, self.stop, y)
 
 
-def _bin_of(batch: np.ndarray, edges: np.ndarray) -> np.ndarray:
+def _bin_of(batch: np.ndarray, edges: Edges) -> np.ndarray:
     """The bin ``np.histogram(batch[:, i], bins=edges[i])`` counts each value in, for all dimensions at once.
 
     The largest j < BINS with edges[j] <= x (the last bin is closed; every value lies inside its
     column's edges): a first guess from the edges' even spacing, then moved until it holds, the
     comparisons made in the data's type as ``np.histogram`` makes them.
     """
-    lo, hi = edges[:, 0], edges[:, -1]
-    span = (hi - lo).astype(np.float64)
+    lo = edges.at(np.zeros(batch.shape[1], dtype=np.intp))
+    span = (edges.stop - lo).astype(np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         guess = np.floor((batch - lo).astype(np.float64) / span * BINS)
     guess = np.where(span > 0, guess, BINS - 1)
     idx = np.clip(np.nan_to_num(guess, nan=BINS - 1), 0, BINS - 1).astype(np.intp)
-    table = edges.T  # (BINS + 1, dims)
     while True:
-        down = np.take_along_axis(table, idx, axis=0) > batch
+        down = edges.at(idx) > batch
         if not down.any():
             break
         idx -= down
     while True:
-        up = (idx < BINS - 1) & (np.take_along_axis(table, np.minimum(idx + 1, BINS), axis=0) <= batch)
+        up = (idx < BINS - 1) & (edges.at(np.minimum(idx + 1, BINS)) <= batch)
         if not up.any():
             break
         idx += up
