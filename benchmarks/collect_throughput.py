@@ -5,7 +5,7 @@ One run measures, in this order and in this process:
 1. **collection**: ``hmer_data.collect.run.collect`` (the code path of ``hmer-collect``) for
    ``trajectories`` successes with ``workers`` workers into a temporary run folder: simulation,
    shard writing, the final merge (``collect.merge``) and the dataset cards, timed as one wall
-   time; twice, with ``overlap_writes`` (the default: a worker writes a finished shard in a thread
+   time; twice, with ``overlap_writes`` (a worker writes a finished shard in a thread
    while it simulates the next) and without (write, then simulate on);
 2. **simulation alone**: ``TrajectoryRecorder.record`` (the recorder the workers use, same env
    settings) on every seed the collection used, kept in memory, nothing written;
@@ -18,10 +18,10 @@ One run measures, in this order and in this process:
 Frames are control steps of the ``full`` dataset (each is also in exactly one of nav/pick/place, so
 a trajectory of T steps writes 2T rows). The ratios:
 
-* ``collection / writing alone`` = collection frames/s divided by writing-alone frames/s (the
-  figure the spec's "ratio >= 0.7" refers to);
-* ``collection / simulation alone`` = collection frames/s divided by simulation-alone frames/s
-  (how much of the simulator's pace survives the writing).
+* ``collection / simulation alone`` = collection frames/s divided by simulation-alone frames/s,
+  and per worker (divided by the workers): how much of the simulator's pace survives the writing
+  (target >= 0.8 per worker);
+* ``collection / writing alone`` = collection frames/s divided by writing-alone frames/s.
 
 The 10,000-trajectory figure is a projection, not a measurement: the measured collection seconds
 per kept trajectory, times 10,000, divided by ``project_workers`` (assumes linear scaling over
@@ -53,7 +53,7 @@ import tyro
 from hmer_data.seeds import COLLECTION
 
 PROJECT_TRAJECTORIES = 10_000
-TARGET_RATIO = 0.7
+TARGET_PER_WORKER = 0.8
 
 
 @dataclass
@@ -141,7 +141,7 @@ def measure(cfg: Config) -> dict:
                 video=cfg.video,
                 full_images=cfg.full_images,
                 progress=False,
-                overlap_writes=overlap,
+                overlap_writes="on" if overlap else "off",
             )
             t0 = time.perf_counter()
             summary = collect(ccfg)
@@ -231,9 +231,9 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
         "",
         "| measurement | wall time [s] | trajectories/s | frames/s | s per trajectory |",
         "|---|---:|---:|---:|---:|",
-        f"| collection end to end (`collect`, incl. merge + cards; writes overlapped, the default) | {m['t_collect']:.1f} "
+        f"| collection end to end (`collect`, incl. merge + cards; writes overlapped, `--overlap-writes on`) | {m['t_collect']:.1f} "
         f"| {n / m['t_collect']:.3f} | {fps_c:.0f} | {coll_per_traj:.2f} |",
-        f"| collection end to end, `--no-overlap-writes` | {m['t_collect_serial']:.1f} | {n / m['t_collect_serial']:.3f} | {fps_c0:.0f} "
+        f"| collection end to end, `--overlap-writes off` | {m['t_collect_serial']:.1f} | {n / m['t_collect_serial']:.3f} | {fps_c0:.0f} "
         f"| {m['t_collect_serial'] / n:.2f} |",
         f"| simulation alone (recorder, the same {m['seeds_used']} seeds, in memory) | {m['t_sim']:.1f} | {n / m['t_sim']:.3f} | {fps_s:.0f} "
         f"| {sim_per_traj:.2f} |",
@@ -250,11 +250,11 @@ def report(cfg: Config, m: dict, started: _dt.datetime) -> str:
         "",
         "| ratio | value | definition |",
         "|---|---:|---|",
-        f"| collection / writing alone | {ratio_w:.2f} | collection frames/s / writing-alone frames/s "
-        f"(spec target >= {TARGET_RATIO}: {'met' if ratio_w >= TARGET_RATIO else 'not met'}) |",
-        f"| collection / writing alone, `--no-overlap-writes` | {fps_c0 / fps_w:.2f} | the same without the writer thread |",
         f"| collection / simulation alone | {ratio_s:.2f} | collection frames/s / simulation-alone frames/s, per worker "
-        f"{ratio_s / cfg.workers:.2f} (target >= 0.8 per worker: the simulator sets the pace) |",
+        f"{ratio_s / cfg.workers:.2f} (target >= {TARGET_PER_WORKER} per worker: the simulator sets the pace) |",
+        f"| collection / simulation alone, `--overlap-writes off` | {fps_c0 / fps_s:.2f} | the same without the writer thread, per worker "
+        f"{fps_c0 / fps_s / cfg.workers:.2f} |",
+        f"| collection / writing alone | {ratio_w:.2f} | collection frames/s / writing-alone frames/s ({fps_c0 / fps_w:.2f} without the writer thread) |",
         *(
             [f"| LeRobot's writer / table writer | {m['t_write_lerobot'] / m['t_write']:.2f} | writing-alone seconds, the same episodes |"]
             if m.get("t_write_lerobot")

@@ -97,7 +97,7 @@ def reference_run(tmp_path_factory) -> Path:
             shutil.rmtree(out, ignore_errors=True)
             # one shard, written after simulating; the runs compared with it use two, each written in
             # the writer thread while the next one is simulated: the same datasets
-            _collect(_cfg(out, shard_size=2, overlap_writes=False))
+            _collect(_cfg(out, shard_size=2, overlap_writes="off"))
     return out
 
 
@@ -208,7 +208,7 @@ def test_a_resumed_run_counts_the_successes_it_already_holds(reference_run, tmp_
     out = tmp_path / reference_run.name
     shutil.copytree(reference_run, out)
     capsys.readouterr()
-    s = _collect(_cfg(out, shard_size=2, overlap_writes=False, resume=True, progress=True))
+    s = _collect(_cfg(out, shard_size=2, overlap_writes="off", resume=True, progress=True))
     assert s["reused_shards"] == [0]  # nothing left to simulate
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("hmer-collect")]
     assert lines and f"{N_REF}/{N_REF}" in lines[0], lines  # the bar starts at the reused successes, not at 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -95,10 +96,18 @@ class CollectConfig:
     """repo_id namespace of the datasets: repo_id = NAMESPACE/<run folder name>_<dataset>."""
     progress: bool = True
     """Show a progress bar (on stderr; a line every 30 s when it is not a terminal)."""
-    overlap_writes: bool = True
-    """Write a finished shard in a background thread of its worker while the worker simulates the
-    next one (MuJoCo, the renderer and the PNG/parquet encoders release the GIL). Faster when there
-    are cores to spare beyond one per worker; the datasets are the same either way."""
+    overlap_writes: Literal["auto", "on", "off"] = "auto"
+    """on: write a finished shard in a background thread of its worker while the worker simulates
+    the next one (MuJoCo, the renderer and the PNG/parquet encoders release the GIL). auto: on only
+    where there are cores to spare beyond one per worker (on 2 cores with 2 workers the thread
+    competes with the simulation: 1.36 against 1.20 s per trajectory, BENCHMARKS.md); the datasets
+    are the same either way."""
+
+    def overlaps_writes(self) -> bool:
+        """``overlap_writes``, its default resolved on this machine."""
+        if self.overlap_writes != "auto":
+            return self.overlap_writes == "on"
+        return (os.cpu_count() or 1) > self.workers
     writer: Literal["tables", "lerobot"] = "tables"
     """How shards are written. tables: each episode as one Arrow table, LeRobot's statistics computed
     vectorised (collect.table_writer); lerobot: LeRobot's own add_frame/save_episode, frame by frame,

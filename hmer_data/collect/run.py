@@ -85,7 +85,7 @@ def worker_settings(cfg: CollectConfig) -> dict[str, Any]:
         "max_episode_steps": cfg.max_episode_steps,
         "repo_prefix": cfg.repo_prefix,
         "fingerprint": cfg.fingerprint(),
-        "overlap_writes": cfg.overlap_writes,
+        "overlap_writes": cfg.overlaps_writes(),
         "writer": cfg.writer,
     }
 
