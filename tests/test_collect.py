@@ -584,6 +584,11 @@ def test_two_workers_and_smaller_shards_give_the_same_datasets(reference_run, tm
     assert not user_cache.exists() or not any(user_cache.rglob("*.arrow"))
     assert not (out / ".merge-tmp").exists()
     assert s["shards"] == [{"index": 0, "name": "shard-00000", "seeds": [0, 1]}, {"index": 1, "name": "shard-00001", "seeds": [1, 2]}]
+    # each shard says how its worker spent its time on it; the run sums them
+    times = [json.loads((out / "shards" / sh["name"] / "shard.json").read_text())["time"] for sh in s["shards"]]
+    assert all(t["simulate_s"] > 0 and t["write_s"] > 0 for t in times)
+    assert s["shard_time_s"]["timed_shards"] == 2 and s["shard_time_s"]["untimed_shards"] == 0
+    assert s["shard_time_s"]["simulate"] == pytest.approx(sum(t["simulate_s"] for t in times), abs=0.1)
     _assert_same_datasets(out, reference_run)
 
 

@@ -322,7 +322,7 @@ def same_outcomes(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> bool:
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
-def run_summary(cfg: CollectConfig, sel, counts: dict[str, dict[str, int]]) -> dict[str, Any]:
+def run_summary(cfg: CollectConfig, sel, counts: dict[str, dict[str, int]], committed: dict[int, dict[str, Any]] | None = None) -> dict[str, Any]:
     used = sel.used
     failures = [o for o in used if not o["success"]]
     last = used[-1]["seed"] if used else cfg.seed - 1
@@ -344,6 +344,21 @@ def run_summary(cfg: CollectConfig, sel, counts: dict[str, dict[str, int]]) -> d
         "reset_tasks": _by_reset_task(used, sel.kept),
         "datasets": counts,
         "shards": [_shard_entry(cfg, i) for i in sorted(sel.plans)],
+        "shard_time_s": _shard_time(sel, committed or {}),
+    }
+
+
+def _shard_time(sel, committed: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """The workers' seconds simulating and writing the run's shards, over every invocation that made them.
+
+    Shards committed by a version that did not time them are counted apart (``untimed``).
+    """
+    timed = [committed[i]["time"] for i in sorted(sel.plans) if i in committed and "time" in committed[i]]
+    return {
+        "simulate": round(sum(t["simulate_s"] for t in timed), 1),
+        "write": round(sum(t["write_s"] for t in timed), 1),
+        "timed_shards": len(timed),
+        "untimed_shards": len(sel.plans) - len(timed),
     }
 
 
@@ -399,7 +414,7 @@ def collect(cfg: CollectConfig) -> dict[str, Any]:
     elapsed = time.perf_counter() - t0
     t_merge = time.perf_counter()
     counts = merge(cfg, sel, sched.committed)
-    summary = run_summary(cfg, sel, counts)
+    summary = run_summary(cfg, sel, counts, sched.committed)
     summary["wall_time_s"] = round(elapsed, 2)  # simulating and writing the shards of this invocation
     summary["merge_time_s"] = round(time.perf_counter() - t_merge, 2)
     summary["reused_shards"] = [i for i in sched.reused if i in sel.plans]

@@ -6,10 +6,12 @@ Ray actor (``backend=ray``). Its env and renderer are created lazily, on the fir
 
 from __future__ import annotations
 
+import datetime
 import logging
 import os
 import shutil
 import sys
+import time
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -44,7 +46,7 @@ class ShardWorker:
         self.out = Path(out)
         self.settings = settings  # planner, full_images, video, keep_failures, nav_starts, max_episode_steps, repo_prefix, ...; see run.worker_settings
         self._recorder = None
-        self.held: dict[int, tuple[ShardSpec, list, list[dict[str, Any]]]] = {}
+        self.held: dict[int, tuple[ShardSpec, list, list[dict[str, Any]], float]] = {}  # ..., seconds simulating
         # One writer thread, so shards are written in the order they are planned.
         self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer") if settings.get("overlap_writes") else None
 
@@ -61,6 +63,7 @@ class ShardWorker:
         self, spec: ShardSpec, on_trajectory: Callable[[dict[str, Any]], None] | None = None, alive: Callable[[], bool] | None = None
     ) -> dict[str, Any]:
         """Run every seed of the block; keep the trajectories that may be written; return the outcomes."""
+        t0 = time.perf_counter()
         rec = self._rec()
         from hmer_data.collect.config import reset_task_of
 
@@ -77,7 +80,7 @@ class ShardWorker:
                 trajs.append(traj)
             if on_trajectory is not None:
                 on_trajectory(s)
-        self.held[spec.index] = (spec, trajs, outcomes)
+        self.held[spec.index] = (spec, trajs, outcomes, time.perf_counter() - t0)
         return {"index": spec.index, "seeds": [spec.seed_start, spec.seed_stop], "outcomes": outcomes}
 
     def write(self, plan: ShardPlan) -> dict[str, Any]:
@@ -87,7 +90,8 @@ class ShardWorker:
         from hmer_data.collect.writer import numbered_in_run, write_trajectories
 
         pin_threads()
-        spec, trajs, outcomes = self.held.pop(plan.index)
+        t0 = time.perf_counter()
+        spec, trajs, outcomes, simulate_s = self.held.pop(plan.index)
         keep = set(plan.keep_seeds)
         chosen = [t for t in trajs if t.seed in keep]
         if len(chosen) != len(keep):
@@ -121,6 +125,13 @@ class ShardWorker:
             # "run": episode_index and index numbered where the shard begins in the run's datasets
             # (the merge links its files as they are); "shard": from 0 (the merge rewrites them).
             "rows": "run" if numbered_in_run(writer, self.settings["video"], offsets) else "shard",
+            # The worker's own seconds on this shard (the env's first construction included in its
+            # first shard), and when it was committed: a run's throughput across sittings.
+            "time": {
+                "simulate_s": round(simulate_s, 3),
+                "write_s": round(time.perf_counter() - t0, 3),
+                "committed_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            },
         }
         commit(tmp, self.out, spec, manifest)
         return manifest
