@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -650,6 +651,29 @@ def test_verify_passes_on_a_copy_of_a_run_and_names_the_damaged_file(reference_r
     picks.unlink()
     p = _verify(copy, "--resimulate=0")
     assert p.returncode == 1 and f"{picks.relative_to(copy)} is listed but missing" in p.stdout
+
+
+def test_status_reports_what_the_run_record_and_its_shards_hold(reference_run, tmp_path):
+    from hmer_data.collect.status import StatusConfig, status_lines
+
+    summary = json.loads((reference_run / "collect.json").read_text())["summary"]
+    lines = status_lines(StatusConfig(reference_run))
+    text = "\n".join(lines)
+    assert lines[0].startswith(f"run: {reference_run} (complete; target {N_REF:,} trajectories")
+    assert f"trajectories: {summary['successes']:,} successes of {summary['seeds_used']:,} seeds" in text
+    for name, c in summary["datasets"].items():
+        assert f"{name} {c['episodes']:,} episodes / {c['frames']:,} frames" in text
+    assert "worker time:" in text and text.endswith("left: none to collect")
+    # a run in progress towards more: the record says so, and what is left is counted from the shards
+    part = tmp_path / "part"
+    shutil.copytree(reference_run, part, ignore=shutil.ignore_patterns("nav", "pick", "place", "full"))
+    record = json.loads((part / "collect.json").read_text())
+    config = {**record["config"], "trajectories": 5}
+    (part / "collect.json").write_text(json.dumps({"status": "running", "config": config, "fingerprint": record["fingerprint"]}))
+    text = "\n".join(status_lines(StatusConfig(part)))
+    assert f"shards: {len(summary['shards'])} committed" in text and f"left: {5 - summary['successes']:,} trajectories" in text
+    with pytest.raises(ConfigError, match="not a hmer-collect run folder"):
+        status_lines(StatusConfig(tmp_path))
 
 
 def test_verify_checks_the_data_itself_without_checksums(reference_run, tmp_path):

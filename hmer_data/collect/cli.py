@@ -6,6 +6,7 @@
     hmer-collect push --run=DIR --namespace=USER [--datasets nav pick place full]
     hmer-collect env-state --run=DIR --out=DIR [--datasets nav pick place]
     hmer-collect verify --run=DIR [--resimulate=3] [--no-checksums]
+    hmer-collect status --run=DIR
     hmer-collect manifest --run=DIR [--force]
     hmer-collect contract --run=DIR [--out=FILE.json]
 
@@ -63,6 +64,11 @@ def _run(args: list[str]) -> int:  # noqa: C901 - one branch per sub-command
             + (f"; failed: {', '.join(failed)}" if failed else "")
         )
         return 1 if failed else 0
+    elif args and args[0] == "status":
+        from hmer_data.collect.status import StatusConfig, status_lines
+
+        for line in status_lines(parse(StatusConfig, args[1:], f"{PROG} status")):
+            print(line)
     elif args and args[0] == "manifest":
         from hmer_data.collect.manifest import MANIFEST, write_manifest
         from hmer_data.collect.verify import ManifestConfig
