@@ -7,10 +7,13 @@ collection shard that cost as much as simulating it (``benchmarks/collect_throug
 episode arrives as arrays: images are encoded to PNG in memory (PIL, the compression level LeRobot
 uses for image features), the table is built in Arrow with the schema LeRobot derives from the
 features, and the statistics are LeRobot's own (``episode_stats``, the same numbers). The
-metadata (the episodes table, tasks, ``info.json``, ``stats.json``) is written by LeRobot's own
-``LeRobotDatasetMetadata``, so a dataset written here holds what LeRobot's writer would write,
-frame for frame and episode for episode (``tests/test_table_writer.py``); only the images' PNG
-bytes may differ, never their pixels.
+metadata is LeRobot's: ``LeRobotDatasetMetadata`` creates the dataset and holds its tasks and
+counts, the running stats are ``aggregate_stats``'s, and the episodes table has the rows and
+layout of LeRobot's metadata writer; only ``info.json``, ``stats.json`` and the episodes table
+are written once at the end instead of after every episode. A dataset written here holds what
+LeRobot's writer would write, frame for frame and episode for episode
+(``tests/test_table_writer.py``, the PNG bytes included); only the parquet files' encoding
+options differ.
 
 Videos are not written here (``video=True`` datasets go through LeRobot's writer).
 """
