@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from hmer_data.collect.config import ConfigError
-from hmer_data.collect.shards import MANIFEST, committed_shards, shards_root
+from hmer_data.collect.shards import MANIFEST, committed_shards, select, shards_root
 from hmer_data.dataset_io import DATASETS
 
 
@@ -61,12 +61,15 @@ def status_lines(cfg: StatusConfig) -> list[str]:
         return [*lines, "shards: none committed yet"]
     order = sorted(shards)
     contiguous = next((k for k, i in enumerate(order) if i != k), len(order))
-    outcomes = [o for i in order for o in shards[i]["outcomes"]]
+    lines.append(f"shards: {len(order)} committed ({contiguous} of them in an unbroken run from shard 0)")
+    sel = select({i: shards[i]["outcomes"] for i in order}, target, bool(conf.get("keep_failures", False)))
+    if sel.done:  # the run's own shards and seeds, not the committed ones it does not need
+        order = [i for i in order if i in sel.plans]
+        outcomes = sel.used
+    else:
+        outcomes = [o for i in order for o in shards[i]["outcomes"]]
     successes = sum(bool(o["success"]) for o in outcomes)
-    lines.append(
-        f"shards: {len(order)} committed ({contiguous} of them in an unbroken run from shard 0), "
-        f"{len(outcomes):,} seeds simulated"
-    )
+    lines[-1] += f", {len(outcomes):,} seeds " + ("used" if sel.done else "simulated")
     lines.append(f"trajectories: {successes:,} successes of {len(outcomes):,} seeds ({successes / len(outcomes):.1%})")
     reasons = Counter(o.get("failure_reason") or "unknown" for o in outcomes if not o["success"])
     lines.append("failures: " + (", ".join(f"{r} {n}" for r, n in reasons.most_common()) if reasons else "none"))
