@@ -142,25 +142,59 @@ def _numeric_features(root: Path) -> dict[str, dict[str, Any]]:
     return {k: v for k, v in feats.items() if v["dtype"] not in ("image", "video", "string")}
 
 
-def _stats_of(x: np.ndarray) -> dict[str, np.ndarray]:
-    x = x.reshape(len(x), -1).astype(np.float64)
-    return {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+class _RunningStats:
+    """min, max, mean, std and count of a column read file by file (Chan et al.'s pairwise update, float64).
+
+    A whole column at once does not fit: the navigator's environment state of 10,000 trajectories
+    is 14 GB as float32, twice that in float64.
+    """
+
+    def __init__(self):
+        self.n, self.mean, self.m2, self.lo, self.hi = 0, None, None, None, None
+
+    def add(self, x: np.ndarray) -> None:
+        x = x.reshape(len(x), -1).astype(np.float64)
+        if not len(x):
+            return
+        n, mean = len(x), x.mean(0)
+        m2 = ((x - mean) ** 2).sum(0)
+        if self.n == 0:
+            self.n, self.mean, self.m2, self.lo, self.hi = n, mean, m2, x.min(0), x.max(0)
+            return
+        total = self.n + n
+        delta = mean - self.mean
+        self.mean = self.mean + delta * (n / total)
+        self.m2 = self.m2 + m2 + delta**2 * (self.n * n / total)
+        self.n = total
+        self.lo, self.hi = np.minimum(self.lo, x.min(0)), np.maximum(self.hi, x.max(0))
+
+    def stats(self) -> dict[str, np.ndarray]:
+        return {"min": self.lo, "max": self.hi, "mean": self.mean, "std": np.sqrt(self.m2 / self.n), "count": np.array([self.n])}
+
+
+def _stats_by_file(root: Path, keys: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    import pyarrow.parquet as pq
+
+    from hmer_data.dataset_io import column_array
+
+    running = {k: _RunningStats() for k in keys}
+    for f in sorted((root / "data").glob("*/*.parquet")):
+        table = pq.read_table(f, columns=keys)
+        for k in keys:
+            running[k].add(column_array(table[k]))
+    return {k: r.stats() for k, r in running.items() if r.n}
 
 
 def check_stats(run: Path) -> Check:
-    from hmer_data.dataset_io import read_columns
-
     problems, n_checked = [], 0
     for d in dataset_dirs(run):
         stats_file = d / "meta" / "stats.json"
         stats = json.loads(stats_file.read_text())
         feats = _numeric_features(d)
-        for key in feats:
-            if key not in stats:
-                problems.append(f"{stats_file.relative_to(run)}: no entry for {key}")
-                continue
-            # one column at a time: all of a 1,000-trajectory nav dataset's at once is more memory than the scans' own size
-            mine = _stats_of(read_columns(d, [key])[key])
+        missing = [k for k in feats if k not in stats]
+        problems += [f"{stats_file.relative_to(run)}: no entry for {k}" for k in missing]
+        computed = _stats_by_file(d, [k for k in feats if k in stats])
+        for key, mine in computed.items():
             for stat, value in mine.items():
                 stored = np.asarray(stats[key][stat], dtype=np.float64).reshape(-1)
                 if stat in ("min", "max") and feats[key]["dtype"] == "float32":  # written from float32 values
