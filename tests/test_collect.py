@@ -748,6 +748,16 @@ def test_push_dry_run_writes_what_a_push_uploads_and_loads_back(reference_run, t
         push(PushConfig(run=reference_run, namespace="someone", dry_run=True, out=out))
 
 
+def test_the_command_line_says_a_dry_run_uploaded_nothing(reference_run, tmp_path, capsys):
+    from hmer_data.collect.cli import main
+
+    out = tmp_path / "hub"
+    assert main(["push", f"--run={reference_run}", "--namespace=someone", "--datasets", "place", "--dry-run", f"--out={out}"]) == 0
+    said = capsys.readouterr().out
+    assert "dry run, nothing uploaded" in said and f"to {out}/" in said and "pushed" not in said
+    assert (out / "upload.json").is_file()
+
+
 def test_a_reused_shard_with_a_failure_matches_its_re_simulation():
     from hmer_data.collect.run import same_outcomes
 

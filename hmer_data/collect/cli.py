@@ -80,7 +80,7 @@ def _run(args: list[str]) -> int:  # noqa: C901 - one branch per sub-command
             raise ConfigError(f"--run {mcfg.run} is not a folder")
         print(f"{PROG}: wrote {write_manifest(mcfg.run)}")
     elif args and args[0] == "push":
-        from hmer_data.collect.push import push
+        from hmer_data.collect.push import dry_run_folder, push
 
         pcfg = parse(PushConfig, args[1:], f"{PROG} push")
         try:
@@ -89,7 +89,13 @@ def _run(args: list[str]) -> int:  # noqa: C901 - one branch per sub-command
             raise
         except Exception as e:  # network, authentication or permission: the Hub's own message
             raise CollectError(f"push failed: {type(e).__name__}: {first_line(e)}") from e
-        print(f"{PROG}: pushed {', '.join(pushed)}")
+        if pcfg.dry_run:  # nothing left the machine: say where the would-be upload is
+            print(
+                f"{PROG}: dry run, nothing uploaded: wrote what a push of {', '.join(pushed)} would upload "
+                f"to {dry_run_folder(pcfg)}/ (upload.json lists it)"
+            )
+        else:
+            print(f"{PROG}: pushed {', '.join(pushed)}")
     else:
         from hmer_data.collect.run import collect
 

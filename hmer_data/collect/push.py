@@ -88,12 +88,17 @@ def _limits(files: list[dict[str, Any]]) -> list[str]:
     return problems
 
 
+def dry_run_folder(cfg: PushConfig) -> Path:
+    """Where ``--dry-run`` writes: ``--out``, else ``<run>-hub`` beside the run."""
+    return Path(cfg.out) if cfg.out is not None else Path(cfg.run).resolve().parent / f"{Path(cfg.run).resolve().name}-hub"
+
+
 def dry_run(cfg: PushConfig) -> dict[str, Any]:
     """Write what a push would upload into ``cfg.out``, check it, load it back; returns (and writes) OUT/upload.json."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     roots = _roots(cfg)
-    out = Path(cfg.out) if cfg.out is not None else Path(cfg.run).resolve().parent / f"{Path(cfg.run).resolve().name}-hub"
+    out = dry_run_folder(cfg)
     targets = {name: out / repo_id_of(cfg, name).split("/", 1)[1] for name in roots}
     taken = [str(t) for t in targets.values() if t.exists()]
     if taken:
