@@ -144,21 +144,27 @@ def _first_rows(src: _Source) -> tuple[int, int]:
     return int(t["episode_index"][0]), int(t["dataset_from_index"][0])
 
 
-def _link_data(src: _Source, dst: Path, chunks_size: int) -> None:
-    """Hard-link ``src``'s data files into ``dst`` under the merged file numbers (copy if linking fails)."""
+def link_or_copy(source: Path, path: Path) -> None:
+    """Make ``path`` a hard link to ``source``: the same bytes, no second copy on disk.
+
+    Where the file system cannot link, a copy, written aside and renamed: whole or absent.
+    """
     import shutil
 
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(source, path)
+    except OSError:  # another file system, or one without hard links
+        tmp = path.with_name(path.name + ".tmp")
+        shutil.copy2(source, tmp)
+        tmp.rename(path)
+
+
+def _link_data(src: _Source, dst: Path, chunks_size: int) -> None:
+    """Hard-link ``src``'s data files into ``dst`` under the merged file numbers."""
     for k, (c, f) in enumerate(src.data_files):
         dc, df = _chunk_file(src.first_file + k, chunks_size)
-        path = dst / DATA_PATH.format(chunk_index=dc, file_index=df)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        source = src.root / DATA_PATH.format(chunk_index=c, file_index=f)
-        try:
-            os.link(source, path)
-        except OSError:  # another file system, or one without hard links
-            tmp = path.with_name(path.name + ".tmp")
-            shutil.copyfile(source, tmp)
-            tmp.rename(path)
+        link_or_copy(src.root / DATA_PATH.format(chunk_index=c, file_index=f), dst / DATA_PATH.format(chunk_index=dc, file_index=df))
 
 
 def _write_by_episode(table, path: Path) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 
 from hmer_data.collect.cards import card_kwargs, card_tags, hub_card, read_provenance
 from hmer_data.collect.config import CollectError, ConfigError, PushConfig
+from hmer_data.collect.merge import link_or_copy
 
 # The Hub's repository recommendations (huggingface.co/docs/hub/repositories-recommendations):
 # files under 20 GB (50 GB is refused), fewer than 100k files per repository and 10k entries per folder.
@@ -68,14 +69,6 @@ def upload_files(root: Path) -> list[str]:
     return sorted(filter_repo_objects(rel, ignore_patterns=[*DEFAULT_IGNORE_PATTERNS, *PUSH_IGNORE]))
 
 
-def _link_or_copy(src: Path, dst: Path) -> None:
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.link(src, dst)  # same bytes, no second copy on disk
-    except OSError:
-        shutil.copy2(src, dst)
-
-
 def _limits(files: list[dict[str, Any]]) -> list[str]:
     problems = [f"{f['path']} is {f['bytes'] / 1e9:.1f} GB (the Hub recommends under 20 GB)" for f in files if f["bytes"] > MAX_FILE_BYTES]
     if len(files) >= MAX_FILES:
@@ -110,7 +103,7 @@ def dry_run(cfg: PushConfig) -> dict[str, Any]:
         shutil.rmtree(tmp, ignore_errors=True)
         for rel in upload_files(root):
             if rel != "README.md":
-                _link_or_copy(root / rel, tmp / rel)
+                link_or_copy(root / rel, tmp / rel)
         hub_card(root, name, repo_id, read_provenance(root), cfg.license).save(str(tmp / "README.md"))
         os.rename(tmp, dst)
         files = [{"path": rel, "bytes": (dst / rel).stat().st_size} for rel in upload_files(dst)]
