@@ -9,8 +9,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must be set bef
 import faulthandler
 import json
 import math
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -45,7 +47,32 @@ there. No test carries a limit of its own."""
 _hang_out: list = []  # the real stderr, kept before capture redirects it: where a hang is reported
 
 
+_datasets_cache_made_here: list[str] = []
+
+
+def _datasets_cache_of_the_run() -> None:
+    """Point the ``datasets`` cache at a folder of the run's own, removed when the run ends.
+
+    LeRobotDataset copies every parquet file it loads into the ``datasets`` cache (by default
+    ~/.cache/huggingface/datasets) and never removes the copies: runs of the suite left gigabytes
+    there, one copy for every temporary dataset. The first process makes the folder; xdist's
+    workers and the CLIs the tests start inherit it through the environment.
+    """
+    if "HMER_TEST_DATASETS_CACHE" not in os.environ:
+        os.environ["HMER_TEST_DATASETS_CACHE"] = tempfile.mkdtemp(prefix="hmer-test-datasets-cache-")
+        _datasets_cache_made_here.append(os.environ["HMER_TEST_DATASETS_CACHE"])
+    os.environ["HF_DATASETS_CACHE"] = os.environ["HMER_TEST_DATASETS_CACHE"]
+    if "datasets" in sys.modules:  # it read the variable when it was imported
+        sys.modules["datasets"].config.HF_DATASETS_CACHE = Path(os.environ["HF_DATASETS_CACHE"])
+
+
+def pytest_unconfigure(config) -> None:
+    for folder in _datasets_cache_made_here:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
 def pytest_configure(config) -> None:
+    _datasets_cache_of_the_run()
     try:
         fd = sys.stderr.fileno()
     except (AttributeError, ValueError):  # xdist's worker replaces sys.stderr with an object without a descriptor

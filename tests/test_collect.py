@@ -713,12 +713,18 @@ def test_push_dry_run_writes_what_a_push_uploads_and_loads_back(reference_run, t
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.datasets.utils import create_lerobot_dataset_card
 
+    import datasets
     from hmer_data.collect.cards import CITATION_BIBTEX
     from hmer_data.collect.push import push, upload_files
 
     out = tmp_path / "hub"
     names = ("nav", "pick", "place", "full")
+    cache = Path(datasets.config.HF_DATASETS_CACHE)
+    cached = sorted(cache.rglob("*")) if cache.exists() else []
     assert push(PushConfig(run=reference_run, namespace="someone", dry_run=True, out=out)) == [f"someone/{reference_run.name}_{n}" for n in names]
+    # Loading back copied every parquet file into a cache of its own, removed afterwards: the user's is as it was.
+    assert (sorted(cache.rglob("*")) if cache.exists() else []) == cached
+    assert sorted(p.name for p in out.iterdir()) == sorted(["upload.json", *(f"{reference_run.name}_{n}" for n in names)])
     doc = json.loads((out / "upload.json").read_text())
     for n, repo in zip(names, doc["repos"], strict=True):
         folder = out / f"{reference_run.name}_{n}"

@@ -18,6 +18,7 @@ import pyarrow.parquet as pq
 
 from hmer_data.collect.config import CollectError, ConfigError, EnvStateConfig
 from hmer_data.collect.features import PHASES, env_state_feature
+from hmer_data.collect.upstream import scratch_datasets_cache
 from hmer_data.dataset_io import read_info
 from hmer_data.keys import OBS_ENV_STATE, Expert
 from hmer_data.records import ENV_STATE_KEYS
@@ -59,8 +60,9 @@ def add_environment_state(src: Path, dst: Path) -> Path:
     values = env_state_values(src, expert)
     if len(values) != info["total_frames"]:
         raise CollectError(f"{src}: {len(values)} frames in data/, {info['total_frames']} in meta/info.json")
-    ds = LeRobotDataset(f"local/{src.name}", root=src, video_backend="pyav")
-    add_features(ds, {OBS_ENV_STATE: (values, env_state_feature(expert))}, output_dir=dst, repo_id=f"local/{dst.name}")
+    with scratch_datasets_cache():
+        ds = LeRobotDataset(f"local/{src.name}", root=src, video_backend="pyav")
+        add_features(ds, {OBS_ENV_STATE: (values, env_state_feature(expert))}, output_dir=dst, repo_id=f"local/{dst.name}")
     # LeRobot's copy keeps the old features' statistics only; normalisation needs the new one's too.
     stats = json.loads((dst / "meta" / "stats.json").read_text())
     stats[OBS_ENV_STATE] = {k: np.asarray(v).tolist() for k, v in get_feature_stats(values, axis=0, keepdims=False).items()}

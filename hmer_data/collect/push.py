@@ -17,6 +17,8 @@ from typing import Any
 from hmer_data.collect.cards import card_kwargs, card_tags, hub_card, read_provenance
 from hmer_data.collect.config import CollectError, ConfigError, PushConfig
 from hmer_data.collect.merge import link_or_copy
+from hmer_data.collect.upstream import scratch_datasets_cache
+from hmer_data.dataset_io import read_info
 
 # The Hub's repository recommendations (huggingface.co/docs/hub/repositories-recommendations):
 # files under 20 GB (50 GB is refused), fewer than 100k files per repository and 10k entries per folder.
@@ -54,7 +56,8 @@ def push(cfg: PushConfig) -> list[str]:
     pushed = []
     for name, root in _roots(cfg).items():
         repo_id = repo_id_of(cfg, name)
-        ds = LeRobotDataset(repo_id, root=root)
+        with scratch_datasets_cache():
+            ds = LeRobotDataset(repo_id, root=root)
         kwargs = card_kwargs(root, name, repo_id, read_provenance(root))
         ds.push_to_hub(tags=card_tags(name), license=cfg.license, private=cfg.private, **kwargs)
         pushed.append(repo_id)
@@ -108,11 +111,14 @@ def dry_run(cfg: PushConfig) -> dict[str, Any]:
         os.rename(tmp, dst)
         files = [{"path": rel, "bytes": (dst / rel).stat().st_size} for rel in upload_files(dst)]
         problems = _limits(files)
-        src = LeRobotDataset(repo_id, root=root, video_backend="pyav")
-        back = LeRobotDataset(repo_id, root=dst, video_backend="pyav")  # plain LeRobot, from the upload's layout
-        if (back.num_episodes, back.num_frames) != (src.num_episodes, src.num_frames):
-            problems.append(f"{dst} loads {back.num_episodes} episodes / {back.num_frames} frames, the run has {src.num_episodes} / {src.num_frames}")
-        back[0], back[back.num_frames - 1]  # noqa: B018  (the first and last frames decode)
+        info = read_info(root)
+        with scratch_datasets_cache(out):
+            back = LeRobotDataset(repo_id, root=dst, video_backend="pyav")  # plain LeRobot, from the upload's layout
+            if (back.num_episodes, back.num_frames) != (info["total_episodes"], info["total_frames"]):
+                problems.append(
+                    f"{dst} loads {back.num_episodes} episodes / {back.num_frames} frames, the run has {info['total_episodes']} / {info['total_frames']}"
+                )
+            back[0], back[back.num_frames - 1]  # noqa: B018  (the first and last frames decode)
         repos.append(
             {
                 "repo_id": repo_id,

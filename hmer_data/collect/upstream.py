@@ -6,6 +6,8 @@ restores it on exit; the datasets they produce are the same (the collection test
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -65,6 +67,22 @@ def datasets_cache_in(path: Path) -> Iterator[None]:
         yield
     finally:
         datasets.config.HF_DATASETS_CACHE = old
+
+
+@contextmanager
+def scratch_datasets_cache(parent: Path | None = None) -> Iterator[None]:
+    """Meanwhile, the ``datasets`` cache in a folder of its own, removed afterwards.
+
+    ``LeRobotDataset`` copies every parquet file it loads into that cache and never removes the
+    copies: loading the 10,000-trajectory run's datasets once left about 20 GB in
+    ~/.cache/huggingface/datasets.
+    """
+    folder = Path(tempfile.mkdtemp(prefix=".datasets-cache-", dir=parent))
+    try:
+        with datasets_cache_in(folder):
+            yield
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _linear_features_init(*args, **kwargs) -> None:
