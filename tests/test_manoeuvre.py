@@ -205,6 +205,32 @@ def test_speed_copies_differ_in_the_speed_alone_and_carry_the_demonstrators_labe
     assert with_other_speed(picker, np.arange(len(picker)), 0.5, seed=0)[0] is picker  # a nav record's augmentation only
 
 
+def test_the_copies_hold_their_scans_once_and_batches_carry_their_originals_scans(bc_run):
+    """The scans no decision rule reads are the recorded arrays themselves, indexed by each frame's
+    original: three rounds of copies add no scan, and a batch of copies carries their originals' scans."""
+    from hmer_data.keys import OBS_LIDAR, OBS_LIDAR_DYNAMIC, OBS_STATE
+    from hmer_data.train.augment import with_other_gap, with_other_previous, with_other_speed
+    from hmer_data.train.data import batches, load_bc_data
+
+    data = load_bc_data(bc_run, "nav")
+    train_idx, _ = data.split(0.25, seed=0)
+    grown, grown_idx = with_other_previous(data, train_idx, 0.5, seed=0)
+    grown, grown_idx = with_other_speed(grown, grown_idx, 0.5, seed=0)
+    grown, grown_idx = with_other_gap(grown, grown_idx, 0.5, seed=0)
+    n = len(data)
+    origin = np.arange(len(grown))
+    for j in range(n, len(grown)):  # a copy of a copy goes back to the recorded frame
+        origin[j] = origin[grown.copy_of[j]]
+    for k in (OBS_LIDAR, OBS_LIDAR_DYNAMIC):
+        view = grown.inputs[k]
+        assert view.base is data.inputs[k] and len(view) == len(grown) and view.shape == (len(grown), *data.inputs[k].shape[1:])
+        assert np.array_equal(view.rows, origin)
+    copies = np.arange(n, len(grown))
+    batch = next(batches(grown, copies, 64, None))
+    assert np.array_equal(batch[OBS_LIDAR].numpy(), data.inputs[OBS_LIDAR][origin[copies[:64]]])
+    assert np.array_equal(batch[OBS_STATE].numpy(), grown.inputs[OBS_STATE][copies[:64]])
+
+
 @pytest.mark.parametrize("kind", ["nav", "pick", "place"])
 def test_copies_and_change_weight_default_to_the_kinds_and_explicit_values_are_kept(bc_run, kind, tmp_path):
     """The resolved values are what the saved config records; ``--other-previous-share 0 --change-weight 1`` stay so."""

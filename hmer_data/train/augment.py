@@ -11,7 +11,7 @@ label a frame whose previous manoeuvre is another one: the decision it would tak
 manoeuvre's action. ``with_other_previous`` adds such copies of a share of the training frames (the
 previous manoeuvre drawn uniformly among the others). Their labels are exact, as in DAgger; only
 the previous manoeuvre differs from a recorded frame, and the decision rules read nothing of the
-image or the raw scans, so the copies share those with their originals.
+image or the raw scans, so the copies share those with their originals (held once, ``RowView``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 
 from hmer_data.keys import MANOEUVRES, OBS_IMAGE_FRONT, OBS_LIDAR, OBS_LIDAR_DYNAMIC, OBS_PREV_MANOEUVRE, Expert
 from hmer_data.planner.demonstrator import demonstrator_decision
-from hmer_data.train.data import BCData
+from hmer_data.train.data import BCData, RowView
 
 _NOT_READ = (OBS_IMAGE_FRONT, OBS_LIDAR, OBS_LIDAR_DYNAMIC)  # what no decision rule reads (the copies share them)
 
@@ -67,7 +67,10 @@ def _relabelled_copies(
         record = {k: data.inputs[k][i] for k in keys}
         record[key] = values[j]
         actions[j], manoeuvres[j] = demonstrator_decision(expert, record)
-    inputs = {k: np.concatenate([v, values if k == key else v[picked]]) for k, v in data.inputs.items()}
+    inputs = {
+        k: RowView.of(v).extended(picked) if k in _NOT_READ else np.concatenate([v, values if k == key else v[picked]])
+        for k, v in data.inputs.items()
+    }
     grown = BCData(
         kind=data.kind,
         source=data.source,

@@ -140,13 +140,48 @@ def _vectors(col: pa.ChunkedArray, dim: int) -> np.ndarray:
     return np.ascontiguousarray(flat.reshape(len(col), dim), dtype=np.float32)
 
 
+class RowView:
+    """The rows ``rows`` of ``base`` as an array-like: ``view[i]`` is ``base[rows[i]]``.
+
+    The fields that added frames share with their originals (``train.augment``'s scans and images)
+    are held once this way: the navigator's copies at other speeds, gaps and previous manoeuvres add
+    1.25 frames per recorded one, and copying their scans would more than double its 14 GB of inputs
+    on the 10,000-trajectory run.
+    """
+
+    def __init__(self, base: np.ndarray, rows: np.ndarray) -> None:
+        self.base, self.rows = base, rows
+
+    @classmethod
+    def of(cls, values: np.ndarray | RowView) -> RowView:
+        return values if isinstance(values, RowView) else cls(values, np.arange(len(values)))
+
+    def extended(self, picked: np.ndarray) -> RowView:
+        """The view with its rows ``picked`` appended."""
+        return RowView(self.base, np.concatenate([self.rows, self.rows[picked]]))
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, ix):
+        return self.base[self.rows[ix]]
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self.base.dtype
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (len(self.rows), *self.base.shape[1:])
+
+
 @dataclass
 class BCData:
     """The frames one expert learns from, in dataset order."""
 
     kind: str
     source: Path
-    inputs: dict[str, np.ndarray]  # low-dim: float32 [N, d]; image: uint8 [N, H, W, C] or object [N] of PNG bytes
+    inputs: dict[str, np.ndarray | RowView]  # low-dim: float32 [N, d]; image: uint8 [N, H, W, C] or object [N] of PNG bytes
     actions: np.ndarray  # float32 [N, 4]
     trajectory: np.ndarray  # int64 [N]: source trajectory (the split is by trajectory)
     manoeuvres: np.ndarray | None  # int64 [N]: the demonstrator's manoeuvre (nav, pick), None for the others
@@ -191,14 +226,20 @@ def load_bc_data(
     trajectory never mixes them. ``max_trajectories`` applies per demonstration source; a source
     that is an ``hmer-dagger`` round (it has a ``dagger_round`` column) is always used whole, so
     "the first 100 demonstrations plus every round" means what it says.
+
+    Two passes over the files, so that the frames are held once: the tags first (which frames are
+    kept), then the inputs file by file into arrays of the kept size. The navigator's inputs of the
+    10,000-trajectory run are about 14 GB; reading them whole and then selecting held them three times.
     """
     sources = [Path(run_or_dataset)] if isinstance(run_or_dataset, (str, Path)) else [Path(p) for p in run_or_dataset]
     if not sources:
         raise BCDataError("no dataset given")
     include_recovery = (kind == FLAT) if include_recovery is None else include_recovery
     keys = list(INPUTS[kind])
+    labels = [ACTION, MANOEUVRE] if has_manoeuvre(kind) else [ACTION]
     all_roots: list[Path] = []
-    tables, trajectories, keeps = [], [], []
+    plans: list[tuple[list[tuple[Path, dict[str, Any]]], np.ndarray]] = []  # per source: (file, features), kept rows
+    trajectories: list[np.ndarray] = []
     dropped: dict[str, int] = {}
     infos: dict[Path, dict[str, Any]] = {}  # each dataset's meta/info.json, read (and checked) once
     offset = 0
@@ -210,12 +251,11 @@ def load_bc_data(
             check_dataset_contract(r)
             infos[r] = read_info(r)
             check_features(infos[r], kind, r)
-        files = [f for r in roots for f in sorted((r / "data").glob("*/*.parquet"))]
+        files = [(f, infos[r]["features"]) for r in roots for f in sorted((r / "data").glob("*/*.parquet"))]
         if not files:
             raise BCDataError(f"{where} has no data files")
-        labels = [ACTION, MANOEUVRE] if has_manoeuvre(kind) else [ACTION]
-        cols = [*keys, *labels, TRAJECTORY_INDEX, RECOVERY]
-        table = pa.concat_tables([read_record_table([f], cols, infos[next(r for r in roots if r in f.parents)]["features"]) for f in files])
+        tags = [TRAJECTORY_INDEX, RECOVERY, *([MANOEUVRE] if has_manoeuvre(kind) else [])]
+        table = pa.concat_tables([read_record_table([f], tags, feats) for f, feats in files])
         keep = np.ones(table.num_rows, bool)
         trajectory = table[TRAJECTORY_INDEX].to_numpy().astype(np.int64)
         is_round = all("dagger_round" in infos[r]["features"] for r in roots)
@@ -227,43 +267,52 @@ def load_bc_data(
             m = ~table[RECOVERY].to_numpy(zero_copy_only=False).astype(bool)
             _count(dropped, "recovery", keep & ~m)
             keep &= m
-        # Renumber this source's trajectories after the previous sources' (0, 1, ... in order).
-        _, dense = np.unique(trajectory, return_inverse=True)
-        trajectories.append(dense.astype(np.int64) + offset)
-        offset += int(dense.max()) + 1 if len(dense) else 0
-        # Columns become arrays per source: sources may store the same feature as list or fixed-size list.
-        tables.append({k: _blobs(table[k]) if k == OBS_IMAGE_FRONT else _vectors(table[k], INPUTS[kind][k][0]) for k in keys})
-        tables[-1][ACTION] = _vectors(table[ACTION], len(ACTION_NAMES))
         if has_manoeuvre(kind):
-            tables[-1][MANOEUVRE] = _vectors(table[MANOEUVRE], 1).reshape(-1).astype(np.int64)
-            m = tables[-1][MANOEUVRE] >= 0  # NO_MANOEUVRE: a frame no expert decided (the planner's recovery)
+            m = _vectors(table[MANOEUVRE], 1).reshape(-1) >= 0  # NO_MANOEUVRE: a frame no expert decided (the planner's recovery)
             _count(dropped, "no_manoeuvre", keep & ~m)
             keep &= m
-        keeps.append(keep)
+        # Renumber this source's trajectories after the previous sources' (0, 1, ... in order).
+        _, dense = np.unique(trajectory, return_inverse=True)
+        trajectories.append(dense.astype(np.int64)[keep] + offset)
+        offset += int(dense.max()) + 1 if len(dense) else 0
+        plans.append((files, keep))
     root = all_roots[0] if len(all_roots) == 1 else (sources[0] if len(sources) == 1 else Path(", ".join(str(s) for s in sources)))
     stats = pooled_stats(
         [unpack_stats(_stats(r), infos[r]["features"]) if (r / "meta" / "stats.json").is_file() else {} for r in all_roots]
     )
     trajectory = np.concatenate(trajectories)
-    idx = np.flatnonzero(np.concatenate(keeps))
-    if len(idx) == 0:
+    n = len(trajectory)
+    if n == 0:
         raise BCDataError(f"{root}: no frames left to learn from (dropped: {dropped})")
 
+    dims = {**{k: INPUTS[kind][k][0] for k in keys if k != OBS_IMAGE_FRONT}, ACTION: len(ACTION_NAMES), MANOEUVRE: 1}
+    columns = {k: np.empty(n, object) if k == OBS_IMAGE_FRONT else np.empty((n, dims[k]), np.float32) for k in [*keys, *labels]}
+    at = 0
+    for files, keep in plans:
+        start = 0
+        for f, feats in files:
+            table = read_record_table([f], [*keys, *labels], feats)
+            rows = keep[start : start + table.num_rows]
+            start += table.num_rows
+            m = int(rows.sum())
+            # Columns become arrays file by file: sources may store the same feature as list or fixed-size list.
+            for k in columns:
+                columns[k][at : at + m] = (_blobs(table[k]) if k == OBS_IMAGE_FRONT else _vectors(table[k], dims[k]))[rows]
+            at += m
     inputs: dict[str, np.ndarray] = {}
     for k in keys:
-        col = np.concatenate([t[k] for t in tables])[idx]
         if k == OBS_IMAGE_FRONT:
-            decoded_bytes = len(idx) * int(np.prod(INPUTS[kind][k]))
-            inputs[k] = decode_many(col, threads) if decoded_bytes <= image_cache_gb * 2**30 else col
+            decoded_bytes = n * int(np.prod(INPUTS[kind][k]))
+            inputs[k] = decode_many(columns[k], threads) if decoded_bytes <= image_cache_gb * 2**30 else columns[k]
         else:
-            inputs[k] = col
+            inputs[k] = columns[k]
     return BCData(
         kind=kind,
         source=root,
         inputs=inputs,
-        actions=np.concatenate([t[ACTION] for t in tables])[idx],
-        trajectory=trajectory[idx],
-        manoeuvres=np.concatenate([t[MANOEUVRE] for t in tables])[idx] if has_manoeuvre(kind) else None,
+        actions=columns[ACTION],
+        trajectory=trajectory,
+        manoeuvres=columns[MANOEUVRE].reshape(-1).astype(np.int64) if has_manoeuvre(kind) else None,
         stats=stats,
         info=infos[all_roots[0]],
         dropped=dropped,
