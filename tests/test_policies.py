@@ -597,6 +597,34 @@ def test_default_epochs_pass_at_most_the_sample_budget_and_resume_as_resolved(bc
     assert train(fresh)["epochs"] == 3
 
 
+def test_a_step_budget_takes_exactly_its_steps_and_decays_over_them(bc_run, tmp_path):
+    """--steps: as many epochs as the steps need, the last cut short; equal budgets on unequal data
+    take equal steps; the cosine rate falls every step, from --lr towards 0."""
+    import math
+
+    from hmer_data.train.bc import BCConfig, lr_at_step, train
+    from hmer_data.train.data import BCDataError
+
+    def cfg(out, **kw):
+        return BCConfig(dataset=bc_run, expert="place", out=out, batch_size=64, threads=1, progress=False, **kw)
+
+    whole = train(cfg(tmp_path / "whole", epochs=1))
+    per_epoch = whole["gradient_steps"]
+    assert per_epoch == math.ceil(whole["train_frames"] / 64)
+    s = train(cfg(tmp_path / "steps", steps=per_epoch + 3))
+    assert (s["epochs"], s["gradient_steps"]) == (2, per_epoch + 3)
+    assert len((tmp_path / "steps" / "metrics.csv").read_text().splitlines()) == 1 + 2
+    fewer = train(cfg(tmp_path / "fewer", steps=per_epoch + 3, max_trajectories=2))
+    assert fewer["train_frames"] < s["train_frames"] and fewer["gradient_steps"] == per_epoch + 3
+    c = cfg(tmp_path / "x", steps=10)
+    rates = [lr_at_step(c, i) for i in range(10)]
+    assert rates[0] == c.lr and all(a > b > 0 for a, b in zip(rates, rates[1:], strict=False))
+    with pytest.raises(BCDataError, match="instead of --epochs"):
+        cfg(tmp_path / "y", steps=10, epochs=2)
+    with pytest.raises(BCDataError, match="--steps must be positive"):
+        cfg(tmp_path / "z", steps=0)
+
+
 def test_streamed_images_equal_decoded_images(bc_run):
     from hmer_data.train.data import batches
 

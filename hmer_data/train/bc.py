@@ -82,6 +82,10 @@ class BCConfig:
     epochs: int | None = None
     """Default: 50, or as many as pass ``SAMPLE_BUDGET`` (10M) training samples where 50 would pass
     more (1,000 trajectories of nav: 11); the resolved number is saved in config.json."""
+    steps: int | None = None
+    """Instead of --epochs: exactly this many gradient steps (batches), in as many epochs as they
+    need, the last one cut short, with the cosine decay spread over the steps (each batch its own
+    rate). For comparisons at equal compute, such as BC on 1,000 trajectories against 10,000."""
     lr: float = 1e-3
     lr_schedule: Literal["constant", "cosine"] = "cosine"
     """``cosine`` decays the learning rate from --lr to 0 over --epochs (set at each epoch's start),
@@ -145,6 +149,12 @@ class BCConfig:
     """Continue the run in --out from its last finished epoch (the same settings; --epochs may grow)."""
     progress: bool = True
 
+    def _check_budget(self) -> None:
+        if (self.epochs is not None and self.epochs <= 0) or self.batch_size <= 0 or self.lr <= 0:
+            raise BCDataError("--epochs, --batch-size and --lr must be positive")
+        if self.steps is not None and (self.steps <= 0 or (self.epochs is not None and not self.resume)):
+            raise BCDataError("--steps must be positive, and given instead of --epochs (they are resolved from it)")
+
     def __post_init__(self) -> None:
         if isinstance(self.dataset, (str, Path)):
             self.dataset = (Path(self.dataset),)
@@ -153,8 +163,7 @@ class BCConfig:
             raise BCDataError("--dataset: give one or more run or dataset folders")
         if self.expert not in POLICY_KINDS:
             raise BCDataError(f"--expert must be one of {', '.join(POLICY_KINDS)}, got {self.expert!r}")
-        if (self.epochs is not None and self.epochs <= 0) or self.batch_size <= 0 or self.lr <= 0:
-            raise BCDataError("--epochs, --batch-size and --lr must be positive")
+        self._check_budget()
         if not 0.0 <= self.val_fraction < 1.0:
             raise BCDataError("--val-fraction must be in [0, 1)")
         if self.change_weight is None:
@@ -370,6 +379,38 @@ def lr_at(cfg: BCConfig, epoch: int) -> float:
     return cfg.lr
 
 
+def lr_at_step(cfg: BCConfig, step: int) -> float:
+    """With --steps: the learning rate of gradient step ``step`` (0-based) under ``cfg.lr_schedule``."""
+    if cfg.lr_schedule == "cosine":
+        return cfg.lr * 0.5 * (1.0 + math.cos(math.pi * step / cfg.steps))
+    return cfg.lr
+
+
+def _train_epoch(cfg: BCConfig, policy: ExpertPolicy, opt, batch_iter, device, step: int, total_steps: int, bar, weights, manoeuvre_w):
+    """One epoch's gradient steps (fewer where ``total_steps`` ends it); returns the summed NLL and squared error, the samples and the steps so far."""
+    policy.train()
+    tot_nll = tot_se = 0.0
+    n = 0
+    for b in batch_iter:
+        if step >= total_steps:
+            break
+        if cfg.steps is not None:
+            for g in opt.param_groups:
+                g["lr"] = lr_at_step(cfg, step)
+        b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
+        loss, mse = bc_loss(policy, b, weights, manoeuvre_w, cfg.change_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        m = len(b[ACTION])
+        tot_nll += float(loss.detach()) * m
+        tot_se += float(mse) * m
+        n += m
+        bar.update(1)
+    return tot_nll, tot_se, n, step
+
+
 def _save_state(out: Path, state: dict[str, Any]) -> None:
     tmp = out / (RESUME_FILE + ".tmp")
     torch.save(state, tmp)
@@ -383,7 +424,9 @@ def _training_data(cfg: BCConfig) -> tuple[BCData, np.ndarray, np.ndarray]:
     data, train_idx = with_other_previous(data, train_idx, cfg.other_previous_share, cfg.seed)
     data, train_idx = with_other_speed(data, train_idx, cfg.speed_share, cfg.seed)
     data, train_idx = with_other_gap(data, train_idx, cfg.gap_share, cfg.seed)
-    if cfg.epochs is None:
+    if cfg.steps is not None:
+        cfg.epochs = math.ceil(cfg.steps / math.ceil(len(train_idx) / cfg.batch_size))
+    elif cfg.epochs is None:
         cfg.epochs = default_epochs(len(train_idx))
     return data, train_idx, val_idx
 
@@ -461,8 +504,10 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
             )
         rows, best, first = list(state["rows"]), float(state["best"]), int(state["epoch"]) + 1
     steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
-    bar = progress(cfg.epochs * steps_per_epoch, desc=f"bc {cfg.expert}", unit="batch", disable=not cfg.progress)
-    bar.update((first - 1) * steps_per_epoch)
+    total_steps = cfg.steps if cfg.steps is not None else cfg.epochs * steps_per_epoch
+    step = (first - 1) * steps_per_epoch  # gradient steps taken; epochs before the last are whole
+    bar = progress(total_steps, desc=f"bc {cfg.expert}", unit="batch", disable=not cfg.progress)
+    bar.update(step)
     t0 = time.perf_counter() - sum(r["epoch_s"] for r in rows)
     metrics_csv = out / "metrics.csv"
     if rows:  # a resumed run: its epochs so far, whole
@@ -472,21 +517,10 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     for epoch in range(first, cfg.epochs + 1):
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, epoch)
-        policy.train()
         te = time.perf_counter()
-        tot_nll = tot_se = 0.0
-        n = 0
-        for b in batches(data, train_idx, cfg.batch_size, rng):
-            b = {k: v.to(device, non_blocking=True) for k, v in b.items()}
-            loss, mse = bc_loss(policy, b, weights, manoeuvre_w, cfg.change_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            m = len(b[ACTION])
-            tot_nll += float(loss.detach()) * m
-            tot_se += float(mse) * m
-            n += m
-            bar.update(1)
+        tot_nll, tot_se, n, step = _train_epoch(
+            cfg, policy, opt, batches(data, train_idx, cfg.batch_size, rng), device, step, total_steps, bar, weights, manoeuvre_w
+        )
         row: dict[str, Any] = {
             "epoch": epoch,
             "train_nll": tot_nll / n,
@@ -525,6 +559,7 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     summary = {
         "expert": cfg.expert,
         "epochs": cfg.epochs,
+        "gradient_steps": step,
         "train_s": round(time.perf_counter() - t0, 1),
         "seconds_per_epoch": round((time.perf_counter() - t0) / cfg.epochs, 2),
         **data_info,
