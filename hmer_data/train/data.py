@@ -236,10 +236,10 @@ def load_bc_data(
         raise BCDataError("no dataset given")
     include_recovery = (kind == FLAT) if include_recovery is None else include_recovery
     keys = list(INPUTS[kind])
-    labels = [ACTION, MANOEUVRE] if has_manoeuvre(kind) else [ACTION]
     all_roots: list[Path] = []
     plans: list[tuple[list[tuple[Path, dict[str, Any]]], np.ndarray]] = []  # per source: (file, features), kept rows
     trajectories: list[np.ndarray] = []
+    manoeuvres: list[np.ndarray] = []  # the kept frames' manoeuvre labels, read with the tags
     dropped: dict[str, int] = {}
     infos: dict[Path, dict[str, Any]] = {}  # each dataset's meta/info.json, read (and checked) once
     offset = 0
@@ -268,9 +268,11 @@ def load_bc_data(
             _count(dropped, "recovery", keep & ~m)
             keep &= m
         if has_manoeuvre(kind):
-            m = _vectors(table[MANOEUVRE], 1).reshape(-1) >= 0  # NO_MANOEUVRE: a frame no expert decided (the planner's recovery)
+            manoeuvre = _vectors(table[MANOEUVRE], 1).reshape(-1).astype(np.int64)
+            m = manoeuvre >= 0  # NO_MANOEUVRE: a frame no expert decided (the planner's recovery)
             _count(dropped, "no_manoeuvre", keep & ~m)
             keep &= m
+            manoeuvres.append(manoeuvre[keep])
         # Renumber this source's trajectories after the previous sources' (0, 1, ... in order).
         _, dense = np.unique(trajectory, return_inverse=True)
         trajectories.append(dense.astype(np.int64)[keep] + offset)
@@ -285,13 +287,13 @@ def load_bc_data(
     if n == 0:
         raise BCDataError(f"{root}: no frames left to learn from (dropped: {dropped})")
 
-    dims = {**{k: INPUTS[kind][k][0] for k in keys if k != OBS_IMAGE_FRONT}, ACTION: len(ACTION_NAMES), MANOEUVRE: 1}
-    columns = {k: np.empty(n, object) if k == OBS_IMAGE_FRONT else np.empty((n, dims[k]), np.float32) for k in [*keys, *labels]}
+    dims = {**{k: INPUTS[kind][k][0] for k in keys if k != OBS_IMAGE_FRONT}, ACTION: len(ACTION_NAMES)}
+    columns = {k: np.empty(n, object) if k == OBS_IMAGE_FRONT else np.empty((n, dims[k]), np.float32) for k in [*keys, ACTION]}
     at = 0
     for files, keep in plans:
         start = 0
         for f, feats in files:
-            table = read_record_table([f], [*keys, *labels], feats)
+            table = read_record_table([f], [*keys, ACTION], feats)
             rows = keep[start : start + table.num_rows]
             start += table.num_rows
             m = int(rows.sum())
@@ -312,7 +314,7 @@ def load_bc_data(
         inputs=inputs,
         actions=columns[ACTION],
         trajectory=trajectory,
-        manoeuvres=columns[MANOEUVRE].reshape(-1).astype(np.int64) if has_manoeuvre(kind) else None,
+        manoeuvres=np.concatenate(manoeuvres) if has_manoeuvre(kind) else None,
         stats=stats,
         info=infos[all_roots[0]],
         dropped=dropped,
