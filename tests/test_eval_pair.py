@@ -50,3 +50,43 @@ def test_a_file_that_is_not_an_evaluation_is_refused_by_name(tmp_path, content):
     bad.write_text(content)
     out = subprocess.run([sys.executable, "-m", "hmer_data.eval.pair", str(bad), str(bad)], capture_output=True, text=True)
     assert out.returncode == 2 and str(bad) in out.stderr and "Traceback" not in out.stderr
+
+
+def _write_subtasks(folder, by_method):
+    folder.mkdir()
+    results = {m: [{"task": t, "seed": s, "success": ok, "steps": 10} for (t, s), ok in eps.items()] for m, eps in by_method.items()}
+    (folder / "subtasks.json").write_text(json.dumps({"split": "evaluation", "results": results}))
+    return folder
+
+
+def test_sub_task_episodes_pair_by_task_and_seed_with_a_line_per_task(tmp_path):
+    # The same seed in two sub-tasks is two scenarios: pairing by seed alone would merge them.
+    a = _write_subtasks(tmp_path / "a", {"bc": {("nav", 1): True, ("transport", 1): False, ("nav", 2): True}})
+    b = _write_subtasks(tmp_path / "b", {"bc": {("nav", 1): True, ("transport", 1): True, ("nav", 2): False}})
+    r = pair(successes(a), successes(b / "subtasks.json"))
+    assert (r["scenarios"], r["only_a"], r["only_b"]) == (3, 1, 1)
+    out = subprocess.run([sys.executable, "-m", "hmer_data.eval.pair", str(a), str(b)], capture_output=True, text=True)
+    lines = out.stdout.splitlines()
+    assert out.returncode == 0 and len(lines) == 3, out.stderr
+    assert lines[0].startswith("nav: 2 scenarios in both") and "only A 1, only B 0" in lines[0]
+    assert lines[1].startswith("transport: 1 scenarios in both") and "only A 0, only B 1" in lines[1]
+    assert lines[2].startswith("all sub-tasks: 3 scenarios in both")
+
+
+def test_a_sub_task_file_with_several_methods_needs_one_named(tmp_path):
+    both = {"bc": {("place", 1): True}, "demonstrator": {("place", 1): False}}
+    a = _write_subtasks(tmp_path / "a", both)
+    with pytest.raises(ValueError, match="--method"):
+        successes(a)
+    assert successes(a, "demonstrator") == {("place", 1): False}
+    with pytest.raises(ValueError, match="no method 'hbc'"):
+        successes(a, "hbc")
+    out = subprocess.run([sys.executable, "-m", "hmer_data.eval.pair", str(a), str(a), "--method", "bc"], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.startswith("1 scenarios in both: A 1 successes, B 1")
+    _write(tmp_path / "full.jsonl", {1: True})
+    mixed = subprocess.run(
+        [sys.executable, "-m", "hmer_data.eval.pair", str(a), str(tmp_path / "full.jsonl"), "--method", "bc"],
+        capture_output=True,
+        text=True,
+    )
+    assert mixed.returncode == 2 and "sub-task evaluation" in mixed.stderr

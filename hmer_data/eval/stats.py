@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 
 Z95 = 1.959963984540054
 
@@ -42,8 +42,8 @@ def mcnemar_exact(a_only: int, b_only: int) -> float:
     return min(1.0, 2 * tail)
 
 
-def paired_successes(a: Mapping[int, bool], b: Mapping[int, bool]) -> dict[str, float | int]:
-    """Success of two methods paired over the scenarios (seeds) both ran, with the exact McNemar p."""
+def paired_successes(a: Mapping[Hashable, bool], b: Mapping[Hashable, bool]) -> dict[str, float | int]:
+    """Success of two methods paired over the scenarios both ran (seeds, or (sub-task, seed)), with the exact McNemar p."""
     common = sorted(set(a) & set(b))
     only_first = sum(a[s] and not b[s] for s in common)
     only_second = sum(b[s] and not a[s] for s in common)
