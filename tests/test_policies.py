@@ -780,3 +780,40 @@ def test_a_checkpoint_of_another_record_contract_is_refused_by_name(tmp_path):
     ExpertPolicy(old).save(tmp_path / "old" / "nav" / "deployed", {})
     with pytest.raises(ValueError, match=r"nav/deployed was trained on another record contract"):
         load_policy(tmp_path / "old", "nav")
+
+
+def test_bc_interrupted_within_an_epoch_resumes_from_its_save_as_if_never_stopped(bc_run, tmp_path, monkeypatch):
+    from safetensors.torch import load_file
+
+    import hmer_data.train.bc as bc
+
+    def cfg(out, **kw):
+        return bc.BCConfig(dataset=bc_run, expert="place", out=out, steps=11, batch_size=64, threads=1, progress=False, **kw)
+
+    whole = bc.train(cfg(tmp_path / "whole"))
+    per_epoch = whole["gradient_steps"] // (whole["epochs"] - 1) if whole["epochs"] > 1 else 11
+    assert whole["epochs"] >= 2 and per_epoch > 2  # saves land inside the epochs, not only at their ends
+
+    real_save, saves = bc._save_state, []
+
+    def save_then_stop(out, state):  # a save within the second epoch, then the process "dies"
+        real_save(out, state)
+        saves.append(state["partial"] and state["partial"]["steps"])
+        if state["partial"] and state["epoch"] == 1 and state["partial"]["steps"] == 2:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(bc, "_save_state", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        bc.train(cfg(tmp_path / "parts", save_minutes=1e-9))  # a save after every step
+    monkeypatch.undo()
+    assert saves[-1] == 2 and torch.load(tmp_path / "parts" / "resume.pt", weights_only=False)["partial"]["steps"] == 2
+    again = bc.train(cfg(tmp_path / "parts", resume=True, save_minutes=0))
+    assert again["gradient_steps"] == whole["gradient_steps"] == 11
+    for d in ("last", "best"):
+        a, b = load_file(tmp_path / "whole" / d / "model.safetensors"), load_file(tmp_path / "parts" / d / "model.safetensors")
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    rows = [(tmp_path / r / "metrics.csv").read_text().splitlines() for r in ("whole", "parts")]
+    # every epoch's training loss, the interrupted one included, is the uninterrupted run's
+    assert [r.split(",")[1:3] for r in rows[0]] == [r.split(",")[1:3] for r in rows[1]]
+    with pytest.raises(bc.BCDataError, match="save-minutes"):
+        cfg(tmp_path / "x", save_minutes=-1)

@@ -21,8 +21,9 @@ Navigation expert drives v and omega; the lift and clamp hold).
 Writes to ``OUT``: ``best/`` (lowest ``val_score``) and ``last/`` checkpoints, ``deployed/`` (a
 copy of the one ``--deploy`` names, last by default: what ``--checkpoints`` loaders use),
 ``metrics.csv`` (one row per epoch), ``curves.png``, ``config.json`` (the resolved config, the data
-and provenance) and ``summary.json``; after every epoch ``resume.pt`` (weights, optimiser, random
-state, the rows so far), from which ``--resume`` continues exactly as an uninterrupted run would.
+and provenance) and ``summary.json``; after every epoch, and every ``--save-minutes`` within one,
+``resume.pt`` (weights, optimiser, random state, the rows so far, the place in the epoch), from
+which ``--resume`` continues exactly as an uninterrupted run would.
 """
 
 from __future__ import annotations
@@ -146,7 +147,10 @@ class BCConfig:
     """auto (cuda if available), cpu or cuda."""
     force: bool = False
     resume: bool = False
-    """Continue the run in --out from its last finished epoch (the same settings; --epochs may grow)."""
+    """Continue the run in --out from its last save (the same settings; --epochs may grow)."""
+    save_minutes: float = 10.0
+    """Minutes between saves of the state within an epoch (``resume.pt``), so that an interrupted
+    epoch goes on from its last save rather than its start; 0 saves at epoch ends only."""
     progress: bool = True
 
     def _check_budget(self) -> None:
@@ -154,6 +158,8 @@ class BCConfig:
             raise BCDataError("--epochs, --batch-size and --lr must be positive")
         if self.steps is not None and (self.steps <= 0 or (self.epochs is not None and not self.resume)):
             raise BCDataError("--steps must be positive, and given instead of --epochs (they are resolved from it)")
+        if self.save_minutes < 0:
+            raise BCDataError("--save-minutes must be >= 0")
 
     def __post_init__(self) -> None:
         if isinstance(self.dataset, (str, Path)):
@@ -349,7 +355,7 @@ def plot_curves(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 # Settings a resumed run may change: they do not alter what it computes.
 PREDATES = {"speed_share": 0.0, "gap_share": 0.0}
 """What a run saved before an option existed ran with (``provenance.changed_settings``)."""
-RESUMABLE_CHANGES = ("epochs", "resume", "force", "progress", "threads", "device", "image_cache_gb", "deploy")
+RESUMABLE_CHANGES = ("epochs", "resume", "force", "progress", "threads", "device", "image_cache_gb", "deploy", "save_minutes")
 RESUME_FILE = "resume.pt"
 
 
@@ -386,11 +392,17 @@ def lr_at_step(cfg: BCConfig, step: int) -> float:
     return cfg.lr
 
 
-def _train_epoch(cfg: BCConfig, policy: ExpertPolicy, opt, batch_iter, device, step: int, total_steps: int, bar, weights, manoeuvre_w):
-    """One epoch's gradient steps (fewer where ``total_steps`` ends it); returns the summed NLL and squared error, the samples and the steps so far."""
+def _train_epoch(
+    cfg: BCConfig, policy: ExpertPolicy, opt, batch_iter, device, step: int, total_steps: int, bar, weights, manoeuvre_w, sums, save
+):
+    """One epoch's gradient steps (fewer where ``total_steps`` ends it); returns the sums and the steps so far.
+
+    ``sums`` are the summed NLL and squared error and the samples so far (zeros, or those of a save
+    within the epoch); ``save(step, sums)`` is called every ``cfg.save_minutes``.
+    """
     policy.train()
-    tot_nll = tot_se = 0.0
-    n = 0
+    tot_nll, tot_se, n = sums
+    last_save = time.monotonic()
     for b in batch_iter:
         if step >= total_steps:
             break
@@ -408,6 +420,9 @@ def _train_epoch(cfg: BCConfig, policy: ExpertPolicy, opt, batch_iter, device, s
         tot_se += float(mse) * m
         n += m
         bar.update(1)
+        if cfg.save_minutes > 0 and time.monotonic() - last_save >= 60 * cfg.save_minutes and step < total_steps:
+            save(step, (tot_nll, tot_se, n))
+            last_save = time.monotonic()
     return tot_nll, tot_se, n, step
 
 
@@ -503,12 +518,27 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
                 f"({state.get('frames')} train/val frames then, {(len(train_idx), len(val_idx))} now)"
             )
         rows, best, first = list(state["rows"]), float(state["best"]), int(state["epoch"]) + 1
+    partial = state.get("partial") if state is not None else None  # an epoch saved part way
     steps_per_epoch = math.ceil(len(train_idx) / cfg.batch_size)
     total_steps = cfg.steps if cfg.steps is not None else cfg.epochs * steps_per_epoch
     step = (first - 1) * steps_per_epoch  # gradient steps taken; epochs before the last are whole
     bar = progress(total_steps, desc=f"bc {cfg.expert}", unit="batch", disable=not cfg.progress)
-    bar.update(step)
-    t0 = time.perf_counter() - sum(r["epoch_s"] for r in rows)
+    bar.update(step + (partial["steps"] if partial else 0))
+    t0 = time.perf_counter() - sum(r["epoch_s"] for r in rows) - (partial["epoch_s"] if partial else 0.0)
+
+    def state_now(epoch_done: int, partial_now: dict[str, Any] | None) -> dict[str, Any]:
+        return {
+            "epoch": epoch_done,
+            "policy": policy.state_dict(),
+            "optimizer": opt.state_dict(),
+            "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "rows": rows,
+            "best": best,
+            "frames": (len(train_idx), len(val_idx)),
+            "partial": partial_now,
+        }
+
     metrics_csv = out / "metrics.csv"
     if rows:  # a resumed run: its epochs so far, whole
         write_csv(metrics_csv, rows)
@@ -517,10 +547,21 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
     for epoch in range(first, cfg.epochs + 1):
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, epoch)
-        te = time.perf_counter()
-        tot_nll, tot_se, n, step = _train_epoch(
-            cfg, policy, opt, batches(data, train_idx, cfg.batch_size, rng), device, step, total_steps, bar, weights, manoeuvre_w
-        )
+        # The order of an epoch is drawn from the generator's state at its start: a save within the
+        # epoch keeps that state, so a resumed epoch draws the same order and skips what it trained.
+        epoch_start_rng = partial["epoch_rng"] if partial else rng.bit_generator.state
+        rng.bit_generator.state = epoch_start_rng
+        done, sums, before_s = (partial["steps"], partial["sums"], partial["epoch_s"]) if partial else (0, (0.0, 0.0, 0), 0.0)
+        te = time.perf_counter() - before_s
+        step += done
+
+        def save(at: int, sums_now, epoch=epoch, start=step - done, te=te, epoch_rng=epoch_start_rng) -> None:
+            part = {"epoch_rng": epoch_rng, "steps": at - start, "sums": sums_now, "epoch_s": time.perf_counter() - te}
+            _save_state(out, state_now(epoch - 1, part))
+
+        it = batches(data, train_idx, cfg.batch_size, rng, skip=done)
+        tot_nll, tot_se, n, step = _train_epoch(cfg, policy, opt, it, device, step, total_steps, bar, weights, manoeuvre_w, sums, save)
+        partial = None
         row: dict[str, Any] = {
             "epoch": epoch,
             "train_nll": tot_nll / n,
@@ -536,19 +577,7 @@ def train(cfg: BCConfig, extra_provenance: dict[str, Any] | None = None) -> dict
         if score < best:
             best = score
             policy.save(out / "best", prov | {"epoch": epoch, "metrics": row})
-        _save_state(
-            out,
-            {
-                "epoch": epoch,
-                "policy": policy.state_dict(),
-                "optimizer": opt.state_dict(),
-                "rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(),
-                "rows": rows,
-                "best": best,
-                "frames": (len(train_idx), len(val_idx)),
-            },
-        )
+        _save_state(out, state_now(epoch, None))
         bar.set_postfix(nll=f"{row['train_nll']:.2f}", val_mse=f"{row.get('val_mse', float('nan')):.4f}")
     bar.close()
     policy.save(out / "last", prov | {"epoch": cfg.epochs, "metrics": rows[-1]})

@@ -342,11 +342,15 @@ def _count(dropped: dict[str, int], reason: str, mask: np.ndarray) -> None:
 
 
 def batches(
-    data: BCData, indices: np.ndarray, batch_size: int, rng: np.random.Generator | None, prefetch: int = 3
+    data: BCData, indices: np.ndarray, batch_size: int, rng: np.random.Generator | None, prefetch: int = 3, skip: int = 0
 ) -> Iterator[dict[str, torch.Tensor]]:
-    """Mini-batches over ``indices`` (shuffled when ``rng`` is given), assembled in a background thread."""
+    """Mini-batches over ``indices`` (shuffled when ``rng`` is given), assembled in a background thread.
+
+    ``skip`` leaves out the first batches of the order without assembling them: an epoch resumed
+    part way draws the same order and goes on where it stopped.
+    """
     order = rng.permutation(indices) if rng is not None else np.asarray(indices)
-    chunks = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+    chunks = [order[i : i + batch_size] for i in range(skip * batch_size, len(order), batch_size)]
 
     def make(ix: np.ndarray) -> dict[str, torch.Tensor]:
         ix = np.sort(ix)  # sequential reads of the big arrays; the batch's order does not matter
