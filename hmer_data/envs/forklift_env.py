@@ -14,8 +14,9 @@ from gymnasium import spaces
 
 from hmer_data.envs import layout as L
 from hmer_data.envs.obstacles import ObstacleSet, ObstacleSpec, sample_obstacles
+from hmer_data.envs.perturb import Perturbation, Perturber
 from hmer_data.envs.physics import ForkliftPhysics
-from hmer_data.envs.scene import YAW_INERTIA
+from hmer_data.envs.scene import MAX_OBSTACLES, YAW_INERTIA
 from hmer_data.envs.sensors import FrontCamera, Lidar
 from hmer_data.envs.task import RewardConfig, Targets, Task, Tolerances, Tracker
 from hmer_data.keys import (
@@ -97,6 +98,8 @@ class EnvConfig:
     randomization: DomainRandomization = field(default_factory=DomainRandomization)
     tolerances: Tolerances = field(default_factory=Tolerances)
     rewards: RewardConfig = field(default_factory=RewardConfig)
+    perturb: Perturbation = field(default_factory=Perturbation)
+    """Conditions beyond training (``envs.perturb``); none by default."""
 
     def __post_init__(self) -> None:
         if not (1000.0 / self.control_hz).is_integer() or self.control_hz <= 0:
@@ -213,7 +216,8 @@ class ForkliftWarehouseEnv(gym.Env):
         self.cfg = cfg
         self.layout = L.V0_LAYOUT
         self.render_mode = render_mode
-        self.physics = ForkliftPhysics(self.layout)
+        self.physics = ForkliftPhysics(self.layout, max_obstacles=MAX_OBSTACLES + cfg.perturb.extra_obstacles)
+        self.perturber = Perturber(cfg.perturb, 1.0 / cfg.control_hz) if cfg.perturb.active else None
         self.lidar = Lidar(self.physics, cfg.lidar_max_range, cfg.lidar_noise_std, cfg.lidar_dropout)
         self.camera = FrontCamera(self.physics)
         self._view: FrontCamera | None = None
@@ -287,7 +291,7 @@ class ForkliftWarehouseEnv(gym.Env):
         else:  # place: near the slot approach pose, load on the forks
             sx, sy, syaw = lay.slot_approach(bay)
             start = (sx + u(-0.15, 0.15), sy + u(-0.3, 0.3), syaw + math.radians(u(-5.0, 5.0)))
-        return Scenario(
+        sc = Scenario(
             task=task,
             cargo_kg=float(u(*dr.cargo_kg)),
             floor_friction=float(u(*dr.floor_friction)),
@@ -296,6 +300,20 @@ class ForkliftWarehouseEnv(gym.Env):
             bay=bay,
             obstacles=sample_obstacles(rng, lay, dr.obstacles),
         )
+        return sc if self.perturber is None else self._perturbed(sc)
+
+    def _perturbed(self, sc: Scenario) -> Scenario:
+        """The scenario beyond the randomisation's ranges, drawn after (and apart from) the v0 draw."""
+        pt, p = self.perturber, self.cfg.perturb
+        assert pt is not None
+        sc.cargo_kg, sc.floor_friction, sc.cargo_pose = pt.scenario_values(
+            sc.cargo_kg, sc.floor_friction, sc.cargo_pose, self.layout.pick_zone_center
+        )
+        if p.extra_obstacles:
+            sc.obstacles = sc.obstacles + sample_obstacles(pt.rng, self.layout, (p.extra_obstacles, p.extra_obstacles))
+        if p.obstacle_speed != 1.0:
+            sc.obstacles = [replace(o, speed=o.speed * p.obstacle_speed) for o in sc.obstacles]
+        return sc
 
     # Aisle points for navigation sub-task resets; a start that touches anything is drawn again.
     _NAV_STARTS = ((-6.0, -5.0), (-2.0, -5.5), (1.5, -7.0), (-6.5, 4.5), (-1.0, 4.8), (6.5, 4.5), (7.0, -1.5), (-6.8, -1.8), (0.0, -2.0))
@@ -345,6 +363,8 @@ class ForkliftWarehouseEnv(gym.Env):
         task = options.get("task", "full")
         if task not in SUBTASKS:
             raise ValueError(f"options['task'] must be one of {SUBTASKS}, got {task!r}")
+        if self.perturber is not None:
+            self.perturber.reset(seed if seed is not None else int(self.np_random.integers(2**62)))
         for _ in range(50):  # a draw whose start touches anything is drawn again
             self.scenario = self._sample_scenario(task)
             self._apply_scenario(self.scenario)
@@ -386,15 +406,16 @@ class ForkliftWarehouseEnv(gym.Env):
         if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {action}")
         cfg, ph, task = self.cfg, self.physics, self.task
+        cmd = a if self.perturber is None else self.perturber.delayed(a)  # what the actuators act on
 
         # Clamp latch with hysteresis; it engages only on a seated load.
-        if a[3] > cfg.clamp_on and not ph.clamp_engaged():
+        if cmd[3] > cfg.clamp_on and not ph.clamp_engaged():
             if task.predicates().load_seated:
                 ph.engage_clamp()
-        elif a[3] < cfg.clamp_off and ph.clamp_engaged():
+        elif cmd[3] < cfg.clamp_off and ph.clamp_engaged():
             ph.release_clamp()
 
-        ph.set_controls(a[0] * cfg.v_max, a[1] * cfg.omega_max, a[2] * cfg.h_dot_max)
+        ph.set_controls(cmd[0] * cfg.v_max, cmd[1] * cfg.omega_max, cmd[2] * cfg.h_dot_max)
         # Obstacles take their positions for this control step first, so the physics, the scan
         # and the collision check all see the same ones.
         self.obstacles.advance(1.0 / cfg.control_hz, task.footprint_gap)
@@ -443,16 +464,22 @@ class ForkliftWarehouseEnv(gym.Env):
         if holding:
             pose_err[:6] = task.pose_error() + rng.normal(0.0, 1.0, 6) * self._pose_noise
             pose_err[6] = 1.0
+        pt = self.perturber
+        scan = self.lidar.scan(ph.base_pose()[2], stage == Stage.CARRYING, rng)
+        # The localised pose: the true one, unless a perturbation adds noise or drift to it; the goal
+        # vector is computed from it, as the vehicle can know its goal only through its localisation.
+        self._localised = ph.base_pose() if pt is None else pt.localise(ph.base_pose())
         obs = {
-            OBS_LIDAR: self.lidar.scan(ph.base_pose()[2], stage == Stage.CARRYING, rng),
+            OBS_LIDAR: scan if pt is None else pt.lidar(scan, self.cfg.lidar_max_range),
             OBS_STATE: state,
-            OBS_GOAL: task.goal_vector(task.goal_name_for(stage)),
-            OBS_POSE_ERROR: pose_err,
+            OBS_GOAL: task.goal_vector(task.goal_name_for(stage), self._localised if pt is not None else None),
+            OBS_POSE_ERROR: pose_err if pt is None else pt.pose_error(pose_err),
         }
         self._image_rendered = False
         if self.cfg.camera:
             if self._camera_requested:
-                obs[OBS_IMAGE_FRONT] = self.camera.render()
+                img = self.camera.render()
+                obs[OBS_IMAGE_FRONT] = img if pt is None else pt.image(img)
                 self._image_rendered = True
             else:
                 obs[OBS_IMAGE_FRONT] = np.zeros(IMAGE_SHAPE, dtype=np.uint8)
@@ -482,6 +509,7 @@ class ForkliftWarehouseEnv(gym.Env):
                 "base_pose": np.array(ph.base_pose()),
                 "cargo_pose": np.concatenate([pos, ph.pallet_quat()]),
             }
+            info["localisation"] = {"base_pose": np.array(self._localised)}
         if release is not None:
             info["placement_error_cm"], info["placement_error_deg"] = release
         return info
@@ -505,6 +533,8 @@ class ForkliftWarehouseEnv(gym.Env):
             "done": self._done,
             "camera_requested": self._camera_requested,
             "rng": copy.deepcopy(self.np_random.bit_generator.state),
+            "perturber": None if self.perturber is None else copy.deepcopy(self.perturber.get_state()),
+            "localised": self._localised,
             "observation": {k: v.copy() for k, v in obs.items()},
             "info": copy.deepcopy(info),
         }
@@ -525,6 +555,11 @@ class ForkliftWarehouseEnv(gym.Env):
         self._done = bool(state["done"])
         self._camera_requested = bool(state["camera_requested"])
         self.np_random.bit_generator.state = copy.deepcopy(state["rng"])
+        if (state.get("perturber") is None) != (self.perturber is None):
+            raise ValueError("a handover state restores only into an env under the same perturbation (or none)")
+        if self.perturber is not None:
+            self.perturber.set_state(copy.deepcopy(state["perturber"]))
+        self._localised = tuple(state.get("localised") or self.physics.base_pose())
         obs = {k: v.copy() for k, v in state["observation"].items()}
         info = copy.deepcopy(state["info"])
         self._last = (obs, info)

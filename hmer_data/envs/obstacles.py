@@ -12,7 +12,6 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from hmer_data.envs import scene
 from hmer_data.envs.layout import WarehouseLayout
 from hmer_data.envs.physics import ForkliftPhysics
 
@@ -74,7 +73,7 @@ class ObstacleSet:
             for ln, sp in zip(lanes, specs, strict=True)
         ]
         self._radii_list = [s.radius for s in specs]
-        for i in range(scene.MAX_OBSTACLES):
+        for i in range(len(self.ph.mocap_obstacles)):
             g = self.ph.geom_obstacles[i]
             if i < len(specs):
                 s = specs[i]

@@ -21,9 +21,11 @@ GRAVITY = 9.81
 class ForkliftPhysics:
     """Owns ``MjModel``/``MjData`` and exposes the forklift, pallet and obstacles by name."""
 
-    def __init__(self, layout: L.WarehouseLayout = L.V0_LAYOUT, offscreen: tuple[int, int] = (640, 480)):
+    def __init__(
+        self, layout: L.WarehouseLayout = L.V0_LAYOUT, offscreen: tuple[int, int] = (640, 480), max_obstacles: int = scene.MAX_OBSTACLES
+    ):
         self.layout = layout
-        self.model = mujoco.MjModel.from_xml_string(scene.build_mjcf(layout, offscreen))
+        self.model = mujoco.MjModel.from_xml_string(scene.build_mjcf(layout, offscreen, max_obstacles))
         self.data = mujoco.MjData(self.model)
         m = self.model
         name = mujoco.mj_name2id
@@ -40,8 +42,8 @@ class ForkliftPhysics:
         self.eq_clamp = name(m, obj.mjOBJ_EQUALITY, "clamp")
         self.geom_floor = name(m, obj.mjOBJ_GEOM, "floor")
         self.geom_tines = np.array([name(m, obj.mjOBJ_GEOM, g) for g in ("tine_left", "tine_right")])
-        self.mocap_obstacles = np.array([m.body_mocapid[name(m, obj.mjOBJ_BODY, f"obstacle_{i}")] for i in range(scene.MAX_OBSTACLES)])
-        self.geom_obstacles = np.array([name(m, obj.mjOBJ_GEOM, f"obstacle_{i}") for i in range(scene.MAX_OBSTACLES)])
+        self.mocap_obstacles = np.array([m.body_mocapid[name(m, obj.mjOBJ_BODY, f"obstacle_{i}")] for i in range(max_obstacles)])
+        self.geom_obstacles = np.array([name(m, obj.mjOBJ_GEOM, f"obstacle_{i}") for i in range(max_obstacles)])
         # Geom classes for fast contact classification.
         self.is_pallet_geom = m.geom_bodyid == self.body_pallet
         self.is_vehicle_geom = np.isin(m.geom_bodyid, [self.body_forklift, self.body_carriage])

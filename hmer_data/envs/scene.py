@@ -136,9 +136,9 @@ def _pallet(pose: L.Pose2D) -> str:
     </body>"""
 
 
-def _obstacles() -> str:
+def _obstacles(n: int) -> str:
     out = []
-    for i in range(MAX_OBSTACLES):
+    for i in range(n):
         out.append(
             f'<body name="obstacle_{i}" mocap="true" pos="0 0 -10">'
             f'<geom name="obstacle_{i}" type="cylinder" size="0.3 0.85" pos="0 0 0.85" rgba="0.85 0.15 0.15 1" '
@@ -147,18 +147,19 @@ def _obstacles() -> str:
     return "\n    ".join(out)
 
 
-def build_mjcf(layout: L.WarehouseLayout = L.V0_LAYOUT, offscreen: tuple[int, int] = (640, 480)) -> str:
+def build_mjcf(layout: L.WarehouseLayout = L.V0_LAYOUT, offscreen: tuple[int, int] = (640, 480), max_obstacles: int = MAX_OBSTACLES) -> str:
     """The complete MJCF string.
 
     The forklift body sits at the world origin so that its planar joints read the world pose
-    directly; poses given here are placeholders that every reset overwrites.
+    directly; poses given here are placeholders that every reset overwrites. ``max_obstacles``
+    bodies wait for moving obstacles (more only where a perturbation adds obstacles).
     """
     e = layout.half_extent
     w, h = offscreen
     return f"""<mujoco model="hmer_forklift_warehouse_v0">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.001" integrator="implicitfast" cone="elliptic"/>
-  <size nuserdata="{2 * MAX_OBSTACLES}"/>
+  <size nuserdata="{2 * max_obstacles}"/>
   <visual>
     <global offwidth="{w}" offheight="{h}"/>
     <quality shadowsize="0" offsamples="0"/>
@@ -177,7 +178,7 @@ def build_mjcf(layout: L.WarehouseLayout = L.V0_LAYOUT, offscreen: tuple[int, in
     {_static_world(layout)}
     {_forklift((0.0, 0.0, 0.0))}
     {_pallet((layout.pick_zone_center[0], layout.pick_zone_center[1], 0.0))}
-    {_obstacles()}
+    {_obstacles(max_obstacles)}
   </worldbody>
   <equality>
     <weld name="clamp" body1="carriage" body2="pallet" active="false" solref="0.01 1"/>

@@ -239,10 +239,13 @@ class Task:
         assert self.targets is not None
         return getattr(self.targets, name)
 
-    def goal_vector(self, name: str) -> np.ndarray:
-        """The goal in the body frame: dx, dy, distance, bearing, sin and cos of the heading error."""
+    def goal_vector(self, name: str, pose: tuple[float, float, float] | None = None) -> np.ndarray:
+        """The goal in the body frame of ``pose`` (the true base pose by default).
+
+        dx, dy, distance, bearing, sin and cos of the heading error.
+        """
         gx, gy, gyaw = self.goal_pose(name)
-        pose = self.ph.base_pose()
+        pose = self.ph.base_pose() if pose is None else pose
         dx, dy = to_frame(pose, gx, gy)
         dyaw = wrap_angle(gyaw - pose[2])
         return np.array([dx, dy, math.hypot(dx, dy), math.atan2(dy, dx), math.sin(dyaw), math.cos(dyaw)], dtype=np.float32)

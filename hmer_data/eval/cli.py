@@ -21,6 +21,7 @@ from typing import Annotated, Literal
 import tyro
 
 from hmer_data.command_line import parse, run_command, sub_command
+from hmer_data.envs.perturb import Perturbation, parse_levels, perturbation
 from hmer_data.eval import evaluate, report
 from hmer_data.eval.methods import AVAILABLE, LEARNED
 from hmer_data.pool import check_backend
@@ -71,6 +72,16 @@ class EvalConfig:
     with `rerun FILE.rrd`). Runs every episode in this process (as --workers=1)."""
     rerun_episodes: int = 3
     """Episodes per method logged by --rerun (the first scenarios)."""
+    perturb: list[str] = field(default_factory=list)
+    """Conditions beyond training, as AXIS=LEVEL (levels 1 to 3; several axes combine), or `moderate` (every axis at
+    level 1): localisation-noise, localisation-drift, lidar-noise, lidar-dropout, camera-noise, camera-darkness,
+    camera-blur, pose-noise, floor-friction, load-mass, obstacles, obstacle-speed, pallet-offset, latency
+    (`hmer_data.envs.perturb.AXES` holds each level's settings). Applied in the env and its sensors, the same for every
+    method; the scenarios are the unperturbed ones, so results pair with an unperturbed evaluation seed by seed."""
+
+    def env_perturbation(self) -> Perturbation:
+        """The env's ``Perturbation`` of ``--perturb`` (none when it is empty)."""
+        return perturbation(parse_levels(self.perturb))
 
     def checkpoints_for(self, method: str) -> Path | None:
         return self.checkpoints_of.get(method, self.checkpoints)
@@ -115,6 +126,7 @@ class EvalConfig:
             raise ValueError("--rerun runs every episode in this process: it takes --backend local")
         if self.rerun_episodes <= 0:
             raise ValueError("--rerun-episodes must be positive")
+        self.env_perturbation()  # an unknown axis or level is refused before anything runs
 
 
 def run(cfg: EvalConfig) -> dict:
@@ -123,9 +135,17 @@ def run(cfg: EvalConfig) -> dict:
     refuse_nonempty(out, cfg.force)
     out.mkdir(parents=True, exist_ok=True)
     seeds = (evaluation_seeds if cfg.split == "evaluation" else tuning_seeds)(cfg.episodes, cfg.seed)
+    perturb = cfg.env_perturbation()
+    perturbed = {"levels": parse_levels(cfg.perturb), "settings": perturb.changed()}
+    env_kwargs = {"perturb": perturb} if perturb.active else {}
     (out / "config.json").write_text(
         json.dumps(
-            {"config": asdict(cfg) | {"out": str(cfg.out)}, "seeds": [seeds[0], seeds[-1]], "provenance": provenance()},
+            {
+                "config": asdict(cfg) | {"out": str(cfg.out)},
+                "seeds": [seeds[0], seeds[-1]],
+                "perturbation": perturbed,
+                "provenance": provenance(),
+            },
             indent=2,
             default=str,
         )
@@ -142,6 +162,7 @@ def run(cfg: EvalConfig) -> dict:
                 m,
                 seeds,
                 cfg.workers,
+                env_kwargs=env_kwargs,
                 progress=cfg.progress,
                 checkpoints=None if cfg.checkpoints_for(m) is None else str(cfg.checkpoints_for(m)),
                 runner=None if live is None else live.runner(m),
@@ -173,11 +194,16 @@ def run(cfg: EvalConfig) -> dict:
     doc = metrics[cfg.method[0]] if len(cfg.method) == 1 else {"methods": metrics, "paired": paired}
     if len(cfg.method) == 1:
         doc = {"method": cfg.method[0], **doc}
+    doc["perturbation"] = perturbed
     (out / "metrics.json").write_text(json.dumps(doc, indent=2))
-    (out / "table.md").write_text(report.table_markdown(metrics, paired))
+    table = report.table_markdown(metrics, paired)
+    if perturb.active:
+        levels = ", ".join(f"{a}={lv}" for a, lv in perturbed["levels"].items())
+        table = f"Perturbed ({levels}): {', '.join(f'{k} {v}' for k, v in perturbed['settings'].items())}\n\n{table}"
+    (out / "table.md").write_text(table)
     report.placement_cdf({m: [rel[0] for r in rs for rel in r.releases] for m, rs in results.items()}, out / "placement_cdf.png")
     logger.info("wrote %s", out)
-    print(report.table_markdown(metrics, paired))
+    print(table)
     return doc
 
 

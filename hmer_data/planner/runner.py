@@ -37,9 +37,13 @@ class EpisodeResult:
 
 
 def skill_obs(obs: dict[str, np.ndarray], info: dict[str, Any]) -> dict[str, np.ndarray]:
-    """The observation plus the vehicle's localised pose, which rule-based skills read."""
+    """The observation plus the vehicle's localised pose, which rule-based skills read.
+
+    The env's localisation is the true base pose unless a perturbation (``envs.perturb``) adds
+    noise or drift to it; an info without one (older recordings) gives the true pose.
+    """
     out = dict(obs)
-    out[LOCALISATION_POSE] = np.asarray(info["privileged"]["base_pose"])
+    out[LOCALISATION_POSE] = np.asarray((info.get("localisation") or info["privileged"])["base_pose"])
     return out
 
 
