@@ -130,6 +130,13 @@ COMMANDS: tuple[Command, ...] = (
         "hmer_data.eval.pair",
         "two evaluations of the same scenarios, paired (exact McNemar)",
     ),
+    Command(
+        "hmer-eval robustness",
+        "hmer_data.eval.robustness",
+        "RobustnessConfig",
+        "hmer_data.eval.robustness",
+        "methods across perturbation axes and levels, on the same scenarios",
+    ),
     Command("hmer-viz", "hmer_data.viz.cli", "VizConfig", "hmer_data.viz.cli", "replay a dataset episode in Rerun"),
     Command(
         "hmer-viz snapshot",
@@ -143,7 +150,7 @@ COMMANDS: tuple[Command, ...] = (
 BY_NAME = {c.name: c for c in COMMANDS}
 SUBCOMMANDS = {
     "hmer-collect": ("render", "env-state", "verify", "manifest", "push", "contract"),
-    "hmer-eval": ("subtasks", "pair"),
+    "hmer-eval": ("subtasks", "pair", "robustness"),
     "hmer-dagger": ("curve",),
     "hmer-finetune": ("compare",),
     "hmer-viz": ("snapshot",),
@@ -152,6 +159,7 @@ SUBCOMMANDS = {
 MODULE_COMMANDS = {
     "python -m hmer_data.eval.subtasks": "hmer-eval subtasks",
     "python -m hmer_data.eval.pair": "hmer-eval pair",
+    "python -m hmer_data.eval.robustness": "hmer-eval robustness",
     "python -m hmer_data.dagger.curve": "hmer-dagger curve",
     "python -m hmer_data.finetune.compare": "hmer-finetune compare",
     "python -m hmer_data.planner.contract": "hmer-collect contract",

@@ -181,3 +181,34 @@ def test_hmer_eval_runs_every_method_in_the_perturbed_world_and_records_it(tmp_p
     assert (tmp_path / "late" / "table.md").read_text().startswith("Perturbed (latency=3)")
     with pytest.raises(ValueError, match="unknown perturbation axis"):
         EvalConfig(perturb=["gravity=1"])
+
+
+def test_a_robustness_sweep_pairs_each_cell_with_v0_and_resumes_its_unfinished_cells(tmp_path):
+    import json
+
+    from hmer_data.eval.robustness import RobustnessConfig, sweep
+
+    def cfg(**kw):
+        kw = {"method": ["rule-based-fsm"], "axes": ["latency"], "levels": [3], "moderate": False, "episodes": 2, **kw}
+        return RobustnessConfig(split="tuning", workers=1, progress=False, out=tmp_path / "r", **kw)
+
+    s = sweep(cfg())
+    v0 = [json.loads(x) for x in (tmp_path / "r/cells/v0/episodes_rule-based-fsm.jsonl").read_text().splitlines()]
+    late = [json.loads(x) for x in (tmp_path / "r/cells/latency-3/episodes_rule-based-fsm.jsonl").read_text().splitlines()]
+    assert [e["seed"] for e in v0] == [e["seed"] for e in late]
+    cell = s["cells"]["latency=3"]["methods"]["rule-based-fsm"]
+    rate = lambda eps: sum(e["success"] for e in eps) / len(eps)  # noqa: E731
+    assert cell["success_rate"] == rate(late) and cell["drop_from_v0"] == pytest.approx(rate(v0) - rate(late))
+    assert s["axes"]["latency"]["mean_drop"]["rule-based-fsm"] == pytest.approx(cell["drop_from_v0"])
+    assert (tmp_path / "r/robustness.png").stat().st_size > 0 and "latency=3" in (tmp_path / "r/robustness.md").read_text()
+    with pytest.raises(FileExistsError):
+        sweep(cfg())  # a finished sweep is not overwritten unless asked
+    kept = (tmp_path / "r/cells/v0/metrics.json").stat().st_mtime_ns
+    (tmp_path / "r/cells/latency-3/metrics.json").unlink()  # as if interrupted inside that cell
+    again = sweep(cfg(resume=True))
+    assert (tmp_path / "r/cells/v0/metrics.json").stat().st_mtime_ns == kept and (tmp_path / "r/cells/latency-3/metrics.json").is_file()
+    assert again["cells"] == s["cells"]
+    with pytest.raises(ValueError, match="episodes"):
+        sweep(cfg(resume=True, episodes=3))  # its finished cells hold 2 scenarios each
+    with pytest.raises(ValueError, match="unknown axes"):
+        cfg(axes=["gravity"])

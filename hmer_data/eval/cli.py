@@ -3,6 +3,7 @@
     hmer-eval --method hbc --checkpoints BC_DIR --episodes 500 [--workers W] [--backend local|ray] --out DIR
     hmer-eval subtasks --checkpoints BC_DIR --episodes 50 --out DIR    # each expert alone on its sub-task resets
     hmer-eval pair A B                                                 # two evaluations of the same scenarios, paired
+    hmer-eval robustness --method hbc --checkpoints BC_DIR --out DIR   # methods across perturbation axes and levels
 
 Bad input gets a one-line error and exit status 2.
 """
@@ -35,8 +36,9 @@ logger = logging.getLogger("hmer-eval")
 class EvalConfig:
     """Evaluate methods on the same seeded evaluation scenarios (full task, v0 defaults).
 
-    Sub-commands: `hmer-eval subtasks` (each expert alone on its sub-task resets) and `hmer-eval pair`
-    (two evaluations of the same scenarios, paired); each takes --help.
+    Sub-commands: `hmer-eval subtasks` (each expert alone on its sub-task resets), `hmer-eval pair`
+    (two evaluations of the same scenarios, paired) and `hmer-eval robustness` (methods across
+    perturbation axes and levels); each takes --help.
     """
 
     method: Annotated[list[str], tyro.conf.arg(aliases=["-m"])] = field(default_factory=lambda: ["rule-based-fsm"])
@@ -208,7 +210,7 @@ def run(cfg: EvalConfig) -> dict:
 
 
 PROG = "hmer-eval"
-SUBCOMMANDS = {"subtasks": "hmer_data.eval.subtasks", "pair": "hmer_data.eval.pair"}
+SUBCOMMANDS = {"subtasks": "hmer_data.eval.subtasks", "pair": "hmer_data.eval.pair", "robustness": "hmer_data.eval.robustness"}
 """``hmer-eval NAME ...``: the module whose ``main`` serves each sub-command."""
 
 

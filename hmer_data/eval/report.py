@@ -77,7 +77,10 @@ def placement_cdf(errors_cm: dict[str, list[float]], path: Path) -> None:
     ax.set_ylim(0, 1.02)
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
+    if any(errors_cm.values()):
+        ax.legend(loc="lower right", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no set-down in the slot", ha="center", transform=ax.transAxes)
     ax.set_title("Placement accuracy (CDF)")
     fig.tight_layout()
     fig.savefig(path)
