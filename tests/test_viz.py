@@ -169,6 +169,7 @@ def test_eval_rerun_logs_the_live_episode(live_eval):
     ):
         assert prefix + p in paths, p
     assert not any(p.startswith("/world") for p in paths)  # everything under the episode's prefix
+    assert prefix + "/world/localisation" not in paths  # unperturbed, the localisation is where the forklift is
     for p in ("/world/forklift", "/world/lidar", "/plots/state/fork_height", "/plots/action/clamp"):
         assert frames[prefix + p] == set(range(steps)), p
     assert 0 < len(frames[prefix + "/camera/front"]) < steps  # rendered while picking only
@@ -204,3 +205,31 @@ def test_snapshot_draws_a_frame_of_the_recording(live_eval, tmp_path):
         assert im.format == "PNG" and im.width > 1000 and im.height > 600
     with pytest.raises(ValueError, match="no episode under"):
         snapshot(rrd, tmp_path / "x.png", prefix="nope/seed_0")
+
+
+def test_a_perturbed_live_episode_draws_where_the_forklift_is_believed_to_be(tmp_path):
+    import json
+
+    from hmer_data.eval.cli import EvalConfig, run
+
+    rrd = tmp_path / "drift.rrd"
+    cfg = EvalConfig(split="tuning", episodes=1, workers=1, out=tmp_path / "e", rerun=rrd, progress=False, perturb=["localisation-drift=1"])
+    run(cfg)
+    (episode,) = [json.loads(x) for x in (tmp_path / "e" / "episodes_rule-based-fsm.jsonl").read_text().splitlines()]
+    prefix = f"/rule-based-fsm/seed_{episode['seed']}"
+    paths, frames = _read(rrd)
+    assert frames[prefix + "/world/localisation"] == set(range(episode["steps"]))
+    errors = [v[0] for _, v in _rows(rrd, prefix + "/plots/localisation_error_m", "Scalars:scalars")]
+    assert len(errors) == episode["steps"] and max(errors) > 0  # the drift shows, frame by frame
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        from rerun.recording import load_recording
+
+        rec = load_recording(str(rrd))
+    header = [
+        str(t)
+        for c in rec.chunks()
+        if str(c.entity_path) == prefix + "/events" and c.is_static
+        for t in c.to_record_batch().column("TextLog:text").to_pylist()
+    ]
+    assert any("perturbed: loc_drift_m 0.02" in t for t in header), header

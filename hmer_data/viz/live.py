@@ -6,7 +6,10 @@ rendered), ``plots/state/*``, ``plots/action/*``, ``events``, plus ``world/plann
 rule-based navigator's path, logged each time it is (re)planned. Every episode starts at frame 0 of
 the ``frame`` and ``time`` timelines, so at one instant the viewer shows the same moment of each
 episode; the blueprint has one tab per episode. Poses come from the env's ``info["privileged"]``
-(the viewer's ground truth; the planner does not read the cargo's).
+(the viewer's ground truth; the planner does not read the cargo's). Under a perturbation
+(``hmer-eval --perturb``) the header names it, and where it reaches the localisation,
+``world/localisation`` draws where the forklift is believed to be and
+``plots/localisation_error_m`` how far that is from where it is.
 
 The logger only reads what the env and planner expose: an episode runs exactly as it would
 without it.
@@ -86,7 +89,9 @@ class LiveRecording:
         kwargs = {} if self.trajectory_every is None else {"trajectory_every": self.trajectory_every}
         log = EpisodeLogger(self.rec, prefix, fps=base.cfg.control_hz, lidar_max_range=base.cfg.lidar_max_range, **kwargs)
         log_static_scene(self.rec, prefix)
-        log.header(f"{method}, scenario seed {seed}")
+        perturb = base.cfg.perturb
+        changed = ", ".join(f"{k} {v}" for k, v in perturb.changed().items())
+        log.header(f"{method}, scenario seed {seed}" + (f", perturbed: {changed}" if changed else ""))
         nav = getattr(planner, "skills", {}).get(Expert.NAV)
         nav = getattr(nav, "pipeline", nav)  # the planner's path lives in the navigation pipeline
         plans: list[np.ndarray] | None = getattr(nav, "planned_paths", None)
@@ -125,6 +130,7 @@ class LiveRecording:
                 image=obs[OBS_IMAGE_FRONT] if info.get("image_rendered") and OBS_IMAGE_FRONT in obs else None,
                 events=events,
                 manoeuvre=live_manoeuvre(planner, expert),
+                localised_pose=(info.get("localisation") or {}).get("base_pose") if perturb.localisation else None,
             )
             if plans is not None and len(plans) > seen["plans"]:
                 log.planned_path(plans[-1])

@@ -25,6 +25,7 @@ Timelines: ``frame`` (the episode's frame index) and ``time`` (frame / fps, seco
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -42,6 +43,7 @@ TRAJECTORY_EVERY = 10  # frames between two logs of the driven path
 TRAJECTORY_COLOR = (255, 80, 80)
 PLANNED_PATH_COLOR = (60, 120, 255)
 LIDAR_COLOR = (0, 220, 120)
+LOCALISATION_COLOR = (220, 0, 220)  # where a perturbed localisation believes the forklift is
 
 
 def join(prefix: str, path: str) -> str:
@@ -191,12 +193,14 @@ class EpisodeLogger:
         image: np.ndarray | None = None,
         events: Iterable[tuple[str, str]] = (),
         manoeuvre: tuple[str, int, str] | None = None,
+        localised_pose: Sequence[float] | np.ndarray | None = None,
     ) -> None:
         """Log frame ``frame``.
 
         ``base_pose`` is (x, y, yaw), ``cargo_pose`` (x, y, z, qw, qx, qy, qz: MuJoCo's quaternion
         order), ``lidar`` the scan's ranges, ``state`` and ``action`` named values, ``image`` RGB,
-        ``manoeuvre`` (expert, class index, class name) of the step's decision.
+        ``manoeuvre`` (expert, class index, class name) of the step's decision, ``localised_pose``
+        (x, y, yaw) where a perturbed localisation puts the forklift (an arrow, and its error).
         """
         import rerun as rr
 
@@ -229,6 +233,18 @@ class EpisodeLogger:
                 world = body_to_world((x, y, yaw), lidar_points_body(np.asarray(lidar), self.lidar_max_range))
                 pts = np.column_stack([world, np.full(len(world), L.LIDAR_POS[2])])
                 self.rec.log(self._p("world/lidar"), rr.Points3D(pts, colors=[LIDAR_COLOR], radii=[0.04]))
+        if localised_pose is not None:
+            lx, ly, lyaw = (float(v) for v in localised_pose)
+            self.rec.log(
+                self._p("world/localisation"),
+                rr.Arrows3D(
+                    origins=[[lx, ly, 0.1]], vectors=[[1.5 * math.cos(lyaw), 1.5 * math.sin(lyaw), 0.0]], colors=[LOCALISATION_COLOR]
+                ),
+            )
+            if base_pose is not None:
+                self.rec.log(
+                    self._p("plots/localisation_error_m"), rr.Scalars(math.hypot(lx - float(base_pose[0]), ly - float(base_pose[1])))
+                )
         if cargo_pose is not None:
             px, py, pz, qw, qx, qy, qz = (float(v) for v in cargo_pose)
             self.rec.log(self._p("world/cargo"), rr.Transform3D(translation=[px, py, pz], quaternion=rr.Quaternion(xyzw=[qx, qy, qz, qw])))
