@@ -212,3 +212,32 @@ def test_a_robustness_sweep_pairs_each_cell_with_v0_and_resumes_its_unfinished_c
         sweep(cfg(resume=True, episodes=3))  # its finished cells hold 2 scenarios each
     with pytest.raises(ValueError, match="unknown axes"):
         cfg(axes=["gravity"])
+
+
+def test_an_interrupted_hmer_eval_resumes_with_the_episodes_it_finished(tmp_path):
+    import json
+
+    from hmer_data.eval.cli import EvalConfig, run
+
+    def cfg(**kw):
+        kw = {"episodes": 3, **kw}
+        return EvalConfig(method=["rule-based-fsm"], split="tuning", workers=1, progress=False, out=tmp_path / "e", **kw)
+
+    run(cfg())
+    final = tmp_path / "e" / "episodes_rule-based-fsm.jsonl"
+    whole = [json.loads(x) for x in final.read_text().splitlines()]
+    assert not (tmp_path / "e" / "episodes_rule-based-fsm.jsonl.partial").exists()
+    # As if stopped in the third episode: two finished, a line cut short, no final file or metrics.
+    kept = [{**whole[0], "steps": -1}, whole[1]]  # marked: a kept episode is not run again
+    partial = tmp_path / "e" / "episodes_rule-based-fsm.jsonl.partial"
+    partial.write_text("".join(json.dumps(r) + "\n" for r in kept) + json.dumps(whole[2])[:25])
+    final.unlink()
+    (tmp_path / "e" / "metrics.json").unlink()
+    with pytest.raises(FileExistsError):
+        run(cfg())
+    with pytest.raises(ValueError, match="episodes"):
+        run(cfg(resume=True, episodes=4))
+    run(cfg(resume=True))
+    again = [json.loads(x) for x in final.read_text().splitlines()]
+    assert again == [kept[0], *whole[1:]] and not partial.exists()
+    assert json.loads((tmp_path / "e" / "metrics.json").read_text())["episodes"] == 3

@@ -26,7 +26,7 @@ from hmer_data.envs.perturb import Perturbation, parse_levels, perturbation
 from hmer_data.eval import evaluate, report
 from hmer_data.eval.methods import AVAILABLE, LEARNED
 from hmer_data.pool import check_backend
-from hmer_data.provenance import provenance, refuse_nonempty
+from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
 from hmer_data.seeds import check_span, evaluation_seeds, tuning_seeds
 
 logger = logging.getLogger("hmer-eval")
@@ -67,6 +67,9 @@ class EvalConfig:
     (``local``: a private instance; unset: a running local cluster, else a new one), as hmer-collect does."""
     force: bool = False
     """Allow writing into a non-empty output folder (existing files with the same names are replaced)."""
+    resume: bool = False
+    """Continue the evaluation in --out (the same settings): the episodes it finished are kept, only the others run.
+    Every finished episode is in `episodes_<method>.jsonl.partial` until its method is complete."""
     progress: bool = True
     """Show a progress bar."""
     rerun: Path | None = None
@@ -131,47 +134,95 @@ class EvalConfig:
         self.env_perturbation()  # an unknown axis or level is refused before anything runs
 
 
+RESUMABLE_CHANGES = ("workers", "backend", "progress", "resume", "force", "rerun", "rerun_episodes")
+"""Settings a resumed evaluation may change: they decide how its episodes run, not which or what they are."""
+PARTIAL = ".partial"
+
+
+def _check_resumable(cfg: EvalConfig) -> None:
+    path = cfg.out / "config.json"
+    if not path.is_file():
+        raise ValueError(f"--resume: {cfg.out} holds no config.json of an hmer-eval run")
+    diff = changed_settings(json.loads(path.read_text())["config"], cfg, free=RESUMABLE_CHANGES)
+    if diff:
+        raise ValueError(f"--resume with settings that differ from the evaluation in {cfg.out}: {', '.join(diff)}")
+
+
+def _finished(path: Path) -> list[evaluate.EpisodeResult]:
+    """The episodes of a (partial) episodes file; a last line cut short by an interruption is left out."""
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(evaluate.episode_result(json.loads(line)))
+        except (ValueError, TypeError, KeyError):
+            break
+    return out
+
+
 def run(cfg: EvalConfig) -> dict:
     cfg.check_checkpoints()
     out = cfg.out
-    refuse_nonempty(out, cfg.force)
+    if cfg.resume:
+        _check_resumable(cfg)
+    else:
+        refuse_nonempty(out, cfg.force)
     out.mkdir(parents=True, exist_ok=True)
     seeds = (evaluation_seeds if cfg.split == "evaluation" else tuning_seeds)(cfg.episodes, cfg.seed)
     perturb = cfg.env_perturbation()
     perturbed = {"levels": parse_levels(cfg.perturb), "settings": perturb.changed()}
     env_kwargs = {"perturb": perturb} if perturb.active else {}
-    (out / "config.json").write_text(
-        json.dumps(
-            {
-                "config": asdict(cfg) | {"out": str(cfg.out)},
-                "seeds": [seeds[0], seeds[-1]],
-                "perturbation": perturbed,
-                "provenance": provenance(),
-            },
-            indent=2,
-            default=str,
+    if not cfg.resume:
+        (out / "config.json").write_text(
+            json.dumps(
+                {
+                    "config": asdict(cfg) | {"out": str(cfg.out)},
+                    "seeds": [seeds[0], seeds[-1]],
+                    "perturbation": perturbed,
+                    "provenance": provenance(),
+                },
+                indent=2,
+                default=str,
+            )
         )
-    )
 
     live = None
     if cfg.rerun is not None:
         from hmer_data.viz.live import LiveRecording
 
         live = LiveRecording(cfg.rerun, {m: seeds[: cfg.rerun_episodes] for m in cfg.method})
+    results = {}
     try:
-        results = {
-            m: evaluate.run_method(
-                m,
-                seeds,
-                cfg.workers,
-                env_kwargs=env_kwargs,
-                progress=cfg.progress,
-                checkpoints=None if cfg.checkpoints_for(m) is None else str(cfg.checkpoints_for(m)),
-                runner=None if live is None else live.runner(m),
-                backend=cfg.backend,
-            )
-            for m in cfg.method
-        }
+        for m in cfg.method:
+            final, partial = out / f"episodes_{m}.jsonl", out / f"episodes_{m}.jsonl{PARTIAL}"
+            done = (_finished(final) or _finished(partial)) if cfg.resume else []
+            # What is done so far (without a line cut short), then each episode as it ends.
+            tmp = partial.with_name(partial.name + ".tmp")
+            tmp.write_text("".join(json.dumps(r.to_dict()) + "\n" for r in done))
+            os.replace(tmp, partial)
+            with open(partial, "a") as f:
+
+                def keep(record: dict, f=f) -> None:
+                    f.write(json.dumps(record) + "\n")
+                    f.flush()
+
+                results[m] = evaluate.run_method(
+                    m,
+                    seeds,
+                    cfg.workers,
+                    env_kwargs=env_kwargs,
+                    progress=cfg.progress,
+                    checkpoints=None if cfg.checkpoints_for(m) is None else str(cfg.checkpoints_for(m)),
+                    runner=None if live is None else live.runner(m),
+                    backend=cfg.backend,
+                    on_result=keep,
+                    done=done,
+                )
+            tmp = final.with_name(final.name + ".tmp")
+            tmp.write_text("".join(json.dumps(r.to_dict()) + "\n" for r in results[m]))
+            os.replace(tmp, final)
+            partial.unlink()
     finally:
         if live is not None:
             live.close()
@@ -189,10 +240,6 @@ def run(cfg: EvalConfig) -> dict:
             )
             paired.append(p)
 
-    for m, rs in results.items():
-        with open(out / f"episodes_{m}.jsonl", "w") as f:
-            for r in rs:
-                f.write(json.dumps(r.to_dict()) + "\n")
     doc = metrics[cfg.method[0]] if len(cfg.method) == 1 else {"methods": metrics, "paired": paired}
     if len(cfg.method) == 1:
         doc = {"method": cfg.method[0], **doc}

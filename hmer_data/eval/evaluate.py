@@ -48,33 +48,49 @@ def run_method(
     checkpoints: str | None = None,
     runner: Callable[..., EpisodeResult] | None = None,
     backend: str = "local",
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+    done: Iterable[EpisodeResult] = (),
 ) -> list[EpisodeResult]:
     """Episodes of ``method`` on ``seeds`` over ``workers`` workers (``hmer_data.pool``'s ``backend``), in seed order.
 
     ``runner(env, planner, seed)`` replaces ``run_episode`` (``hmer-eval --rerun`` logs episodes
-    with it); it runs every episode in this process.
+    with it); it runs every episode in this process. ``on_result(episode)`` sees each episode's
+    record as it finishes; the seeds of ``done`` (episodes run before) are not run again, and
+    their results are returned with the others.
     """
     env_kwargs = env_kwargs or {}
-    results: list[dict[str, Any]] = []
-    bar = progress_bar(len(seeds), desc=method, unit="ep", disable=not progress)
-    done_ok = 0
+    results: list[dict[str, Any]] = [r.to_dict() for r in done if r.seed in set(seeds)]
+    ran = {r["seed"] for r in results}
+    seeds = [s for s in seeds if s not in ran]
+    bar = progress_bar(len(seeds) + len(results), desc=method, unit="ep", disable=not progress)
+    bar.update(len(results))
+    done_ok = sum(bool(r["success"]) for r in results)
 
     def consume(it: Iterable[dict[str, Any]]) -> None:
         nonlocal done_ok
         for r in it:
             results.append(r)
+            if on_result is not None:
+                on_result(r)
             done_ok += bool(r["success"])
             bar.update(1)
             bar.set_postfix(success=f"{done_ok / len(results):.1%}")
 
-    if runner is not None:
+    if not seeds:
+        pass
+    elif runner is not None:
         _init_worker(method, env_kwargs, checkpoints)
         consume(_run_one(s, runner) for s in seeds)
     else:
         consume(map_jobs(_init_worker, (method, env_kwargs, checkpoints), _run_one, seeds, workers, backend))
     bar.close()
     results.sort(key=lambda r: r["seed"])
-    return [EpisodeResult(**{**r, "events": [tuple(e) for e in r["events"]]}) for r in results]
+    return [episode_result(r) for r in results]
+
+
+def episode_result(record: dict[str, Any]) -> EpisodeResult:
+    """An ``EpisodeResult`` from its record (``to_dict``, or a line of ``episodes_<method>.jsonl``)."""
+    return EpisodeResult(**{**record, "events": [tuple(e) for e in record["events"]]})
 
 
 def _ci(lo_hi: tuple[float, float]) -> list[float]:

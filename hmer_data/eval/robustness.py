@@ -76,7 +76,7 @@ class RobustnessConfig:
             out.append((MODERATE, [MODERATE]))
         return out
 
-    def eval_config(self, cell: str, perturb: list[str]):
+    def eval_config(self, cell: str, perturb: list[str], resume: bool = False):
         from hmer_data.eval.cli import EvalConfig
 
         return EvalConfig(
@@ -90,6 +90,7 @@ class RobustnessConfig:
             workers=self.workers,
             backend=self.backend,
             force=True,
+            resume=resume,
             progress=False,
             perturb=perturb,
         )
@@ -248,8 +249,9 @@ def sweep(cfg: RobustnessConfig) -> dict[str, Any]:
     bar.update(len(cells) - len(todo))
     for cell, perturb in todo:
         bar.set_postfix(cell=cell)
+        started = cfg.resume and (cfg.out / CELLS / cell_folder(cell) / "config.json").is_file()  # keeps its finished episodes
         with contextlib.redirect_stdout(io.StringIO()):  # each cell's table: in its folder, not on the screen
-            run(cfg.eval_config(cell, perturb))
+            run(cfg.eval_config(cell, perturb, resume=started))
         bar.update(1)
     bar.close()
     summary = summarise(cfg)
