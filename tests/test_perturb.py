@@ -179,6 +179,8 @@ def test_hmer_eval_runs_every_method_in_the_perturbed_world_and_records_it(tmp_p
     assert json.loads((tmp_path / "late" / "config.json").read_text())["perturbation"] == doc["perturbation"]
     assert json.loads((tmp_path / "v0" / "metrics.json").read_text())["perturbation"] == {"levels": {}, "settings": {}}
     assert (tmp_path / "late" / "table.md").read_text().startswith("Perturbed (latency=3)")
+    assert sum(doc["failures_by_reason_and_phase"].values()) == doc["episodes"] - doc["successes"]
+    assert (tmp_path / "late" / "cycle_time_cdf.png").stat().st_size > 0
     with pytest.raises(ValueError, match="unknown perturbation axis"):
         EvalConfig(perturb=["gravity=1"])
 

@@ -1,4 +1,4 @@
-"""``hmer-eval``: methods x seeded scenarios -> metrics.json, table.md, placement CDF, config.
+"""``hmer-eval``: methods x seeded scenarios -> metrics.json, table.md, placement and cycle-time CDFs, config.
 
     hmer-eval --method hbc --checkpoints BC_DIR --episodes 500 [--workers W] [--backend local|ray] --out DIR
     hmer-eval subtasks --checkpoints BC_DIR --episodes 50 --out DIR    # each expert alone on its sub-task resets
@@ -251,6 +251,7 @@ def run(cfg: EvalConfig) -> dict:
         table = f"Perturbed ({levels}): {', '.join(f'{k} {v}' for k, v in perturbed['settings'].items())}\n\n{table}"
     (out / "table.md").write_text(table)
     report.placement_cdf({m: [rel[0] for r in rs for rel in r.releases] for m, rs in results.items()}, out / "placement_cdf.png")
+    report.cycle_time_cdf({m: [r.cycle_time_s for r in rs] for m, rs in results.items()}, out / "cycle_time_cdf.png")
     logger.info("wrote %s", out)
     print(table)
     return doc

@@ -136,6 +136,7 @@ def aggregate(results: list[EpisodeResult]) -> dict[str, Any]:
         "share_releases_under_2cm_ci95": _ci(wilson_interval(under, len(releases))) if releases else [None, None],
         "failures_by_reason": dict(Counter(r.failure_reason for r in failed).most_common()),
         "failures_by_phase": dict(Counter(r.failure_phase for r in failed).most_common()),
+        "failures_by_reason_and_phase": dict(Counter(f"{r.failure_reason}@{r.failure_phase}" for r in failed).most_common()),
         "failures_by_skill_failure": dict(Counter(r.skill_failure or "-" for r in failed).most_common()),
         "retries": dict(retries.most_common()),
         "episodes_with_retries": sum(bool(r.retries) for r in results),

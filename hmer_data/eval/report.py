@@ -53,6 +53,13 @@ def table_markdown(metrics: dict[str, dict[str, Any]], paired: list[dict[str, An
         "\n".join(lines)
         + "\n\nBrackets: 95% confidence intervals (Wilson for rates, normal for means). Cycle time over successes; placement error over every set-down in the slot.\n"
     )
+    failures = [
+        f"- {label(method)}: " + ", ".join(f"{k} {v}" for k, v in m["failures_by_reason_and_phase"].items())
+        for method, m in metrics.items()
+        if m.get("failures_by_reason_and_phase")
+    ]
+    if failures:
+        out += "\nFailures by reason @ the planner's phase:\n\n" + "\n".join(failures) + "\n"
     for p in paired or []:
         out += (
             f"\nPaired on {p['scenarios']} scenarios, {label(p['first'])} vs {label(p['second'])}: both succeed {p['both_succeed']}, "
@@ -82,6 +89,36 @@ def placement_cdf(errors_cm: dict[str, list[float]], path: Path) -> None:
     else:
         ax.text(0.5, 0.5, "no set-down in the slot", ha="center", transform=ax.transAxes)
     ax.set_title("Placement accuracy (CDF)")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def cycle_time_cdf(cycle_times_s: dict[str, list[float]], path: Path) -> None:
+    """Cumulative distribution of the cycle time of every successful episode, one curve per method.
+
+    A curve ends at its method's success rate (the failures never finish), so the figure shows how
+    fast and how often at once.
+    """
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    for method, times in cycle_times_s.items():
+        done = np.sort(np.asarray([t for t in times if np.isfinite(t)]))
+        if not len(times):
+            continue
+        ax.step(
+            np.concatenate([[0.0], done]),
+            np.arange(len(done) + 1) / len(times),
+            where="post",
+            label=f"{label(method)} ({len(done)}/{len(times)})",
+        )
+    ax.set_xlabel("cycle time [s]")
+    ax.set_ylabel("fraction of episodes finished")
+    ax.set_ylim(0, 1.02)
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3)
+    if any(cycle_times_s.values()):
+        ax.legend(loc="upper left", fontsize=8)
+    ax.set_title("Cycle time (CDF over all episodes)")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
