@@ -226,9 +226,18 @@ def decode_png(data: bytes) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def decode_many(blobs: list[bytes] | np.ndarray, threads: int = 2) -> np.ndarray:
-    """Stored PNG frames, decoded on ``threads`` threads (cv2 releases the GIL), stacked: [N, H, W, 3]."""
+def decode_many(blobs: list[bytes] | np.ndarray, threads: int = 2, chunk: int = 4096) -> np.ndarray:
+    """Stored PNG frames, decoded on ``threads`` threads (cv2 releases the GIL), stacked: [N, H, W, 3].
+
+    Decoded ``chunk`` frames at a time into the one output array: stacking a list of every frame
+    held the images twice (the picker's 130,000 frames of 1,000 trajectories: 5.5 GB for 2.8).
+    """
     if len(blobs) == 0:
         return np.zeros((0, 0, 0, 3), np.uint8)
+    first = decode_png(blobs[0])
+    out = np.empty((len(blobs), *first.shape), first.dtype)
     with ThreadPoolExecutor(max(1, threads)) as pool:
-        return np.stack(list(pool.map(decode_png, blobs, chunksize=256)))
+        for start in range(0, len(blobs), chunk):
+            for i, img in enumerate(pool.map(decode_png, blobs[start : start + chunk]), start):
+                out[i] = img
+    return out

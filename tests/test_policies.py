@@ -817,3 +817,17 @@ def test_bc_interrupted_within_an_epoch_resumes_from_its_save_as_if_never_stoppe
     assert [r.split(",")[1:3] for r in rows[0]] == [r.split(",")[1:3] for r in rows[1]]
     with pytest.raises(bc.BCDataError, match="save-minutes"):
         cfg(tmp_path / "x", save_minutes=-1)
+
+
+def test_images_decoded_in_chunks_are_the_frames_decoded_one_by_one():
+    import cv2
+
+    from hmer_data.dataset_io import decode_many, decode_png
+
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (7, 84, 84, 3), dtype=np.uint8)
+    blobs = np.empty(7, object)
+    blobs[:] = [cv2.imencode(".png", cv2.cvtColor(f, cv2.COLOR_RGB2BGR))[1].tobytes() for f in frames]
+    for chunk in (1, 3, 7, 100):  # chunks that split the frames unevenly, and one that holds them all
+        out = decode_many(blobs, threads=2, chunk=chunk)
+        assert out.dtype == np.uint8 and np.array_equal(out, frames) and np.array_equal(out[4], decode_png(blobs[4]))
