@@ -552,6 +552,13 @@ def test_bc_resumed_after_an_epoch_equals_an_uninterrupted_run(bc_run, tmp_path)
     assert [r.split(",")[1] for r in rows[0]] == [r.split(",")[1] for r in rows[1]]
     with pytest.raises(BCDataError, match="differ"):
         train(cfg(tmp_path / "parts", 4, resume=True, lr=1e-4))
+    state = tmp_path / "parts" / "resume.pt"
+    state.write_bytes(state.read_bytes()[:100])  # a copy cut short
+    with pytest.raises(BCDataError, match="resume.pt is not a training state"):
+        train(cfg(tmp_path / "parts", 4, resume=True))
+    (tmp_path / "parts" / "config.json").write_text("{not json")
+    with pytest.raises(BCDataError, match="config.json is not the config.json"):
+        train(cfg(tmp_path / "parts", 4, resume=True))
 
 
 def test_cosine_schedule_decays_within_the_run_and_binds_its_epochs(bc_run, tmp_path):

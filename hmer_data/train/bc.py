@@ -364,7 +364,12 @@ def _check_resumable(out: Path, cfg: BCConfig) -> dict[str, Any]:
     state_file, cfg_file = out / RESUME_FILE, out / "config.json"
     if not state_file.is_file() or not cfg_file.is_file():
         raise BCDataError(f"--resume: {out} holds no {RESUME_FILE} and config.json of an hmer-train-bc run")
-    before = json.loads(cfg_file.read_text())["config"]
+    try:
+        before = json.loads(cfg_file.read_text())["config"]
+        if not isinstance(before, dict):
+            raise TypeError
+    except (ValueError, KeyError, TypeError):
+        raise BCDataError(f"--resume: {cfg_file} is not the config.json of an hmer-train-bc run") from None
     if cfg.epochs is None:  # the default resolves as it did when the run started (the data are checked below)
         cfg.epochs = before.get("epochs")
     diff = changed_settings(before, cfg, RESUMABLE_CHANGES, PREDATES)
@@ -372,7 +377,12 @@ def _check_resumable(out: Path, cfg: BCConfig) -> dict[str, Any]:
         diff.append("epochs (the --lr-schedule depends on them)")
     if diff:
         raise BCDataError(f"--resume with settings that differ from the run in {out}: {', '.join(diff)}")
-    state = torch.load(state_file, map_location="cpu", weights_only=False)
+    try:
+        state = torch.load(state_file, map_location="cpu", weights_only=False)
+        if not isinstance(state, dict) or "epoch" not in state:
+            raise TypeError
+    except Exception:  # torch raises several kinds on a truncated or foreign file
+        raise BCDataError(f"--resume: {state_file} is not a training state of hmer-train-bc (truncated or foreign)") from None
     if state["epoch"] > cfg.epochs:
         raise BCDataError(f"--resume: {out} has already trained {state['epoch']} epochs, more than --epochs {cfg.epochs}")
     return state
