@@ -243,3 +243,22 @@ def test_an_interrupted_hmer_eval_resumes_with_the_episodes_it_finished(tmp_path
     again = [json.loads(x) for x in final.read_text().splitlines()]
     assert again == [kept[0], *whole[1:]] and not partial.exists()
     assert json.loads((tmp_path / "e" / "metrics.json").read_text())["episodes"] == 3
+
+
+def test_sub_tasks_run_in_the_perturbed_world_and_record_it(tmp_path):
+    import json
+
+    from hmer_data.eval.subtasks import SubtaskConfig, evaluate_subtasks
+
+    def sub(out, perturb):
+        cfg = SubtaskConfig(methods=("rule-based",), tasks=("place",), episodes=2, split="tuning", workers=1, out=out, perturb=perturb)
+        return evaluate_subtasks(cfg)
+
+    plain, noisy = sub(tmp_path / "v0", ()), sub(tmp_path / "noisy", ("pose-noise=3",))
+    assert [e["seed"] for e in plain["results"]["rule-based"]] == [e["seed"] for e in noisy["results"]["rule-based"]]
+    assert [e["return"] for e in plain["results"]["rule-based"]] != [e["return"] for e in noisy["results"]["rule-based"]]
+    assert noisy["perturb"] == ["pose-noise=3"] and plain["perturb"] == []
+    assert json.loads((tmp_path / "noisy" / "subtasks.json").read_text())["perturb"] == ["pose-noise=3"]
+    assert "perturbed: pose-noise=3" in (tmp_path / "noisy" / "table.md").read_text()
+    with pytest.raises(ValueError, match="unknown perturbation axis"):
+        SubtaskConfig(methods=("rule-based",), perturb=("gravity=1",))

@@ -59,15 +59,17 @@ HANDOVER_STEPS = 2400  # the rule-based planner's budget to reach nav_to_slot in
 _w: dict[str, Any] = {}
 
 
-def _init(method: str, checkpoints: str | None, experts: tuple[str, ...] = ("nav", "pick", "place")) -> None:
+def _init(method: str, checkpoints: str | None, experts: tuple[str, ...] = ("nav", "pick", "place"), perturb: tuple[str, ...] = ()) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import gymnasium as gym
 
     import hmer_data.envs  # noqa: F401
+    from hmer_data.envs.perturb import parse_levels, perturbation
     from hmer_data.eval.methods import make_planner
     from hmer_data.planner.rule_based import rule_based_skills
 
-    env = gym.make(ENV_ID, camera=True)
+    p = perturbation(parse_levels(perturb))
+    env = gym.make(ENV_ID, camera=True, **({"perturb": p} if p.active else {}))
     cfg = env.unwrapped.cfg
     _w["handover"] = make_planner("rule-based-fsm", cfg)  # brings the load to the transport start
     if method == "rule-based":
@@ -207,13 +209,14 @@ def run(
     tasks: tuple[str, ...] = EXPERT_SUBTASKS,
     show_progress: bool = True,
     backend: str = "local",
+    perturb: tuple[str, ...] = (),
 ) -> list[dict]:
     """Every episode of ``method`` on ``tasks`` x ``seeds`` over ``workers`` workers (``hmer_data.pool``'s ``backend``), sorted."""
     jobs = [(t, s) for t in tasks for s in seeds]
     experts = tuple(sorted({EXPERT_OF_SUBTASK[t] for t in tasks}))
     bar = progress(len(jobs), desc=f"{method} sub-tasks", unit="ep", disable=not show_progress)
     out = []
-    for r in map_jobs(_init, (method, checkpoints, experts), _episode, jobs, workers, backend, teardown=_close):
+    for r in map_jobs(_init, (method, checkpoints, experts, tuple(perturb)), _episode, jobs, workers, backend, teardown=_close):
         out.append(r)
         bar.update(1)
     bar.close()
@@ -266,8 +269,14 @@ class SubtaskConfig:
     """Output folder; refused if it exists and is not empty, unless --force."""
     force: bool = False
     """Allow writing into a non-empty output folder (files with the same names are replaced)."""
+    perturb: tuple[str, ...] = ()
+    """Conditions beyond training, as hmer-eval's --perturb (AXIS=LEVEL, or moderate). The rule-based hand-over
+    to a transport, pick or place start runs in the same perturbed world; one that fails is `no_handover`."""
 
     def __post_init__(self) -> None:
+        from hmer_data.envs.perturb import parse_levels
+
+        parse_levels(self.perturb)  # an unknown axis or level is refused before anything runs
         if self.episodes <= 0:
             raise ValueError("--episodes must be positive")
         check_span(self.split, 0, self.episodes, f"--episodes {self.episodes}")
@@ -318,11 +327,12 @@ def evaluate_subtasks(cfg: SubtaskConfig) -> dict[str, Any]:
         json.dumps({"config": asdict(cfg), "seeds": [seeds[0], seeds[-1]], "provenance": provenance()}, indent=2, default=str)
     )
     ckpt = None if cfg.checkpoints is None else str(cfg.checkpoints)
-    results = {m: run(m, seeds, ckpt, cfg.workers, cfg.tasks, backend=cfg.backend) for m in cfg.methods}
+    results = {m: run(m, seeds, ckpt, cfg.workers, cfg.tasks, backend=cfg.backend, perturb=cfg.perturb) for m in cfg.methods}
     summary = {m: summarise(rs) for m, rs in results.items()}
-    doc = {"split": cfg.split, "episodes": cfg.episodes, "summary": summary, "results": results}
+    doc = {"split": cfg.split, "episodes": cfg.episodes, "perturb": list(cfg.perturb), "summary": summary, "results": results}
     (out / "subtasks.json").write_text(json.dumps(doc, indent=2))
-    table = f"Sub-task resets, {cfg.episodes} {cfg.split} seeds each\n\n" + table_markdown(summary, cfg.methods, cfg.tasks)
+    perturbed = f", perturbed: {' '.join(cfg.perturb)}" if cfg.perturb else ""
+    table = f"Sub-task resets, {cfg.episodes} {cfg.split} seeds each{perturbed}\n\n" + table_markdown(summary, cfg.methods, cfg.tasks)
     (out / "table.md").write_text(table)
     print(f"\n{table}")
     return doc
