@@ -262,3 +262,21 @@ def test_sub_tasks_run_in_the_perturbed_world_and_record_it(tmp_path):
     assert "perturbed: pose-noise=3" in (tmp_path / "noisy" / "table.md").read_text()
     with pytest.raises(ValueError, match="unknown perturbation axis"):
         SubtaskConfig(methods=("rule-based",), perturb=("gravity=1",))
+
+
+def test_more_obstacles_keep_each_seeds_own_scenario_even_where_they_crowd_the_start():
+    v0, crowded = _env(), _env(obstacles=3)
+    for seed in range(25):
+        for task in ("full", "nav"):
+            v0.reset(seed=seed, options={"task": task})
+            crowded.reset(seed=seed, options={"task": task})
+            a, b = v0.scenario, crowded.scenario
+            n = len(a.obstacles)
+            assert (a.start_pose, a.cargo_pose, a.bay, a.cargo_kg, a.floor_friction) == (
+                b.start_pose,
+                b.cargo_pose,
+                b.bay,
+                b.cargo_kg,
+                b.floor_friction,
+            )
+            assert b.obstacles[:n] == a.obstacles and len(b.obstacles) == n + crowded.cfg.perturb.extra_obstacles

@@ -300,12 +300,13 @@ class ForkliftWarehouseEnv(gym.Env):
             bay=bay,
             obstacles=sample_obstacles(rng, lay, dr.obstacles),
         )
-        return sc if self.perturber is None else self._perturbed(sc)
+        return sc
 
-    def _perturbed(self, sc: Scenario) -> Scenario:
+    def _perturbed(self, v0: Scenario) -> Scenario:
         """The scenario beyond the randomisation's ranges, drawn after (and apart from) the v0 draw."""
         pt, p = self.perturber, self.cfg.perturb
         assert pt is not None
+        sc = copy.deepcopy(v0)
         sc.cargo_kg, sc.floor_friction, sc.cargo_pose = pt.scenario_values(
             sc.cargo_kg, sc.floor_friction, sc.cargo_pose, self.layout.pick_zone_center
         )
@@ -372,6 +373,17 @@ class ForkliftWarehouseEnv(gym.Env):
                 break
         else:
             raise RuntimeError(f"could not draw a collision-free start for task {task!r}")
+        if self.perturber is not None:
+            # After the v0 draw, so that the seed's scenario stays the one every method meets unperturbed;
+            # only the perturbation's own draws (extra obstacles, the pallet's side) are drawn again.
+            v0 = self.scenario
+            for _ in range(50):
+                self.scenario = self._perturbed(v0)
+                self._apply_scenario(self.scenario)
+                if self._start_is_clear(carrying=task == "place"):
+                    break
+            else:
+                raise RuntimeError(f"could not draw a collision-free start for task {task!r} under the perturbation")
         self._steps = 0
         if task == "place":
             for _ in range(3):  # let the mounted load settle on the tines
