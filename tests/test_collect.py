@@ -719,11 +719,13 @@ def test_push_dry_run_writes_what_a_push_uploads_and_loads_back(reference_run, t
 
     out = tmp_path / "hub"
     names = ("nav", "pick", "place", "full")
-    cache = Path(datasets.config.HF_DATASETS_CACHE)
-    cached = sorted(cache.rglob("*")) if cache.exists() else []
+    # The user's cache, this test's own: the run's shared one changes under the other test workers.
+    cache = tmp_path / "user-datasets-cache"
+    cache.mkdir()
+    monkeypatch.setattr(datasets.config, "HF_DATASETS_CACHE", cache)
     assert push(PushConfig(run=reference_run, namespace="someone", dry_run=True, out=out)) == [f"someone/{reference_run.name}_{n}" for n in names]
     # Loading back copied every parquet file into a cache of its own, removed afterwards: the user's is as it was.
-    assert (sorted(cache.rglob("*")) if cache.exists() else []) == cached
+    assert list(cache.rglob("*")) == []
     assert sorted(p.name for p in out.iterdir()) == sorted(["upload.json", *(f"{reference_run.name}_{n}" for n in names)])
     doc = json.loads((out / "upload.json").read_text())
     for n, repo in zip(names, doc["repos"], strict=True):
