@@ -364,26 +364,13 @@ class ForkliftWarehouseEnv(gym.Env):
         task = options.get("task", "full")
         if task not in SUBTASKS:
             raise ValueError(f"options['task'] must be one of {SUBTASKS}, got {task!r}")
-        if self.perturber is not None:
-            self.perturber.reset(seed if seed is not None else int(self.np_random.integers(2**62)))
-        for _ in range(50):  # a draw whose start touches anything is drawn again
-            self.scenario = self._sample_scenario(task)
-            self._apply_scenario(self.scenario)
-            if self._start_is_clear(carrying=task == "place"):
-                break
-        else:
-            raise RuntimeError(f"could not draw a collision-free start for task {task!r}")
+        self._draw_clear_start(lambda: self._sample_scenario(task), task, "")
         if self.perturber is not None:
             # After the v0 draw, so that the seed's scenario stays the one every method meets unperturbed;
             # only the perturbation's own draws (extra obstacles, the pallet's side) are drawn again.
+            self.perturber.reset(seed if seed is not None else int(self.np_random.integers(2**62)))
             v0 = self.scenario
-            for _ in range(50):
-                self.scenario = self._perturbed(v0)
-                self._apply_scenario(self.scenario)
-                if self._start_is_clear(carrying=task == "place"):
-                    break
-            else:
-                raise RuntimeError(f"could not draw a collision-free start for task {task!r} under the perturbation")
+            self._draw_clear_start(lambda: self._perturbed(v0), task, " under the perturbation")
         self._steps = 0
         if task == "place":
             for _ in range(3):  # let the mounted load settle on the tines
@@ -399,6 +386,15 @@ class ForkliftWarehouseEnv(gym.Env):
         info = self._info(p, stage, None, False, FailureReason.NONE, release=None)
         self._last = (obs, info)
         return obs, info
+
+    def _draw_clear_start(self, draw, task: str, where: str) -> None:
+        """Apply ``draw()``'s scenario, drawing again while its start touches anything."""
+        for _ in range(50):
+            self.scenario = draw()
+            self._apply_scenario(self.scenario)
+            if self._start_is_clear(carrying=task == "place"):
+                return
+        raise RuntimeError(f"could not draw a collision-free start for task {task!r}{where}")
 
     def _start_is_clear(self, carrying: bool, margin: float = 0.5) -> bool:
         """No contact with static geometry, and every moving obstacle ``margin`` away."""
@@ -477,14 +473,15 @@ class ForkliftWarehouseEnv(gym.Env):
             pose_err[:6] = task.pose_error() + rng.normal(0.0, 1.0, 6) * self._pose_noise
             pose_err[6] = 1.0
         pt = self.perturber
-        scan = self.lidar.scan(ph.base_pose()[2], stage == Stage.CARRYING, rng)
+        pose = ph.base_pose()
+        scan = self.lidar.scan(pose[2], stage == Stage.CARRYING, rng)
         # The localised pose: the true one, unless a perturbation adds noise or drift to it; the goal
         # vector is computed from it, as the vehicle can know its goal only through its localisation.
-        self._localised = ph.base_pose() if pt is None else pt.localise(ph.base_pose())
+        self._localised = pose if pt is None else pt.localise(pose)
         obs = {
             OBS_LIDAR: scan if pt is None else pt.lidar(scan, self.cfg.lidar_max_range),
             OBS_STATE: state,
-            OBS_GOAL: task.goal_vector(task.goal_name_for(stage), self._localised if pt is not None else None),
+            OBS_GOAL: task.goal_vector(task.goal_name_for(stage), self._localised),
             OBS_POSE_ERROR: pose_err if pt is None else pt.pose_error(pose_err),
         }
         self._image_rendered = False

@@ -59,7 +59,8 @@ def run_method(
     their results are returned with the others.
     """
     env_kwargs = env_kwargs or {}
-    results: list[dict[str, Any]] = [r.to_dict() for r in done if r.seed in set(seeds)]
+    wanted = set(seeds)
+    results: list[dict[str, Any]] = [r.to_dict() for r in done if r.seed in wanted]
     ran = {r["seed"] for r in results}
     seeds = [s for s in seeds if s not in ran]
     bar = progress_bar(len(seeds) + len(results), desc=method, unit="ep", disable=not progress)
@@ -76,12 +77,10 @@ def run_method(
             bar.update(1)
             bar.set_postfix(success=f"{done_ok / len(results):.1%}")
 
-    if not seeds:
-        pass
-    elif runner is not None:
+    if seeds and runner is not None:
         _init_worker(method, env_kwargs, checkpoints)
         consume(_run_one(s, runner) for s in seeds)
-    else:
+    elif seeds:
         consume(map_jobs(_init_worker, (method, env_kwargs, checkpoints), _run_one, seeds, workers, backend))
     bar.close()
     results.sort(key=lambda r: r["seed"])

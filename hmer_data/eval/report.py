@@ -79,19 +79,9 @@ def placement_cdf(errors_cm: dict[str, list[float]], path: Path) -> None:
         ax.step(x, np.arange(1, len(x) + 1) / len(x), where="post", label=f"{label(method)} (n={len(x)})")
     ax.axvline(2.0, color="grey", ls="--", lw=0.8)
     ax.text(2.05, 0.03, "2 cm", color="grey")
-    ax.set_xlabel("placement error at release [cm]")
-    ax.set_ylabel("fraction of releases")
-    ax.set_ylim(0, 1.02)
-    ax.set_xlim(left=0)
-    ax.grid(alpha=0.3)
-    if any(errors_cm.values()):
-        ax.legend(loc="lower right", fontsize=8)
-    else:
+    if not any(errors_cm.values()):
         ax.text(0.5, 0.5, "no set-down in the slot", ha="center", transform=ax.transAxes)
-    ax.set_title("Placement accuracy (CDF)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save_cdf(fig, ax, path, "placement error at release [cm]", "fraction of releases", "Placement accuracy (CDF)", "lower right")
 
 
 def cycle_time_cdf(cycle_times_s: dict[str, list[float]], path: Path) -> None:
@@ -111,14 +101,19 @@ def cycle_time_cdf(cycle_times_s: dict[str, list[float]], path: Path) -> None:
             where="post",
             label=f"{label(method)} ({len(done)}/{len(times)})",
         )
-    ax.set_xlabel("cycle time [s]")
-    ax.set_ylabel("fraction of episodes finished")
+    _save_cdf(fig, ax, path, "cycle time [s]", "fraction of episodes finished", "Cycle time (CDF over all episodes)", "upper left")
+
+
+def _save_cdf(fig, ax, path: Path, xlabel: str, ylabel: str, title: str, legend_loc: str) -> None:
+    """The axes and labels the CDF figures share, then the file."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1.02)
     ax.set_xlim(left=0)
     ax.grid(alpha=0.3)
-    if any(cycle_times_s.values()):
-        ax.legend(loc="upper left", fontsize=8)
-    ax.set_title("Cycle time (CDF over all episodes)")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc=legend_loc, fontsize=8)
+    ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
