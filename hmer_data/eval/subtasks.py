@@ -272,6 +272,8 @@ class SubtaskConfig:
     perturb: tuple[str, ...] = ()
     """Conditions beyond training, as hmer-eval's --perturb (AXIS=LEVEL, or moderate). The rule-based hand-over
     to a transport, pick or place start runs in the same perturbed world; one that fails is `no_handover`."""
+    progress: bool = True
+    """Show a progress bar (a line every 30 s where the output is not a terminal)."""
 
     def __post_init__(self) -> None:
         from hmer_data.envs.perturb import parse_levels
@@ -327,7 +329,10 @@ def evaluate_subtasks(cfg: SubtaskConfig) -> dict[str, Any]:
         json.dumps({"config": asdict(cfg), "seeds": [seeds[0], seeds[-1]], "provenance": provenance()}, indent=2, default=str)
     )
     ckpt = None if cfg.checkpoints is None else str(cfg.checkpoints)
-    results = {m: run(m, seeds, ckpt, cfg.workers, cfg.tasks, backend=cfg.backend, perturb=cfg.perturb) for m in cfg.methods}
+    results = {
+        m: run(m, seeds, ckpt, cfg.workers, cfg.tasks, show_progress=cfg.progress, backend=cfg.backend, perturb=cfg.perturb)
+        for m in cfg.methods
+    }
     summary = {m: summarise(rs) for m, rs in results.items()}
     doc = {"split": cfg.split, "episodes": cfg.episodes, "perturb": list(cfg.perturb), "summary": summary, "results": results}
     (out / "subtasks.json").write_text(json.dumps(doc, indent=2))
