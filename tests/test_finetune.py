@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -374,6 +375,23 @@ def test_compare_draws_runs_on_one_figure_and_finds_each_first_peak(tmp_path):
     assert out.stat().st_size > 0
     with pytest.raises(ValueError, match="labels"):
         compare(CompareConfig(runs=(tmp_path / "a",), labels=("x", "y"), out=out))
+
+
+def test_compare_reads_measures_that_only_later_evaluations_recorded(tmp_path):
+    """A run resumed on code that records cycle times has them only in its later rows: those read as NaN, not a failure."""
+    from hmer_data.finetune.compare import CompareConfig, compare, read_evals
+    from hmer_data.tables import write_csv
+
+    run = tmp_path / "resumed"
+    run.mkdir()
+    old = [{"step": 0, "update": 0, "full": 0.8, "full_collision": 0.1, "full_placement_cm": 4.0}]
+    new = [{"step": 4096, "update": 1, "full": 0.9, "full_collision": 0.05, "full_placement_cm": 3.5, "full_cycle_time_s": 70.0}]
+    write_csv(run / "evals.csv", old + new)
+    evals = read_evals(run)
+    assert math.isnan(evals[0]["full_cycle_time_s"]) and evals[1]["full_cycle_time_s"] == 70.0
+    out = tmp_path / "curves.png"
+    assert compare(CompareConfig(runs=(run,), out=out)) == {"resumed": {"full": (4096, 0.9)}}
+    assert out.stat().st_size > 0
 
 
 def test_a_run_saved_before_newer_settings_resumes_at_their_defaults_and_refuses_other_changes():

@@ -11,7 +11,9 @@ full task under the planner (``hmer-eval``'s HBC runner) and each sub-task in ``
 (``eval.subtasks``). The first evaluation is the starting point's (step 0).
 
 Writes ``updates.csv`` (per update and expert: losses, KL, clip fraction, explained variance,
-epochs done, returns), ``evals.csv`` and ``curves.png`` (success against environment steps),
+epochs done, returns), ``evals.csv`` (per evaluation and task: success and collisions; on the
+full task also the cycle time over successes and the placement error) and ``curves.png`` (success
+against environment steps),
 ``config.json`` (the resolved config and provenance) and ``resume.pt``. Episodes start afresh at
 every evaluation, so ``--resume`` continues from the last one exactly as an uninterrupted run would.
 """
@@ -147,7 +149,9 @@ class FinetuneConfig:
             raise FinetuneError(f"--rollout-steps ({self.rollout_steps}) must be a multiple of --envs ({self.envs})")
         runs = (COLLECTION.stop - TRAINING_SEEDS_START) // 100_000
         if not 0 <= self.seed < runs:
-            raise FinetuneError(f"--seed {self.seed} would start PPO's scenarios outside the collection seed range [{COLLECTION.start}, {COLLECTION.stop}): give 0 to {runs - 1}")
+            raise FinetuneError(
+                f"--seed {self.seed} would start PPO's scenarios outside the collection seed range [{COLLECTION.start}, {COLLECTION.stop}): give 0 to {runs - 1}"
+            )
         try:
             check_span("tuning", 0, self.eval_episodes, f"--eval-episodes {self.eval_episodes}")
         except ValueError as e:
@@ -251,6 +255,8 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
         out["full"] = float(np.mean([r.success for r in res]))
         out["full_collision"] = float(np.mean([r.collision for r in res]))
         out["full_placement_cm"] = _mean_cm([rel for r in res for rel in r.releases])
+        cycles = [r.cycle_time_s for r in res if r.success]
+        out["full_cycle_time_s"] = float(np.mean(cycles)) if cycles else float("nan")  # over successes, as hmer-eval's
     sub = tuple(t for t in cfg.tasks if t != "full")
     if sub:
         res = subtasks.run("bc", seeds, str(step_dir), cfg.eval_workers, sub, show_progress=False)
