@@ -677,3 +677,20 @@ def test_from_scratch_on_statistics_that_are_not_a_dataset_s_is_refused_naming_t
     (tmp_path / "run" / "place" / "meta" / "stats.json").write_text("{truncated")
     with pytest.raises(FinetuneError, match=r"--stats-from .*place/meta is not a dataset's meta folder"):
         load_start(cfg)
+
+
+def test_the_training_env_takes_the_runs_reward_coefficients():
+    """--rewards reaches the env the experts train in: the same step, rewarded with another time term, differs by exactly that."""
+    from hmer_data.envs.task import RewardConfig
+    from hmer_data.finetune.rollout import make_env
+
+    got = []
+    for time_term in (-0.01, -0.5):
+        env = make_env("nav", RewardConfig(nav_time=time_term))
+        try:
+            env.reset(seed=3, options={"task": "nav"})
+            _, _, _, _, info = env.step(np.zeros(4, np.float32))
+            got.append(info["rewards"]["nav"])
+        finally:
+            env.close()
+    assert got[1] - got[0] == pytest.approx(-0.49)

@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 
+from hmer_data.envs.task import RewardConfig
 from hmer_data.finetune.broker import DecisionBroker, SubEnvThread
 from hmer_data.finetune.rollout import Rollout, RolloutRunner, make_env
 from hmer_data.policies.policy import ExpertPolicy
@@ -55,7 +56,8 @@ class RolloutActor:
     """One process's sub-environments and their controllers.
 
     It holds ``per_process`` sub-environments, indices ``index * per_process + j``; with
-    ``demonstrator`` their controllers are the rule-based skills (no policies, no transitions). One is stepped
+    ``demonstrator`` their controllers are the rule-based skills (no policies, no transitions); ``rewards``
+    the env's reward coefficients (None: the env's defaults). One is stepped
     in the process's own thread, as before there were several; more are stepped each by its own
     thread, their decisions batched by a :class:`~hmer_data.finetune.broker.DecisionBroker`.
     """
@@ -73,6 +75,7 @@ class RolloutActor:
         keep_features: bool = False,
         per_process: int = 1,
         demonstrator: bool = False,
+        rewards: RewardConfig | None = None,
     ):
         import hmer_data.envs  # noqa: F401 - registers the env (in a spawned worker)
         from hmer_data.envs.forklift_env import EnvConfig
@@ -95,7 +98,9 @@ class RolloutActor:
         def build(j: int, i: int, t: str) -> RolloutRunner:
             stream = SeedStream(seeds[0], seeds[1], offset=i, stride=num_envs)
             broker = (self.broker, j) if self.broker is not None else None
-            return RolloutRunner(make_env(t), t, self.policies, trained, EnvConfig(), stream, gamma, keep_features, broker, demonstrator)
+            return RolloutRunner(
+                make_env(t, rewards), t, self.policies, trained, EnvConfig(), stream, gamma, keep_features, broker, demonstrator
+            )
 
         jobs = [functools.partial(build, j, i, t) for j, (i, t) in enumerate(zip(self.subenvs, tasks, strict=True))]
         self.runners = [th.run(job) for th, job in zip(self.threads, jobs, strict=True)] if self.threads else [jobs[0]()]

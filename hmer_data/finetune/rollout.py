@@ -29,6 +29,7 @@ import torch
 
 from hmer_data.envs import ENV_ID
 from hmer_data.envs.forklift_env import EnvConfig
+from hmer_data.envs.task import RewardConfig
 from hmer_data.eval.subtasks import MAX_STEPS, subtask_goal, subtask_outcome
 from hmer_data.finetune.gae import gae
 from hmer_data.finetune.ppo import ReturnScaler
@@ -164,8 +165,9 @@ def make_controller(
     return SubtaskController(task, skills[Expert("nav" if task == "nav" else task)])
 
 
-def make_env(task: str) -> gym.Env:
-    return gym.make(ENV_ID, camera=task in ("full", "pick"))
+def make_env(task: str, rewards: RewardConfig | None = None) -> gym.Env:
+    """The env of a sub-environment running ``task`` (the fork camera where the picker acts), with ``rewards`` (None: the env's)."""
+    return gym.make(ENV_ID, camera=task in ("full", "pick"), **({} if rewards is None else {"rewards": rewards}))
 
 
 @dataclass

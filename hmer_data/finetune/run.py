@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from hmer_data.dataset_io import read_info
+from hmer_data.envs.task import RewardConfig
 from hmer_data.finetune.actor import RolloutActor, merge, policy_spec
 from hmer_data.finetune.pool import ActorPool
 from hmer_data.finetune.ppo import PPOConfig, make_optimizer, ppo_update, set_std
@@ -100,6 +101,10 @@ class FinetuneConfig:
     """Fresh networks (the paper's HRL): no critic warm-up, actor ramp or KL anchor; value gradients train the encoder.
     Needs no --checkpoints when PPO trains every expert that acts: --stats-from RUN then gives the inputs' normalisation."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+    """The reward coefficients of the env the experts train in (each expert's own reward, paper Sec. III;
+    ``envs.task.RewardConfig``). The evaluations measure success, collisions, cycle time and placement,
+    not reward, so they do not depend on these."""
     eval_every: int = 20_480
     """Environment steps between evaluations (and checkpoints; rounded up to whole updates)."""
     eval_episodes: int = 100
@@ -432,6 +437,7 @@ def _start_actors(cfg: FinetuneConfig, policies: dict[str, ExpertPolicy]) -> Act
             cfg.ppo.gamma,
             not cfg.ppo.train_encoder,
             k,
+            rewards=cfg.rewards,
         )  # fmt: skip
         for p in range(cfg.envs // k)
     ]
