@@ -681,12 +681,13 @@ def test_from_scratch_on_statistics_that_are_not_a_dataset_s_is_refused_naming_t
 
 def test_the_training_env_takes_the_runs_reward_coefficients():
     """--rewards reaches the env the experts train in: the same step, rewarded with another time term, differs by exactly that."""
+    from hmer_data.envs.forklift_env import EnvConfig
     from hmer_data.envs.task import RewardConfig
     from hmer_data.finetune.rollout import make_env
 
     got = []
     for time_term in (-0.01, -0.5):
-        env = make_env("nav", RewardConfig(nav_time=time_term))
+        env = make_env("nav", EnvConfig(rewards=RewardConfig(nav_time=time_term)))
         try:
             env.reset(seed=3, options={"task": "nav"})
             _, _, _, _, info = env.step(np.zeros(4, np.float32))

@@ -95,11 +95,13 @@ class RolloutActor:
         self.broker = DecisionBroker() if per_process > 1 else None
         self.threads = [SubEnvThread(f"subenv-{i}") for i in self.subenvs] if self.broker is not None else []
 
+        env_cfg = EnvConfig() if rewards is None else EnvConfig(rewards=rewards)  # one config: the env's and its skills'
+
         def build(j: int, i: int, t: str) -> RolloutRunner:
             stream = SeedStream(seeds[0], seeds[1], offset=i, stride=num_envs)
             broker = (self.broker, j) if self.broker is not None else None
             return RolloutRunner(
-                make_env(t, rewards), t, self.policies, trained, EnvConfig(), stream, gamma, keep_features, broker, demonstrator
+                make_env(t, env_cfg), t, self.policies, trained, env_cfg, stream, gamma, keep_features, broker, demonstrator
             )
 
         jobs = [functools.partial(build, j, i, t) for j, (i, t) in enumerate(zip(self.subenvs, tasks, strict=True))]

@@ -29,7 +29,6 @@ import torch
 
 from hmer_data.envs import ENV_ID
 from hmer_data.envs.forklift_env import EnvConfig
-from hmer_data.envs.task import RewardConfig
 from hmer_data.eval.subtasks import MAX_STEPS, subtask_goal, subtask_outcome
 from hmer_data.finetune.gae import gae
 from hmer_data.finetune.ppo import ReturnScaler
@@ -165,9 +164,9 @@ def make_controller(
     return SubtaskController(task, skills[Expert("nav" if task == "nav" else task)])
 
 
-def make_env(task: str, rewards: RewardConfig | None = None) -> gym.Env:
-    """The env of a sub-environment running ``task`` (the fork camera where the picker acts), with ``rewards`` (None: the env's)."""
-    return gym.make(ENV_ID, camera=task in ("full", "pick"), **({} if rewards is None else {"rewards": rewards}))
+def make_env(task: str, config: EnvConfig | None = None) -> gym.Env:
+    """The env of a sub-environment running ``task`` (the fork camera where the picker acts), on ``config`` (None: v0's)."""
+    return gym.make(ENV_ID, config=config, camera=task in ("full", "pick"))
 
 
 @dataclass
