@@ -185,6 +185,65 @@ def test_a_decision_samples_the_distribution_and_reports_its_log_prob(kind):
         np.testing.assert_allclose(freq, p, atol=4 / np.sqrt(n) + 0.01)
 
 
+@pytest.mark.parametrize("kind", ["place", "pick"])
+def test_a_decision_without_continuous_noise_is_the_mean_and_the_discrete_choices_log_prob(kind):
+    # PPOConfig.learn "decisions": the rollout acts on the continuous mean, samples the discrete
+    # choices, and reports their log-prob alone, which is what evaluate(decisions_only) gives back.
+    torch.manual_seed(0)
+    policy = ExpertPolicy(policy_config(kind)).eval()
+    with torch.no_grad():
+        out = policy.actor(torch.randn(1, policy.feature_dim)) * 3
+        dist = policy.distribution_from_output(out)
+    cont = policy.cont_index.numpy()
+    seen = set()
+    for _ in range(400):
+        a, k, logp = policy.sample_one(out, continuous=False)
+        at = torch.tensor([k])
+        np.testing.assert_allclose(a[cont], dist.cont_mode(at if policy.manoeuvres else None)[0].numpy(), atol=1e-6)
+        act = torch.from_numpy(a)[None]
+        want = dist.decision_log_prob(act, at if policy.manoeuvres else None)
+        g, _, _ = dist.log_prob_parts(act, at if policy.manoeuvres else None)
+        assert abs(logp - float(want[0])) < 1e-4
+        torch.testing.assert_close(want + g, dist.log_prob(act, at if policy.manoeuvres else None))  # the parts add up
+        seen.add((k, *a[[c for c, _ in policy._disc]].tolist()))
+    assert len(seen) > 1  # the discrete choices are still sampled
+    # The entropy of the choices alone: the joint one less the continuous part's, under each manoeuvre.
+    if policy.manoeuvres:
+        heads_cont = dist.heads.cont.entropy()  # [1, M]
+        torch.testing.assert_close(dist.decision_entropy(), dist.entropy() - (dist.manoeuvre.probs * heads_cont).sum(-1))
+    else:
+        torch.testing.assert_close(dist.decision_entropy(), dist.entropy() - dist.cont.entropy())
+
+
+def test_ppo_on_the_decisions_leaves_the_continuous_std_and_mean_out_of_its_loss():
+    # Without the anchor, the surrogate and entropy of "decisions" give the log-std no gradient
+    # (they do at "all"), and the continuous head's output rows none either.
+    torch.manual_seed(0)
+    policy = ExpertPolicy(policy_config("pick")).eval()
+    batch = _batch(policy, n=32)
+    with torch.no_grad():
+        batch["log_probs"] = policy.evaluate(batch["obs"], batch["actions"], batch["manoeuvres"], decisions_only=True).log_prob
+    m, d = len(policy.manoeuvres), policy.head_dim
+    cont_rows = [m + j * d + c for j in range(m) for c in range(policy.n_continuous_out)]
+    last = policy.actor[-1]
+    grads = {}
+    for learn in ("all", "decisions"):
+        cfg = _exact_cfg(bc_kl_coef=0.0, learn=learn)
+        policy.zero_grad(set_to_none=False)
+        losses = ppo_losses(policy, batch, cfg)
+        (losses["policy"] - cfg.entropy_coef * losses["entropy"]).backward()
+        grads[learn] = (float(policy.log_std_param.grad.abs().sum()), float(last.weight.grad[cont_rows].abs().sum()))
+        assert float(last.weight.grad.abs().sum()) > 0  # the discrete choices do learn
+    assert min(grads["all"]) > 0 and grads["decisions"] == (0.0, 0.0), grads
+
+
+def test_ppo_on_the_decisions_is_refused_from_scratch(tmp_path):
+    from hmer_data.finetune.run import FinetuneConfig, FinetuneError
+
+    with pytest.raises(FinetuneError, match="needs a BC start"):
+        FinetuneConfig(out=tmp_path / "o", from_scratch=True, stats_from=tmp_path, ppo=PPOConfig(learn="decisions"))
+
+
 def test_a_frozen_encoder_update_equals_the_update_on_the_observations_and_leaves_the_encoder():
     import copy
 

@@ -57,7 +57,8 @@ class RolloutActor:
 
     It holds ``per_process`` sub-environments, indices ``index * per_process + j``; with
     ``demonstrator`` their controllers are the rule-based skills (no policies, no transitions); ``rewards``
-    the env's reward coefficients (None: the env's defaults). One is stepped
+    the env's reward coefficients (None: the env's defaults); ``sample_continuous`` False: the
+    trained experts sample their discrete choices only (``PPOConfig.learn`` "decisions"). One is stepped
     in the process's own thread, as before there were several; more are stepped each by its own
     thread, their decisions batched by a :class:`~hmer_data.finetune.broker.DecisionBroker`.
     """
@@ -76,6 +77,7 @@ class RolloutActor:
         per_process: int = 1,
         demonstrator: bool = False,
         rewards: RewardConfig | None = None,
+        sample_continuous: bool = True,
     ):
         import hmer_data.envs  # noqa: F401 - registers the env (in a spawned worker)
         from hmer_data.envs.forklift_env import EnvConfig
@@ -101,8 +103,9 @@ class RolloutActor:
             stream = SeedStream(seeds[0], seeds[1], offset=i, stride=num_envs)
             broker = (self.broker, j) if self.broker is not None else None
             return RolloutRunner(
-                make_env(t, env_cfg), t, self.policies, trained, env_cfg, stream, gamma, keep_features, broker, demonstrator
-            )
+                make_env(t, env_cfg), t, self.policies, trained, env_cfg, stream, gamma, keep_features, broker, demonstrator,
+                sample_continuous,
+            )  # fmt: skip
 
         jobs = [functools.partial(build, j, i, t) for j, (i, t) in enumerate(zip(self.subenvs, tasks, strict=True))]
         self.runners = [th.run(job) for th, job in zip(self.threads, jobs, strict=True)] if self.threads else [jobs[0]()]

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -80,6 +80,15 @@ class PPOConfig:
     from scratch."""
     min_std: float = 0.005
     """Floor of the std during PPO (the policy's ``log_std_min``)."""
+    learn: Literal["all", "decisions"] = "all"
+    """What the PPO ratio covers. all: the whole decision, its continuous actions sampled at
+    ``init_std`` and its discrete choices. decisions: the discrete choices alone, the manoeuvre
+    (nav, pick) and the discrete actions (lift, clamp); in the rollouts the continuous actions are
+    their mean, and the KL anchor holds them where BC left them. Why: of the KL that the target-KL
+    stop reads after an update at the defaults, more than 99% is the continuous part's and it does not
+    grow with the epochs (a random walk at std 0.01 that the anchor bounds), while the manoeuvres'
+    KL after ten epochs is 1e-5 to 6e-5: PPO at "all" hardly moves a decision (docs/results.md,
+    "Which part of a decision PPO moves"). Warm starts only."""
     bc_kl_coef: float = 1.0
     """Weight of the KL from the starting (BC) policy to the current one on each update's states, an
     anchor against the drift measured without it (docs/results.md: 89.5% on 200 scenarios without,
@@ -125,8 +134,8 @@ def actor_lr_scale(update: int, cfg: PPOConfig) -> float:
     return 1.0 if cfg.actor_ramp_updates <= 0 else min(1.0, (k + 1) / cfg.actor_ramp_updates)
 
 
-def _evaluate(policy: ExpertPolicy, batch: dict[str, Any], value_grad_to_encoder: bool) -> PolicyEvaluation:
-    """The policy's view of a batch's decisions.
+def _evaluate(policy: ExpertPolicy, batch: dict[str, Any], cfg: PPOConfig) -> PolicyEvaluation:
+    """The policy's view of a batch's decisions (of their discrete choices alone with ``cfg.learn`` "decisions").
 
     On the batch's ``features`` where it carries them (a frozen encoder's, kept by the rollout:
     ``PPOConfig.train_encoder``), else on its ``obs``.
@@ -136,7 +145,8 @@ def _evaluate(policy: ExpertPolicy, batch: dict[str, Any], value_grad_to_encoder
         batch["actions"],
         batch.get("manoeuvres"),
         features=batch.get("features"),
-        value_grad_to_encoder=value_grad_to_encoder,
+        value_grad_to_encoder=cfg.value_grad_to_encoder,
+        decisions_only=cfg.learn == "decisions",
     )
 
 
@@ -160,7 +170,7 @@ def ppo_losses(
     ``log_probs``, ``advantages``, ``returns`` [B]. With ``reference`` (the starting policy) and
     ``cfg.bc_kl_coef`` > 0, also ``bc_kl``, the mean KL from the reference.
     """
-    ev = _evaluate(policy, batch, cfg.value_grad_to_encoder)
+    ev = _evaluate(policy, batch, cfg)
     log_ratio = ev.log_prob - batch["log_probs"]
     ratio = log_ratio.exp()
     adv = batch["advantages"]

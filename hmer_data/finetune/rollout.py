@@ -74,8 +74,10 @@ class SampledSkill(LearnedSkill):
         cfg: LearnedSkillConfig | None = None,
         keep_features: bool = False,
         broker: tuple[DecisionBroker, int] | None = None,
+        continuous: bool = True,
     ):
         self.sample = sample
+        self.continuous = continuous  # False: continuous actions at their mean, out of the log-prob (PPOConfig.learn)
         self.keep_features = keep_features  # the encoder is frozen: PPO needs its features, not the record
         self.broker = broker  # (broker, this sub-environment's slot): decisions batched with other sub-environments'
         self.decision: Decision | None = None
@@ -102,11 +104,13 @@ class SampledSkill(LearnedSkill):
         the records it batched.
         """
         if self.policy.n_bins:
+            if not self.continuous:
+                raise ValueError("PPO on the decisions alone needs a single-Gaussian policy (action_bins 0)")
             dist = self.policy.distribution_from_output(head)
             a, k = dist.sample_decision() if self.sample else dist.mode_decision()
             action, manoeuvre, log_prob = a[0].numpy().astype(np.float32), int(k[0]), float(dist.log_prob(a, k)[0])
         else:
-            action, manoeuvre, log_prob = self.policy.sample_one(head, self.sample)
+            action, manoeuvre, log_prob = self.policy.sample_one(head, self.sample, self.continuous)
         keep = self.keep_features
         return Decision(
             self.expert.value,
@@ -144,8 +148,11 @@ def make_controller(
     keep_features: bool = False,
     broker: tuple[DecisionBroker, int] | None = None,
     demonstrator: bool = False,
+    sample_continuous: bool = True,
 ):
     """The controller of one sub-environment; the experts in ``trained`` sample, the others act by their mode.
+
+    ``sample_continuous`` False: the trained experts sample their discrete choices only (``SampledSkill``).
 
     ``demonstrator``: the rule-based skills instead of ``policies`` (a vector env driven by the
     demonstrator, the throughput PPO is measured against; it collects no transitions).
@@ -156,7 +163,9 @@ def make_controller(
         skills = rule_based_skills(env_cfg)
     else:
         skills = {
-            Expert(e): SampledSkill(Expert(e), p, env_cfg, sample=e in trained, keep_features=keep_features, broker=broker)
+            Expert(e): SampledSkill(
+                Expert(e), p, env_cfg, sample=e in trained, keep_features=keep_features, broker=broker, continuous=sample_continuous
+            )
             for e, p in policies.items()
         }
     if task == "full":
@@ -249,10 +258,11 @@ class RolloutRunner:
         keep_features: bool = False,
         broker: tuple[DecisionBroker, int] | None = None,
         demonstrator: bool = False,
+        sample_continuous: bool = True,
     ):
         self.env, self.task, self.trained = env, task, trained
         self.base = env.unwrapped
-        self.controller = make_controller(task, policies, trained, env_cfg, keep_features, broker, demonstrator)
+        self.controller = make_controller(task, policies, trained, env_cfg, keep_features, broker, demonstrator, sample_continuous)
         self.seeds = seeds  # an iterator of scenario seeds, drawn in the order episodes start
         self.scalers = {e: ReturnScaler(1, gamma) for e in trained}
         self.limit = MAX_STEPS.get(task, FULL_MAX_STEPS)

@@ -173,6 +173,13 @@ class FinetuneConfig:
                 bc_kl_coef=0.0,
                 actor_lr=None,
             )
+        self._check_ppo()
+
+    def _check_ppo(self) -> None:
+        if self.ppo.learn not in ("all", "decisions"):
+            raise FinetuneError(f"--ppo.learn must be all or decisions, got {self.ppo.learn!r}")
+        if self.from_scratch and self.ppo.learn != "all":
+            raise FinetuneError("--from-scratch learns the whole decision: --ppo.learn decisions needs a BC start")
         if self.ppo.actor_lr is not None and self.ppo.actor_lr < 0:
             raise FinetuneError(f"--ppo.actor-lr must be >= 0 (or None: --ppo.lr), got {self.ppo.actor_lr}")
 
@@ -438,6 +445,7 @@ def _start_actors(cfg: FinetuneConfig, policies: dict[str, ExpertPolicy]) -> Act
             not cfg.ppo.train_encoder,
             k,
             rewards=cfg.rewards,
+            sample_continuous=cfg.ppo.learn == "all",
         )  # fmt: skip
         for p in range(cfg.envs // k)
     ]

@@ -7,6 +7,8 @@ clamp open / closed). :class:`ManoeuvreDistribution` is the parameterised action
 and the picker: the manoeuvre (``keys.MANOEUVRES``), then that manoeuvre's hybrid action. Both take
 and give env actions ``[*B, 4]`` (the columns a policy does not own at ``HOLD_ACTION``), and
 :func:`kl_from` is the KL between two of the same kind (PPO's anchor to the starting policy).
+``decision_log_prob`` and ``decision_entropy`` are those of the discrete choices alone (the manoeuvre
+and the discrete actions), what PPO learns with ``PPOConfig.learn`` "decisions".
 """
 
 from __future__ import annotations
@@ -61,6 +63,15 @@ class HybridDistribution:
     def entropy(self) -> torch.Tensor:
         h = self.cont.entropy()
         return h + sum((c.entropy() for c in self.cats), torch.zeros_like(h))
+
+    def decision_log_prob(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
+        """The log-prob ``[*B]`` of the discrete choices alone (here the discrete actions'; 0 without any)."""
+        return sum(self._discrete_log_probs(actions), torch.zeros(actions.shape[:-1], dtype=actions.dtype, device=actions.device))
+
+    def decision_entropy(self) -> torch.Tensor:
+        """The entropy ``[*B]`` of the discrete choices alone."""
+        h = self.cont.entropy()
+        return sum((c.entropy() for c in self.cats), torch.zeros_like(h))
 
     def _env(self, cont: torch.Tensor, ks: list[torch.Tensor]) -> torch.Tensor:
         out = torch.full((*cont.shape[:-1], len(ACTION_NAMES)), HOLD_ACTION, dtype=cont.dtype, device=cont.device)
@@ -154,6 +165,15 @@ class ManoeuvreDistribution:
 
     def entropy(self) -> torch.Tensor:
         return self.manoeuvre.entropy() + (self.manoeuvre.probs * self.heads.entropy()).sum(-1)
+
+    def decision_log_prob(self, actions: torch.Tensor, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
+        """The log-prob ``[B]`` of the discrete choices alone: the manoeuvre's, and its discrete actions'."""
+        _, disc, m = self._parts(actions, manoeuvres, fit=False)
+        return m + sum(disc, torch.zeros_like(m))
+
+    def decision_entropy(self) -> torch.Tensor:
+        """The entropy ``[B]`` of the discrete choices alone: H(K) + sum_k p(k) H(discrete actions | k)."""
+        return self.manoeuvre.entropy() + (self.manoeuvre.probs * self.heads.decision_entropy()).sum(-1)
 
     def mode_decision(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The most likely manoeuvre ``[B]`` and its mode env action ``[B, 4]``."""

@@ -262,11 +262,13 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         k = min(int(np.searchsorted(np.cumsum(e), u * e.sum())), len(logits) - 1) if u is not None else int(logits.argmax())
         return k, float(log_p[k])
 
-    def sample_one(self, out: torch.Tensor, sample: bool = True) -> tuple[np.ndarray, int, float]:
+    def sample_one(self, out: torch.Tensor, sample: bool = True, continuous: bool = True) -> tuple[np.ndarray, int, float]:
         """One decision from the actor head's output ``out`` ``[1, D]``: env action, manoeuvre and log-prob.
 
         The env action ``[4]`` (sampled, or the mode), the manoeuvre (``NO_MANOEUVRE`` without a
         manoeuvre head) and their joint log-prob, as ``distribution_from_output(out)`` gives them.
+        ``continuous`` False: the continuous actions at their mean and outside the log-prob, which is
+        then the discrete choices' alone (``decision_log_prob``; PPO on the decisions only).
 
         The same distribution without building it: a rollout makes one decision per env step, and
         torch's distribution objects cost more than the network at a batch of one (``BENCHMARKS.md``).
@@ -284,10 +286,11 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
             o = o[m + manoeuvre * self.head_dim : m + (manoeuvre + 1) * self.head_dim]
         nc = len(self.continuous)
         log_std = self.log_std.detach().cpu().numpy().astype(np.float64)
-        eps = torch.randn(nc).numpy().astype(np.float64) if sample else np.zeros(nc)
+        eps = torch.randn(nc).numpy().astype(np.float64) if sample and continuous else np.zeros(nc)
         action = np.full(len(ACTION_NAMES), HOLD_ACTION, np.float64)
         action[self.cont_index.cpu().numpy()] = o[:nc] + np.exp(log_std) * eps
-        log_prob += float(np.sum(-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)))
+        if continuous:
+            log_prob += float(np.sum(-0.5 * eps**2 - log_std - 0.5 * np.log(2 * np.pi)))
         i = self.n_continuous_out
         us = torch.rand(len(self._disc)).numpy() if sample and self._disc else None
         for j, ((col, vals), n) in enumerate(zip(self._disc, self.n_logits, strict=True)):
@@ -347,6 +350,7 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         *,
         features: torch.Tensor | None = None,
         value_grad_to_encoder: bool = True,
+        decisions_only: bool = False,
     ) -> PolicyEvaluation:
         """Joint log-probability ``[B]`` and entropy ``[B]`` of decisions, the value ``[B]`` of their states, and the distribution.
 
@@ -355,11 +359,16 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         The states are ``obs``, or ``features``, their encoder features ``[B, F]`` (a frozen
         encoder's, kept by a rollout). ``value_grad_to_encoder`` False: the value is computed on
         detached features, so that its loss does not move the encoder the actor shares.
+        ``decisions_only``: the log-probability and entropy of the discrete choices alone (the
+        manoeuvre and the discrete actions; ``sample_one(continuous=False)``'s log-prob).
         """
         f = self.features(obs) if features is None else features
         dist = self.distribution_from_features(f)
         value = self.critic(f if value_grad_to_encoder else f.detach()).squeeze(-1)
-        return PolicyEvaluation(dist.log_prob(self._as_env(actions), manoeuvres), dist.entropy(), value, dist)
+        env = self._as_env(actions)
+        if decisions_only:
+            return PolicyEvaluation(dist.decision_log_prob(env, manoeuvres), dist.decision_entropy(), value, dist)
+        return PolicyEvaluation(dist.log_prob(env, manoeuvres), dist.entropy(), value, dist)
 
     def log_prob(self, obs: dict[str, torch.Tensor], actions: torch.Tensor, manoeuvres: torch.Tensor | None = None) -> torch.Tensor:
         """Joint log-probability ``[B]`` of env ``[B, 4]`` or owned ``[B, k]`` actions (and their manoeuvres)."""
