@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 
 import mujoco
 import numpy as np
@@ -57,11 +58,19 @@ class Lidar:
         return self._geomid.copy()
 
 
+_GL_LOCK = threading.Lock()
+"""One OpenGL call at a time in a process: the sub-environments a rollout process steps in threads
+(``finetune.broker``) each render their own camera, and Mesa's software rasteriser crashed there
+once (a segfault in swrast_dri.so, after 6 updates of a run with two rendering sub-environments in
+one process). A process has one core, so serialising costs it nothing."""
+
+
 class FrontCamera:
     """The 84x84 fork camera, rendered headless only when asked for.
 
     The renderer (an EGL context) is created on first use, so env construction and workers that
     never look through the camera pay nothing. Shadows, reflections and multisampling are off.
+    Every GL call holds ``_GL_LOCK``.
     """
 
     def __init__(self, physics: ForkliftPhysics, camera: str = "fork_cam", shape: tuple[int, int, int] = IMAGE_SHAPE):
@@ -73,6 +82,10 @@ class FrontCamera:
         self._option.geomgroup[:] = 1
 
     def render(self) -> np.ndarray:
+        with _GL_LOCK:
+            return self._render()
+
+    def _render(self) -> np.ndarray:
         if self._renderer is None:
             try:
                 self._renderer = mujoco.Renderer(self.ph.model, self.shape[0], self.shape[1])
@@ -88,6 +101,7 @@ class FrontCamera:
         return self._renderer.render()
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        with _GL_LOCK:
+            if self._renderer is not None:
+                self._renderer.close()
+                self._renderer = None
