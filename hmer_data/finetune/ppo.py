@@ -16,6 +16,9 @@ first updates do not wreck a policy that already works:
 - observation normalisation stays at BC's statistics (buffers, never trained) and the initial std is
   small (``init_std``), never 1: noise that BC's precise experts never met fails them (``PPOConfig``).
 
+With ``learn`` "decisions" the surrogate, the entropy bonus and the target-KL stop cover the discrete
+choices alone (``PPOConfig.learn``); the anchor still covers the whole decision.
+
 Rewards are scaled per expert by the running std of its discounted return (no mean shift, which
 would change what an episode's end is worth): :class:`ReturnScaler`.
 """
