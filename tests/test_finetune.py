@@ -318,6 +318,16 @@ def test_a_short_warm_started_run_on_place_does_not_fall_below_its_bc_success(tr
     assert float(evals[-1]["place_placement_cm"]) == pytest.approx(np.mean(releases), rel=1e-9), (evals[-1], releases)
     assert float(evals[-1]["place"]) == np.mean([r["success"] for r in episodes])
     assert all(min(rel[0] for rel in r["releases"]) <= 100 * EnvConfig().tolerances.slot_pos_m for r in episodes if r["success"]), episodes
+    # The run kept that evaluation episode by episode beside its checkpoint: the same episodes, and
+    # hmer-eval pair reads them (step 0 against the last step, on the same tuning scenarios).
+    from hmer_data.eval.pair import pair, successes
+
+    kept = json.loads((out / "step-00001024" / "tuning-subtasks" / "subtasks.json").read_text())["results"]["bc"]
+    assert [(r["seed"], r["success"], r["releases"]) for r in kept] == [
+        (r["seed"], r["success"], [list(x) for x in r["releases"]]) for r in episodes
+    ]
+    p = pair(successes(out / "step-00000000" / "tuning-subtasks"), successes(out / "step-00001024" / "tuning-subtasks"))
+    assert p["scenarios"] == 4 and p["a_successes"] == round(4 * start) and p["b_successes"] == round(4 * float(evals[-1]["place"]))
     # Not vacuous: after the warm-up the actor did change.
     a, b = load_policy(out / "step-00000000", "place"), load_policy(out / "step-00001024", "place")
     assert not torch.equal(a.actor[0].weight, b.actor[0].weight)
@@ -377,6 +387,26 @@ def test_experts_that_never_act_in_the_tasks_are_refused(trained, tmp_path, caps
     assert e.value.code == 2
     assert "never act" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_a_full_task_evaluation_keeps_its_episodes_beside_the_checkpoint(trained, tmp_path):
+    # What evals.csv reports of the full task is what its episodes_hbc.jsonl holds, and hmer-eval
+    # pair reads that file.
+    import shutil
+
+    from hmer_data.eval.pair import pair, successes
+    from hmer_data.finetune.run import TUNING_FULL, FinetuneConfig, evaluate
+    from hmer_data.seeds import tuning_seeds
+
+    cfg = FinetuneConfig(out=tmp_path / "o", checkpoints=trained, tasks=("full",), eval_episodes=2, eval_workers=1)
+    step = tmp_path / "step-00000000"  # the session's checkpoints are shared: evaluate a copy
+    shutil.copytree(trained, step, ignore=shutil.ignore_patterns("flat"))
+    out = evaluate(step, cfg)
+    lines = [json.loads(x) for x in (step / TUNING_FULL / "episodes_hbc.jsonl").read_text().splitlines()]
+    assert [r["seed"] for r in lines] == list(tuning_seeds(2))
+    assert out["full"] == np.mean([r["success"] for r in lines]) and out["full_collision"] == np.mean([r["collision"] for r in lines])
+    p = pair(successes(step / TUNING_FULL), successes(step / TUNING_FULL))
+    assert p["scenarios"] == 2 and p["only_a"] == p["only_b"] == 0
 
 
 def test_the_finetuned_methods_run_the_experts_under_the_planner_or_in_sequence(trained):

@@ -8,7 +8,9 @@ current experts, sampling, then updates every trained expert by PPO on its own t
 ``DIR/step-NNNNNNNN/<expert>/`` (the ``hmer-train-bc`` format: ``hmer-eval --checkpoints`` and
 ``hmer-finetune --checkpoints`` load it) and evaluated by their mode on fixed tuning seeds: the
 full task under the planner (``hmer-eval``'s HBC runner) and each sub-task in ``--tasks`` alone
-(``eval.subtasks``). The first evaluation is the starting point's (step 0).
+(``eval.subtasks``). The first evaluation is the starting point's (step 0). Each evaluation's
+episodes are kept beside its checkpoint (``step-NNNNNNNN/tuning-full/episodes_hbc.jsonl``,
+``step-NNNNNNNN/tuning-subtasks/subtasks.json``) for ``hmer-eval pair``.
 
 Writes ``updates.csv`` (per update and expert: losses, KL, clip fraction, explained variance,
 epochs done, returns), ``evals.csv`` (per evaluation and task: success and collisions; on the
@@ -255,8 +257,26 @@ def dataset_stats(root: Path, expert: str) -> dict[str, Any]:
     raise FinetuneError(f"--stats-from {root}: no {expert}/meta/stats.json")
 
 
+TUNING_FULL = "tuning-full"
+"""The folder in a step's checkpoint that holds its full-task evaluation, episode by episode
+(``episodes_hbc.jsonl``, as hmer-eval writes it): ``hmer-eval pair`` pairs two steps or two runs on it."""
+TUNING_SUBTASKS = "tuning-subtasks"
+"""The same for its sub-task evaluation (``subtasks.json``, as hmer-eval subtasks writes it)."""
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
-    """Success of the experts (by their mode) on tuning seeds: the full task and each sub-task in --tasks."""
+    """Success of the experts (by their mode) on tuning seeds: the full task and each sub-task in --tasks.
+
+    Every episode's record goes beside the checkpoint (``TUNING_FULL``, ``TUNING_SUBTASKS``), so
+    that two evaluations can be paired on the same scenarios.
+    """
     from hmer_data.eval import subtasks
     from hmer_data.eval.evaluate import run_method
 
@@ -264,6 +284,7 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
     out: dict[str, float] = {}
     if "full" in cfg.tasks:
         res = run_method("hbc", seeds, cfg.eval_workers, progress=False, checkpoints=str(step_dir))
+        _write_atomic(step_dir / TUNING_FULL / "episodes_hbc.jsonl", "".join(json.dumps(r.to_dict()) + "\n" for r in res))
         out["full"] = float(np.mean([r.success for r in res]))
         out["full_collision"] = float(np.mean([r.collision for r in res]))
         out["full_placement_cm"] = _mean_cm([rel for r in res for rel in r.releases])
@@ -272,6 +293,8 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
     sub = tuple(t for t in cfg.tasks if t != "full")
     if sub:
         res = subtasks.run("bc", seeds, str(step_dir), cfg.eval_workers, sub, show_progress=False)
+        doc = {"split": "tuning", "episodes": cfg.eval_episodes, "results": {"bc": res}}
+        _write_atomic(step_dir / TUNING_SUBTASKS / "subtasks.json", json.dumps(doc, indent=2))
         for t in sub:
             rs = [r for r in res if r["task"] == t]
             out[t] = float(np.mean([r["success"] for r in rs]))
