@@ -134,6 +134,29 @@ def test_reward_terms_follow_their_definitions(make_env):
     # (The collision term on a real collision step is checked in test_env_physics.test_driving_into_rack_terminates.)
 
 
+def test_the_pickers_potential_shaping_is_the_change_in_its_error_terms(make_env):
+    """pick_shaping="potential": each pose term is gamma Phi(s') - Phi(s), Phi the "error" term of the same step."""
+    cfg = EnvConfig(max_episode_steps=80)
+    envs = [make_env(config=replace(cfg, rewards=replace(cfg.rewards, pick_shaping=k))) for k in ("error", "potential")]
+    gamma = cfg.rewards.gamma
+    rng = np.random.default_rng(6)
+    for e in envs:
+        e.reset(seed=11, options={"task": "pick"})
+    before = None  # the error terms of the previous step (none after a reset)
+    for _ in range(80):
+        a = rng.uniform(-1.0, 1.0, len(ACTION_NAMES))
+        (_, _, term, trunc, i_err), (_, _, _, _, i_pot) = (e.step(a) for e in envs)
+        err, pot = i_err["reward_terms"]["pick"], i_pot["reward_terms"]["pick"]
+        for k in ("position", "orientation"):
+            want = 0.0 if before is None else gamma * err[k] - before[k]
+            assert pot[k] == pytest.approx(want, rel=1e-9, abs=1e-12), (k, pot[k], want)
+        assert pot["lift"] == err["lift"] and pot["collision"] == err["collision"]
+        before = err
+        if term or trunc:
+            break
+    assert before is not None and err["position"] < 0  # the load was away from the seat: the terms were not all zero
+
+
 @pytest.mark.parametrize("task", SUBTASK_CYCLE)
 def test_resets_start_collision_free(make_env, task):
     """Every reset starts in a legal situation: no contact with the static world, no overlap with an obstacle."""

@@ -183,6 +183,7 @@ class ForkliftWarehouseEnv(gym.Env):
     - nav: progress = k_p (d_{t-1} - d_t) toward the current goal position (0 when the goal
       changes), time = c_t, smoothness = c_s ||a_t[:2] - a_{t-1}[:2]||^2, collision = c_c.
     - pick: position = c_p ||p_seat - p_load||, orientation = c_q 2 acos |<q_carriage, q_load>|,
+      or each as gamma Phi(s') - Phi(s) with Phi that term when ``pick_shaping="potential"``;
       lift = c_l while lifted and clamped, collision = c_c.
     - place: precision = lambda / (d + eps) with d = planar error + w_ang |yaw error|
       (eq. 2 of the paper), or gamma Phi(s') - Phi(s) with Phi = lambda / (d + eps) when

@@ -55,11 +55,20 @@ class RewardConfig:
     place_angle_weight: float = 0.5  # metres of error per radian in d_target
     place_success: float = 10.0
     place_shaping: str = "reciprocal"  # or "potential": gamma * Phi(s') - Phi(s)
+    pick_shaping: str = "error"
+    """The picker's position and orientation terms: "error", the weighted errors each step (the
+    paper's pose minimisation), or "potential", gamma * Phi(s') - Phi(s) with Phi those weighted
+    errors. Under "error" every step costs, so an episode that ends early costs less: a collision
+    (-10) paid more than finishing on 10.9% of the demonstrator's picking frames, and PPO on the
+    picker's decisions raised collisions (docs/results.md). Under "potential" a pick's return is
+    how much its pose error fell, plus the lift and the collision: ending early saves nothing."""
     gamma: float = 0.99
 
     def __post_init__(self) -> None:
         if self.place_shaping not in ("reciprocal", "potential"):
             raise ValueError(f"place_shaping must be 'reciprocal' or 'potential', got {self.place_shaping!r}")
+        if self.pick_shaping not in ("error", "potential"):
+            raise ValueError(f"pick_shaping must be 'error' or 'potential', got {self.pick_shaping!r}")
 
 
 @dataclass
@@ -105,6 +114,7 @@ class Tracker:
     goal_name: str = "pick_approach"
     goal_distance: float = math.nan
     place_potential: float = math.nan
+    pick_potential: list[float] = field(default_factory=lambda: [math.nan, math.nan])  # position, orientation
     prev_action: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])
     releases: list[list[float]] = field(default_factory=list)  # [cm, deg] per release into the slot
     drops: int = 0
@@ -278,9 +288,15 @@ class Task:
         sx, sy, sz = L.SEAT_IN_CARRIAGE
         e_pos = math.sqrt((p_local[0] - sx) ** 2 + (p_local[1] - sy) ** 2 + (p_local[2] - sz) ** 2)
         e_ang = quat_angle(self.ph.carriage_quat(), self.ph.pallet_quat())
+        pick_phi = [rw.pick_position * e_pos, rw.pick_orientation * e_ang]
+        if rw.pick_shaping == "error":
+            position, orientation = pick_phi
+        else:
+            before = getattr(tr, "pick_potential", [math.nan, math.nan])  # a handover state saved before it existed
+            position, orientation = (rw.gamma * now - was if math.isfinite(was) else 0.0 for now, was in zip(pick_phi, before, strict=True))
         pick = {
-            "position": rw.pick_position * e_pos,
-            "orientation": rw.pick_orientation * e_ang,
+            "position": position,
+            "orientation": orientation,
             "lift": rw.pick_lift if (p.lifted and p.clamp) else 0.0,
             "collision": collision,
         }
@@ -293,7 +309,7 @@ class Task:
             precision = rw.gamma * phi - tr.place_potential if math.isfinite(tr.place_potential) else 0.0
         place = {"precision": precision, "success": rw.place_success if success else 0.0, "collision": collision}
 
-        tr.goal_name, tr.goal_distance, tr.place_potential = goal, dist, phi
+        tr.goal_name, tr.goal_distance, tr.place_potential, tr.pick_potential = goal, dist, phi, pick_phi
         tr.prev_action = [float(a) for a in action]
         return {Expert.NAV.value: nav, Expert.PICK.value: pick, Expert.PLACE.value: place}
 
