@@ -513,7 +513,10 @@ def test_from_scratch_needs_no_checkpoints_its_inputs_normalised_by_the_collecti
     out = tmp_path / "hrl"
     args = [x for x in _args(None, out, steps=256, **{"eval-every": 256, "eval-episodes": 2}) if x not in ("--checkpoints", "None")]
     assert main([*args, "--from-scratch", "--stats-from", str(bc_run)]) == 0
-    assert sorted(p.name for p in (out / "step-00000000").iterdir()) == ["place"]  # only the expert that acts
+    from hmer_data.finetune.run import TUNING_FULL, TUNING_SUBTASKS
+
+    saved = sorted(p.name for p in (out / "step-00000000").iterdir() if p.name not in (TUNING_FULL, TUNING_SUBTASKS))
+    assert saved == ["place"]  # only the expert that acts (beside the evaluation's episodes)
     fresh = load_policy(out / "step-00000000", "place")
     from hmer_data.dataset_io import unpack_stats
 
