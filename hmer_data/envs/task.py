@@ -59,9 +59,10 @@ class RewardConfig:
     """The picker's position and orientation terms: "error", the weighted errors each step (the
     paper's pose minimisation), or "potential", gamma * Phi(s') - Phi(s) with Phi those weighted
     errors. Under "error" every step costs, so an episode that ends early costs less: a collision
-    (-10) paid more than finishing on 10.9% of the demonstrator's picking frames, and PPO on the
-    picker's decisions raised collisions (docs/results.md). Under "potential" a pick's return is
-    how much its pose error fell, plus the lift and the collision: ending early saves nothing."""
+    (-10) paid more than finishing on 10.9% of the demonstrator's picking frames. Under "potential"
+    a pick's return is how much its pose error fell, plus the lift and the collision: ending early
+    saves nothing. Measured: it did not stop PPO on the picker's decisions from colliding more in
+    the full task (static collisions while picking 3 -> 22 in 106,496 steps, docs/results.md)."""
     gamma: float = 0.99
 
     def __post_init__(self) -> None:

@@ -5,13 +5,19 @@ computed on the same record. Prints, per manoeuvre BC chose: decisions, how ofte
 manoeuvre differs, and the mean |difference| of the continuous modes (normalised action units).
 Usage: python decision_diff.py BC_DIR FT_DIR EXPERT EPISODES
 """
-import collections, os, sys
+
+import collections
+import os
+import sys
+
 os.environ.setdefault("MUJOCO_GL", "egl")
-import gymnasium as gym, numpy as np, torch
+import gymnasium as gym
+import numpy as np
+import torch
+
 import hmer_data.envs  # noqa
-from hmer_data.envs.forklift_env import EnvConfig
 from hmer_data.eval.subtasks import subtask_goal
-from hmer_data.keys import Expert, MANOEUVRES
+from hmer_data.keys import MANOEUVRES, Expert
 from hmer_data.planner.runner import skill_obs
 from hmer_data.policies.learned import LearnedSkill, load_policy
 from hmer_data.seeds import tuning_seeds
@@ -21,14 +27,19 @@ torch.set_num_threads(1)
 bc, ft = load_policy(bc_dir, expert), load_policy(ft_dir, expert)
 stats = collections.defaultdict(lambda: [0, 0, []])
 
+
 class Both(LearnedSkill):
     def decide(self, record):
         out = super().decide(record)
         if not out[2].done:
             a0, k0 = bc.mode_one(record)
             a1, k1 = ft.mode_one(record)
-            s = stats[k0]; s[0] += 1; s[1] += int(k0 != k1); s[2].append(np.abs(a0 - a1)[bc.cont_index.numpy()])
+            s = stats[k0]
+            s[0] += 1
+            s[1] += int(k0 != k1)
+            s[2].append(np.abs(a0 - a1)[bc.cont_index.numpy()])
         return out
+
 
 env = gym.make("hmer/ForkliftWarehouse-v0", camera=expert == "pick")
 cfg = env.unwrapped.cfg
