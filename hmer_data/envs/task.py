@@ -72,6 +72,11 @@ class RewardConfig:
             raise ValueError(f"pick_shaping must be 'error' or 'potential', got {self.pick_shaping!r}")
 
 
+def _shaped(gamma: float, phi: float, previous: float) -> float:
+    """The potential-based term gamma Phi(s') - Phi(s); 0 on an episode's first step (no previous Phi)."""
+    return gamma * phi - previous if math.isfinite(previous) else 0.0
+
+
 @dataclass
 class Predicates:
     """Semantic predicates over the current physics state."""
@@ -293,8 +298,7 @@ class Task:
         if rw.pick_shaping == "error":
             position, orientation = pick_phi
         else:
-            before = getattr(tr, "pick_potential", [math.nan, math.nan])  # a handover state saved before it existed
-            position, orientation = (rw.gamma * now - was if math.isfinite(was) else 0.0 for now, was in zip(pick_phi, before, strict=True))
+            position, orientation = (_shaped(rw.gamma, now, was) for now, was in zip(pick_phi, tr.pick_potential, strict=True))
         pick = {
             "position": position,
             "orientation": orientation,
@@ -307,7 +311,7 @@ class Task:
         if rw.place_shaping == "reciprocal":
             precision = phi
         else:
-            precision = rw.gamma * phi - tr.place_potential if math.isfinite(tr.place_potential) else 0.0
+            precision = _shaped(rw.gamma, phi, tr.place_potential)
         place = {"precision": precision, "success": rw.place_success if success else 0.0, "collision": collision}
 
         tr.goal_name, tr.goal_distance, tr.place_potential, tr.pick_potential = goal, dist, phi, pick_phi
