@@ -27,6 +27,15 @@ def write_csv(path: str | Path, rows: Iterable[Mapping[str, Any]]) -> Path:
     return path
 
 
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` whole or not at all (a temporary file moved into place); returns ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
+
+
 def append_csv(path: str | Path, row: Mapping[str, Any]) -> None:
     """Add one row to the table at ``path`` (its header first if the table is new), flushed to disk."""
     path = Path(path)

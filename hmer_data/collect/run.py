@@ -28,6 +28,7 @@ from hmer_data.collect.shards import (
     shard_spec,
     shards_root,
 )
+from hmer_data.tables import write_text_atomic
 
 logger = logging.getLogger(__name__)
 
@@ -70,9 +71,7 @@ def prepare_out(cfg: CollectConfig) -> tuple[CollectConfig, dict[int, dict[str, 
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=1, default=str))
 
 
 def worker_settings(cfg: CollectConfig) -> dict[str, Any]:

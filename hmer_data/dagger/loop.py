@@ -39,7 +39,7 @@ from hmer_data.envs import ENV_ID
 from hmer_data.pool import check_backend, map_jobs
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
-from hmer_data.tables import write_csv
+from hmer_data.tables import write_csv, write_text_atomic
 
 EXPERTS = ("nav", "pick", "place")
 EXPERT_TASKS = {"nav": ("nav", "transport"), "pick": ("pick",), "place": ("place",)}
@@ -193,9 +193,7 @@ def round_dir(out: Path, k: int) -> Path:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=1, default=str))
 
 
 def _file_hash(path: Path) -> str:

@@ -46,7 +46,7 @@ from hmer_data.policies.policy import ExpertPolicy, policy_config, resolve_devic
 from hmer_data.progress import progress
 from hmer_data.provenance import changed_settings, provenance, refuse_nonempty
 from hmer_data.seeds import COLLECTION, check_span, tuning_seeds
-from hmer_data.tables import append_csv, read_csv, write_csv
+from hmer_data.tables import append_csv, read_csv, write_csv, write_text_atomic
 
 EXPERTS = tuple(e.value for e in Expert)
 TRAINING_SEEDS_START = COLLECTION.start + 500_000
@@ -264,13 +264,6 @@ TUNING_SUBTASKS = "tuning-subtasks"
 """The same for its sub-task evaluation (``subtasks.json``, as hmer-eval subtasks writes it)."""
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
     """Success of the experts (by their mode) on tuning seeds: the full task and each sub-task in --tasks.
 
@@ -284,7 +277,8 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
     out: dict[str, float] = {}
     if "full" in cfg.tasks:
         res = run_method("hbc", seeds, cfg.eval_workers, progress=False, checkpoints=str(step_dir))
-        _write_atomic(step_dir / TUNING_FULL / "episodes_hbc.jsonl", "".join(json.dumps(r.to_dict()) + "\n" for r in res))
+        (step_dir / TUNING_FULL).mkdir(exist_ok=True)
+        write_text_atomic(step_dir / TUNING_FULL / "episodes_hbc.jsonl", "".join(json.dumps(r.to_dict()) + "\n" for r in res))
         out["full"] = float(np.mean([r.success for r in res]))
         out["full_collision"] = float(np.mean([r.collision for r in res]))
         out["full_placement_cm"] = _mean_cm([rel for r in res for rel in r.releases])
@@ -294,7 +288,8 @@ def evaluate(step_dir: Path, cfg: FinetuneConfig) -> dict[str, float]:
     if sub:
         res = subtasks.run("bc", seeds, str(step_dir), cfg.eval_workers, sub, show_progress=False)
         doc = {"split": "tuning", "episodes": cfg.eval_episodes, "results": {"bc": res}}
-        _write_atomic(step_dir / TUNING_SUBTASKS / "subtasks.json", json.dumps(doc, indent=2))
+        (step_dir / TUNING_SUBTASKS).mkdir(exist_ok=True)
+        write_text_atomic(step_dir / TUNING_SUBTASKS / "subtasks.json", json.dumps(doc, indent=2))
         for t in sub:
             rs = [r for r in res if r["task"] == t]
             out[t] = float(np.mean([r["success"] for r in rs]))
