@@ -97,7 +97,7 @@ def _ci(lo_hi: tuple[float, float]) -> list[float]:
 
 
 def aggregate(results: list[EpisodeResult]) -> dict[str, Any]:
-    """Table II metrics with 95% confidence intervals, failures by reason and phase, retries."""
+    """Table II metrics with 95% confidence intervals, failures by reason and phase and by first retry, retries."""
     n = len(results)
     succ = sum(r.success for r in results)
     coll = sum(r.collision for r in results)
@@ -137,6 +137,10 @@ def aggregate(results: list[EpisodeResult]) -> dict[str, Any]:
         "failures_by_phase": dict(Counter(r.failure_phase for r in failed).most_common()),
         "failures_by_reason_and_phase": dict(Counter(f"{r.failure_reason}@{r.failure_phase}" for r in failed).most_common()),
         "failures_by_skill_failure": dict(Counter(r.skill_failure or "-" for r in failed).most_common()),
+        # What started each failure: its first recovery, or where it ended when the planner never recovered.
+        "failures_by_first_retry": dict(
+            Counter(r.first_retry or f"none:{r.failure_reason}@{r.failure_phase}" for r in failed).most_common()
+        ),
         "retries": dict(retries.most_common()),
         "episodes_with_retries": sum(bool(r.retries) for r in results),
         "successes_after_retries": sum(bool(r.retries) and r.success for r in results),

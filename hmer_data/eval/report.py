@@ -60,6 +60,17 @@ def table_markdown(metrics: dict[str, dict[str, Any]], paired: list[dict[str, An
     ]
     if failures:
         out += "\nFailures by reason @ the planner's phase:\n\n" + "\n".join(failures) + "\n"
+    started = [
+        f"- {label(method)}: " + ", ".join(f"{k} {v}" for k, v in m["failures_by_first_retry"].items())
+        for method, m in metrics.items()
+        if m.get("failures_by_first_retry")
+    ]
+    if started:
+        out += (
+            "\nFailures by what started them, the planner's first recovery (`none:reason@phase` where it never recovered):\n\n"
+            + "\n".join(started)
+            + "\n"
+        )
     for p in paired or []:
         out += (
             f"\nPaired on {p['scenarios']} scenarios, {label(p['first'])} vs {label(p['second'])}: both succeed {p['both_succeed']}, "

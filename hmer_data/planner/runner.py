@@ -35,6 +35,15 @@ class EpisodeResult:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    @property
+    def first_retry(self) -> str:
+        """Why the planner first recovered in this episode (``retry:<why>`` events), "" if it never did.
+
+        A failure often ends far from where it began: a load set down out of tolerance is picked up
+        again from the slot, and the episode may end in a collision while picking.
+        """
+        return next((e.split(":", 1)[1] for _, e in self.events if e.startswith("retry:")), "")
+
 
 def skill_obs(obs: dict[str, np.ndarray], info: dict[str, Any]) -> dict[str, np.ndarray]:
     """The observation plus the vehicle's localised pose, which rule-based skills read.
