@@ -237,11 +237,45 @@ def test_ppo_on_the_decisions_leaves_the_continuous_std_and_mean_out_of_its_loss
     assert min(grads["all"]) > 0 and grads["decisions"] == (0.0, 0.0), grads
 
 
-def test_ppo_on_the_decisions_is_refused_from_scratch(tmp_path):
+@pytest.mark.parametrize("learn", ["decisions", "decision-heads"])
+def test_ppo_on_the_decisions_is_refused_from_scratch(tmp_path, learn):
     from hmer_data.finetune.run import FinetuneConfig, FinetuneError
 
     with pytest.raises(FinetuneError, match="needs a BC start"):
-        FinetuneConfig(out=tmp_path / "o", from_scratch=True, stats_from=tmp_path, ppo=PPOConfig(learn="decisions"))
+        FinetuneConfig(out=tmp_path / "o", from_scratch=True, stats_from=tmp_path, ppo=PPOConfig(learn=learn))
+
+
+@pytest.mark.parametrize("kind", ["nav", "place"])
+def test_ppo_on_the_decision_heads_moves_the_choices_and_nothing_else(kind):
+    # With the anchor on, as a warm start runs: "decisions" moves the continuous means through the
+    # shared layers; "decision-heads" leaves every parameter but the discrete logits' rows as it was,
+    # so the continuous outputs are BC's exactly on any record, while the choices' logits move.
+    import copy
+
+    torch.manual_seed(0)
+    start = ExpertPolicy(policy_config(kind)).eval()
+    batch = _batch(start, n=48)
+    with torch.no_grad():
+        batch["log_probs"] = start.evaluate(batch["obs"], batch["actions"], batch["manoeuvres"], decisions_only=True).log_prob
+    probe = {k: torch.randn((16, *s), generator=torch.Generator().manual_seed(1)) for k, s in INPUTS[kind].items()}
+    rows = start.decision_rows()
+    assert 0 < int(rows.sum()) < len(rows)
+    with torch.no_grad():
+        before = start.actor_output(start.features(probe))
+    moved = {}
+    for learn in ("decisions", "decision-heads"):
+        policy = copy.deepcopy(start)
+        cfg = _exact_cfg(learn=learn, bc_kl_coef=1.0, epochs=2, minibatch_size=24)
+        ppo_update(policy, make_optimizer(policy, cfg), batch, cfg, update=0, generator=torch.Generator().manual_seed(0), reference=start)
+        with torch.no_grad():
+            after = policy.actor_output(policy.features(probe))
+        moved[learn] = (float((after - before)[:, ~rows].abs().max()), float((after - before)[:, rows].abs().max()))
+        if learn == "decision-heads":
+            changed = [n for (n, a), b in zip(policy.named_parameters(), start.parameters(), strict=True) if not torch.equal(a, b)]
+            layer = [n for n, p in policy.named_parameters() if p is policy.actor_output_layer().weight][0]
+            assert set(changed) - {"critic." + n for n, _ in policy.critic.named_parameters()} == {layer, layer[: -len("weight")] + "bias"}
+    assert moved["decisions"][0] > 0 and moved["decision-heads"][0] == 0.0, moved
+    assert moved["decision-heads"][1] > 0, moved
 
 
 def test_a_frozen_encoder_update_equals_the_update_on_the_observations_and_leaves_the_encoder():

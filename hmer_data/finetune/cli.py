@@ -40,7 +40,7 @@ def _run(args: list[str]) -> int:
     shown = ", ".join(
         f"{k} {100 * v:.0f}%"
         for k, v in last.items()
-        if k not in ("step", "update") and not k.endswith(("_collision", "_return", "_placement_cm"))
+        if k not in ("step", "update") and not k.endswith(("_collision", "_return", "_placement_cm", "_cycle_time_s"))
     )
     print(
         f"{PROG}: {s['steps']} environment steps, {s['updates']} updates in {s['train_s']:.0f} s; last evaluation (tuning seeds): {shown} -> {s['out']}"

@@ -17,7 +17,9 @@ first updates do not wreck a policy that already works:
   small (``init_std``), never 1: noise that BC's precise experts never met fails them (``PPOConfig``).
 
 With ``learn`` "decisions" the surrogate, the entropy bonus and the target-KL stop cover the discrete
-choices alone (``PPOConfig.learn``); the anchor still covers the whole decision.
+choices alone (``PPOConfig.learn``); the anchor still covers the whole decision. With
+"decision-heads" only the actor's output rows of those choices learn, so the continuous actions
+stay BC's exactly.
 
 Rewards are scaled per expert by the running std of its discounted return (no mean shift, which
 would change what an episode's end is worth): :class:`ReturnScaler`.
@@ -83,7 +85,7 @@ class PPOConfig:
     from scratch."""
     min_std: float = 0.005
     """Floor of the std during PPO (the policy's ``log_std_min``)."""
-    learn: Literal["all", "decisions"] = "all"
+    learn: Literal["all", "decisions", "decision-heads"] = "all"
     """What the PPO ratio covers. all: the whole decision, its continuous actions sampled at
     ``init_std`` and its discrete choices. decisions: the discrete choices alone, the manoeuvre
     (nav, pick) and the discrete actions (lift, clamp); in the rollouts the continuous actions are
@@ -91,7 +93,12 @@ class PPOConfig:
     stop reads after an update at the defaults, more than 99% is the continuous part's and it does not
     grow with the epochs (a random walk at std 0.01 that the anchor bounds), while the manoeuvres'
     KL after ten epochs is 1e-5 to 6e-5: PPO at "all" hardly moves a decision (docs/results.md,
-    "Which part of a decision PPO moves"). Warm starts only."""
+    "Which part of a decision PPO moves"). decision-heads: as decisions, and only the rows of the
+    actor's last layer that give the discrete choices' logits learn (the encoder, the actor's hidden
+    layers and the continuous outputs are BC's): under decisions the shared layers carried the
+    discrete updates into the continuous means, which no term of the loss steers (the placer's KL
+    from BC, nearly all of it continuous, rose from 0.02 to 0.2-0.3 within a few updates at actor lr
+    1e-4 while its training return fell, docs/results.md). Warm starts only."""
     bc_kl_coef: float = 1.0
     """Weight of the KL from the starting (BC) policy to the current one on each update's states, an
     anchor against the drift measured without it (docs/results.md: 89.5% on 200 scenarios without,
@@ -115,9 +122,17 @@ def param_groups(policy: ExpertPolicy) -> tuple[list[nn.Parameter], list[nn.Para
     return [p for p in policy.parameters() if id(p) not in ids], critic
 
 
+def encoder_trained(cfg: PPOConfig) -> bool:
+    """Whether PPO trains the encoder (not with ``learn`` "decision-heads", which trains the decision rows alone)."""
+    return cfg.train_encoder and cfg.learn != "decision-heads"
+
+
 def make_optimizer(policy: ExpertPolicy, cfg: PPOConfig) -> torch.optim.Adam:
     actor, critic = param_groups(policy)
-    if not cfg.train_encoder:
+    if cfg.learn == "decision-heads":
+        layer = policy.actor_output_layer()
+        actor = [layer.weight, layer.bias]  # their continuous rows are zeroed in each step (_keep_decision_rows)
+    elif not cfg.train_encoder:
         frozen = {id(p) for p in policy.encoder_parameters()}
         actor = [p for p in actor if id(p) not in frozen]
     return torch.optim.Adam(
@@ -149,7 +164,7 @@ def _evaluate(policy: ExpertPolicy, batch: dict[str, Any], cfg: PPOConfig) -> Po
         batch.get("manoeuvres"),
         features=batch.get("features"),
         value_grad_to_encoder=cfg.value_grad_to_encoder,
-        decisions_only=cfg.learn == "decisions",
+        decisions_only=cfg.learn != "all",
     )
 
 
@@ -199,6 +214,18 @@ def ppo_losses(
     return out
 
 
+def _keep_decision_rows(policy: ExpertPolicy) -> None:
+    """Zero the gradient of the actor's output rows that are not a discrete choice's logits (``learn`` "decision-heads").
+
+    Adam's moments of those rows then stay zero, so they never move.
+    """
+    layer = policy.actor_output_layer()
+    keep = policy.decision_rows().to(layer.weight.device)
+    for p in (layer.weight, layer.bias):
+        if p.grad is not None:
+            p.grad[~keep] = 0.0
+
+
 def _minibatch(batch: dict[str, Any], idx: torch.Tensor) -> dict[str, Any]:
     out = {k: v[idx] for k, v in batch.items() if k != "obs"}
     if "obs" in batch:
@@ -236,6 +263,7 @@ def ppo_update(
             batch = {**batch, "reference_out": torch.cat([_reference_output(reference, c) for c in _in_order(batch)])}
     stats: dict[str, list[float]] = {"policy": [], "value": [], "entropy": [], "approx_kl": [], "clip_frac": [], "bc_kl": []}
     epochs_done = 0
+    trained = [p for g in opt.param_groups for p in g["params"]]  # the norm of what steps (not of frozen layers' gradients)
     policy.train()
     for _ in range(cfg.epochs):
         perm = torch.randperm(n, generator=generator)
@@ -251,7 +279,9 @@ def ppo_update(
                 loss = loss + losses["policy"] - cfg.entropy_coef * losses["entropy"] + cfg.bc_kl_coef * losses["bc_kl"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+            if cfg.learn == "decision-heads":
+                _keep_decision_rows(policy)
+            nn.utils.clip_grad_norm_(trained, cfg.max_grad_norm)
             opt.step()
             for k in stats:
                 stats[k].append(float(losses[k].detach()))

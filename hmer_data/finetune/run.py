@@ -39,7 +39,7 @@ from hmer_data.dataset_io import read_info
 from hmer_data.envs.task import RewardConfig
 from hmer_data.finetune.actor import RolloutActor, merge, policy_spec
 from hmer_data.finetune.pool import ActorPool
-from hmer_data.finetune.ppo import PPOConfig, make_optimizer, ppo_update, set_std
+from hmer_data.finetune.ppo import PPOConfig, encoder_trained, make_optimizer, ppo_update, set_std
 from hmer_data.finetune.rollout import FINETUNE_TASKS, Rollout
 from hmer_data.keys import Expert
 from hmer_data.policies.policy import ExpertPolicy, policy_config, resolve_device
@@ -178,10 +178,10 @@ class FinetuneConfig:
         self._check_ppo()
 
     def _check_ppo(self) -> None:
-        if self.ppo.learn not in ("all", "decisions"):
-            raise FinetuneError(f"--ppo.learn must be all or decisions, got {self.ppo.learn!r}")
+        if self.ppo.learn not in ("all", "decisions", "decision-heads"):
+            raise FinetuneError(f"--ppo.learn must be all, decisions or decision-heads, got {self.ppo.learn!r}")
         if self.from_scratch and self.ppo.learn != "all":
-            raise FinetuneError("--from-scratch learns the whole decision: --ppo.learn decisions needs a BC start")
+            raise FinetuneError(f"--from-scratch learns the whole decision: --ppo.learn {self.ppo.learn} needs a BC start")
         if self.ppo.actor_lr is not None and self.ppo.actor_lr < 0:
             raise FinetuneError(f"--ppo.actor-lr must be >= 0 (or None: --ppo.lr), got {self.ppo.actor_lr}")
 
@@ -460,7 +460,7 @@ def _start_actors(cfg: FinetuneConfig, policies: dict[str, ExpertPolicy]) -> Act
             seed_range,
             1000 * cfg.seed,
             cfg.ppo.gamma,
-            not cfg.ppo.train_encoder,
+            not encoder_trained(cfg.ppo),
             k,
             rewards=cfg.rewards,
             sample_continuous=cfg.ppo.learn == "all",

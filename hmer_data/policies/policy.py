@@ -388,6 +388,21 @@ class ExpertPolicy(nn.Module, PyTorchModelHubMixin, library_name="hmer-data", ta
         """What ``features`` computes with: the scan and image CNNs and the vector MLP."""
         return [p for m in (self.lidar, self.camera, self.vector_encoder) if m is not None for p in m.parameters()]
 
+    def actor_output_layer(self) -> nn.Linear:
+        """The actor's last linear layer, whose rows are the actor output's entries (``decision_rows``)."""
+        return [m for m in self.actor.modules() if isinstance(m, nn.Linear)][-1]
+
+    def decision_rows(self) -> torch.Tensor:
+        """Bool ``[D]`` over the actor output: True at the discrete choices' logits (manoeuvre, lift, clamp).
+
+        The output is [manoeuvre logits (M) | M x head] with a manoeuvre head, else [head]; a head is
+        [continuous part | each discrete action's logits].
+        """
+        head = torch.zeros(self.head_dim, dtype=torch.bool)
+        head[self.n_continuous_out :] = True
+        m = len(self.manoeuvres)
+        return torch.cat([torch.ones(m, dtype=torch.bool), head.repeat(m)]) if m else head
+
     # -- one observation from the env --------------------------------------------------------------
     def batch_of_one(self, inputs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         """An env-side expert input (``planner.skill.*_input``) as a batch of one."""
