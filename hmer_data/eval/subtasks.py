@@ -87,25 +87,13 @@ def _init(method: str, checkpoints: str | None, experts: tuple[str, ...] = ("nav
 
 
 def _episode(args: tuple[str, int]) -> dict[str, Any]:
-    from hmer_data.planner.runner import skill_obs
-
     task, seed = args
     env, skill = _w["env"], _w["skills"][EXPERT_OF_SUBTASK[task]]
     obs, info = start_subtask(env, task, seed, _w["handover"])
     if obs is None:
         return {"task": task, "seed": seed, "start": "handover", "success": False, "collision": False, "steps": 0, "return": 0.0,
                 "releases": [], "skill_status": "no_handover", "failure_reason": info.get("failure_reason", "")}  # fmt: skip
-    skill.reset(subtask_goal(task, info))
-    steps, ret = 0, 0.0
-    for _ in range(MAX_STEPS[task]):
-        a = skill.act(skill_obs(obs, info))
-        if skill.status.done or skill.status.failed:
-            break
-        obs, _, term, trunc, info = env.step(a)
-        steps += 1
-        ret += float(info["rewards"][EXPERT_OF_SUBTASK[task]])
-        if term or trunc:
-            break
+    info, steps, ret = run_subtask(env, skill, task, obs, info)
     # ``return``: the expert's own reward summed over the episode (what PPO maximises, undiscounted);
     # ``releases``: [cm, deg] of each set-down in the slot (the env's ``placement_errors``).
     outcome = subtask_outcome(task, skill.status, info)
@@ -119,6 +107,27 @@ def _episode(args: tuple[str, int]) -> dict[str, Any]:
         "return": ret,
         "releases": env.unwrapped.placement_errors,
     }
+
+
+def run_subtask(env, skill, task: str, obs: dict[str, Any], info: dict[str, Any]) -> tuple[dict[str, Any], int, float]:
+    """Run ``skill`` alone from a sub-task's start (``start_subtask``) until it is done, gives up, the env ends or ``MAX_STEPS``.
+
+    Returns the last ``info``, the steps taken and the expert's own reward summed over them.
+    """
+    from hmer_data.planner.runner import skill_obs
+
+    skill.reset(subtask_goal(task, info))
+    steps, ret = 0, 0.0
+    for _ in range(MAX_STEPS[task]):
+        a = skill.act(skill_obs(obs, info))
+        if skill.status.done or skill.status.failed:
+            break
+        obs, _, term, trunc, info = env.step(a)
+        steps += 1
+        ret += float(info["rewards"][EXPERT_OF_SUBTASK[task]])
+        if term or trunc:
+            break
+    return info, steps, ret
 
 
 def subtask_goal(task: str, info: dict[str, Any]):

@@ -214,13 +214,11 @@ def ppo_losses(
     return out
 
 
-def _keep_decision_rows(policy: ExpertPolicy) -> None:
-    """Zero the gradient of the actor's output rows that are not a discrete choice's logits (``learn`` "decision-heads").
+def _keep_decision_rows(layer: nn.Linear, keep: torch.Tensor) -> None:
+    """Zero the gradient of the actor's output rows outside ``keep`` (``ExpertPolicy.decision_rows``; ``learn`` "decision-heads").
 
     Adam's moments of those rows then stay zero, so they never move.
     """
-    layer = policy.actor_output_layer()
-    keep = policy.decision_rows().to(layer.weight.device)
     for p in (layer.weight, layer.bias):
         if p.grad is not None:
             p.grad[~keep] = 0.0
@@ -264,6 +262,9 @@ def ppo_update(
     stats: dict[str, list[float]] = {"policy": [], "value": [], "entropy": [], "approx_kl": [], "clip_frac": [], "bc_kl": []}
     epochs_done = 0
     trained = [p for g in opt.param_groups for p in g["params"]]  # the norm of what steps (not of frozen layers' gradients)
+    if cfg.learn == "decision-heads":
+        out_layer = policy.actor_output_layer()
+        keep = policy.decision_rows().to(out_layer.weight.device)
     policy.train()
     for _ in range(cfg.epochs):
         perm = torch.randperm(n, generator=generator)
@@ -280,7 +281,7 @@ def ppo_update(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.learn == "decision-heads":
-                _keep_decision_rows(policy)
+                _keep_decision_rows(out_layer, keep)
             nn.utils.clip_grad_norm_(trained, cfg.max_grad_norm)
             opt.step()
             for k in stats:

@@ -4,8 +4,9 @@
 failure often ends far from its start: a placer that sets the load down out of tolerance makes the
 planner re-pick it from the slot, and the episode ends in a collision "while picking". This reads
 the planner's events of each episode (``retry:<why>``) and counts the failures by their first
-retry (``none:<reason>@<phase>`` where the planner never retried), and the successes that
-recovered from one.
+retry (``none:<reason>@<phase>`` where the planner never retried; hmer-eval's
+``failures_by_first_retry``, which also reads records written before it existed), and the
+successes that recovered from one.
 
 Run: ``.venv/bin/python failure_chains.py EPISODES.jsonl [EPISODES.jsonl ...]`` (``episodes_*.jsonl``
 as hmer-eval and hmer-finetune's evaluations write them).
@@ -18,21 +19,15 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-
-def first_retry(record: dict) -> str:
-    """The reason of the episode's first planner retry, or ``none:<failure_reason>@<failure_phase>``."""
-    for _, event in record["events"]:
-        if event.startswith("retry:"):
-            return event.split(":", 1)[1]
-    return f"none:{record['failure_reason']}@{record['failure_phase']}"
+from hmer_data.eval.evaluate import aggregate, episode_result
 
 
-def chains(path: Path) -> tuple[int, int, Counter, Counter]:
-    """(episodes, successes, failures by first retry, successes by the retry they recovered from)."""
-    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    failed = Counter(first_retry(r) for r in records if not r["success"])
-    recovered = Counter(first_retry(r) for r in records if r["success"] and any(e.startswith("retry:") for _, e in r["events"]))
-    return len(records), sum(bool(r["success"]) for r in records), failed, recovered
+def chains(path: Path) -> tuple[int, int, dict, Counter]:
+    """(episodes, successes, failures by first retry (hmer-eval's own count), successes by the retry they recovered from)."""
+    results = [episode_result(json.loads(line)) for line in path.read_text().splitlines() if line.strip()]
+    m = aggregate(results)
+    recovered = Counter(r.first_retry for r in results if r.success and r.first_retry)
+    return m["episodes"], m["successes"], m["failures_by_first_retry"], recovered
 
 
 def main(paths: list[str]) -> None:
@@ -41,7 +36,7 @@ def main(paths: list[str]) -> None:
     for p in paths:
         n, ok, failed, recovered = chains(Path(p))
         print(f"{p}: {ok}/{n} succeeded")
-        print("  failures by first retry:", ", ".join(f"{k} {v}" for k, v in failed.most_common()) or "none")
+        print("  failures by first retry:", ", ".join(f"{k} {v}" for k, v in failed.items()) or "none")
         print("  successes after a retry:", ", ".join(f"{k} {v}" for k, v in recovered.most_common()) or "none")
 
 

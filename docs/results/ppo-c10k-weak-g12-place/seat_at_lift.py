@@ -24,9 +24,8 @@ import torch
 import hmer_data.envs  # noqa: F401
 from hmer_data.envs import ENV_ID
 from hmer_data.eval.methods import make_planner
-from hmer_data.eval.subtasks import MAX_STEPS, start_subtask, subtask_goal
+from hmer_data.eval.subtasks import run_subtask, start_subtask
 from hmer_data.keys import Expert
-from hmer_data.planner.runner import skill_obs
 from hmer_data.policies.learned import LearnedSkill, load_policy
 from hmer_data.seeds import tuning_seeds
 
@@ -35,14 +34,7 @@ def seat(env, skill, seed: int, handover) -> tuple[bool, tuple[float, float, flo
     obs, info = start_subtask(env, "pick", seed, handover)
     if obs is None:
         return None
-    skill.reset(subtask_goal("pick", info))
-    for _ in range(MAX_STEPS["pick"]):
-        a = skill.act(skill_obs(obs, info))
-        if skill.status.done or skill.status.failed:
-            break
-        obs, _, term, trunc, info = env.step(a)
-        if term or trunc:
-            break
+    run_subtask(env, skill, "pick", obs, info)
     depth, lateral, yaw, _ = env.unwrapped.task.insertion()
     return bool(skill.status.done), (depth, lateral, math.degrees(yaw))
 
