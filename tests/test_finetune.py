@@ -821,3 +821,71 @@ def test_the_training_env_takes_the_runs_reward_coefficients():
         finally:
             env.close()
     assert got[1] - got[0] == pytest.approx(-0.49)
+
+
+@pytest.mark.parametrize(
+    ("events", "ended", "success", "paid"),
+    [
+        (["enter:pick", "enter:nav_to_slot"], False, False, True),  # the picker's phase completed
+        (["enter:pick", "retry:pick", "enter:backoff"], False, False, False),  # the planner recovered from it
+        (["enter:pick"], True, False, False),  # the episode failed while picking
+        (["enter:pick"], False, False, None),  # still picking: not paid yet
+        (["enter:backoff", "enter:nav_to_pick"], True, False, None),  # no other expert's phase began
+        (["enter:place"], True, True, True),  # the placer's phase ends with the episode's success
+        (["enter:place", "retry:released_out_of_tolerance"], False, False, False),
+    ],
+)
+def test_a_hand_over_is_paid_once_by_the_outcome_of_the_next_experts_phase(trained, events, ended, success, paid):
+    """The navigator's last transition before the planner hands over: +handover if the next phase
+    completes, -handover if it is recovered from or the episode fails in it, nothing while it runs."""
+    from hmer_data.envs.forklift_env import EnvConfig
+    from hmer_data.finetune.actor import SeedStream
+    from hmer_data.finetune.rollout import Rollout, RolloutRunner, Transition, make_env
+    from hmer_data.finetune.run import TRAINING_SEEDS_START
+    from hmer_data.planner.fsm import FsmState
+    from hmer_data.policies.learned import load_policy
+
+    policies = {e: load_policy(trained, e) for e in ("nav", "pick", "place")}
+    stream = SeedStream(TRAINING_SEEDS_START, TRAINING_SEEDS_START + 10, offset=0, stride=1)
+    runner = RolloutRunner(make_env("full"), "full", policies, ("nav",), EnvConfig(), stream, 0.99, handover=5.0)
+    try:
+        runner.start()
+        d = runner.pending
+        assert d is not None and d.expert == "nav" and runner.controller.state == FsmState.NAV_TO_PICK
+        t = Transition(0, d, reward=0.3, raw_reward=0.3)
+        runner.last["nav"] = t
+        runner._close("nav", terminal=True)  # its sub-goal reached
+        for e in events:
+            runner.controller.log.add(1.0, e)
+        rollout = Rollout()
+        runner._pay_handover(rollout, ended=ended, success=success)
+        runner._pay_handover(rollout, ended=ended, success=success)  # once only
+    finally:
+        runner.env.close()
+    scale = max(runner.scalers["nav"].std, 1e-8)
+    if paid is None:
+        assert t.raw_reward == 0.3 and not rollout.handovers
+        return
+    sign = 1.0 if paid else -1.0
+    assert t.raw_reward == pytest.approx(0.3 + sign * 5.0) and t.reward == pytest.approx(0.3 + sign * 5.0 / scale)
+    assert rollout.handovers == {"nav": [paid]} and t.terminal
+
+
+def test_without_a_hand_over_reward_nothing_is_held_for_payment(trained):
+    from hmer_data.envs.forklift_env import EnvConfig
+    from hmer_data.finetune.actor import SeedStream
+    from hmer_data.finetune.rollout import RolloutRunner, Transition, make_env
+    from hmer_data.finetune.run import TRAINING_SEEDS_START
+    from hmer_data.policies.learned import load_policy
+
+    policies = {e: load_policy(trained, e) for e in ("nav", "pick", "place")}
+    for task, handover in (("full", 0.0), ("nav", 5.0)):  # no reward, or no planner to hand over
+        stream = SeedStream(TRAINING_SEEDS_START, TRAINING_SEEDS_START + 10, offset=0, stride=1)
+        runner = RolloutRunner(make_env(task), task, policies, ("nav",), EnvConfig(), stream, 0.99, handover=handover)
+        try:
+            runner.start()
+            runner.last["nav"] = Transition(0, runner.pending, reward=0.3, raw_reward=0.3)
+            runner._close("nav", terminal=True)
+        finally:
+            runner.env.close()
+        assert runner.handover is None, task

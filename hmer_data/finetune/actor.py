@@ -58,7 +58,8 @@ class RolloutActor:
     It holds ``per_process`` sub-environments, indices ``index * per_process + j``; with
     ``demonstrator`` their controllers are the rule-based skills (no policies, no transitions); ``rewards``
     the env's reward coefficients (None: the env's defaults); ``sample_continuous`` False: the
-    trained experts sample their discrete choices only (``PPOConfig.learn`` "decisions"). One is stepped
+    trained experts sample their discrete choices only (``PPOConfig.learn`` "decisions"); ``handover``
+    the hand-over reward (``finetune.rollout``). One is stepped
     in the process's own thread, as before there were several; more are stepped each by its own
     thread, their decisions batched by a :class:`~hmer_data.finetune.broker.DecisionBroker`.
     """
@@ -78,6 +79,7 @@ class RolloutActor:
         demonstrator: bool = False,
         rewards: RewardConfig | None = None,
         sample_continuous: bool = True,
+        handover: float = 0.0,
     ):
         import hmer_data.envs  # noqa: F401 - registers the env (in a spawned worker)
         from hmer_data.envs.forklift_env import EnvConfig
@@ -104,7 +106,7 @@ class RolloutActor:
             broker = (self.broker, j) if self.broker is not None else None
             return RolloutRunner(
                 make_env(t, env_cfg), t, self.policies, trained, env_cfg, stream, gamma, keep_features, broker, demonstrator,
-                sample_continuous,
+                sample_continuous, handover,
             )  # fmt: skip
 
         jobs = [functools.partial(build, j, i, t) for j, (i, t) in enumerate(zip(self.subenvs, tasks, strict=True))]
@@ -142,7 +144,7 @@ class RolloutActor:
                 for t in ts:
                     t.env = i
         out = merge(rollouts)
-        out.transitions = dict(out.transitions)
+        out.transitions, out.handovers = dict(out.transitions), dict(out.handovers)
         return out
 
     def load_policies(self, states: dict[str, dict[str, torch.Tensor]]) -> None:
@@ -182,6 +184,8 @@ def merge(rollouts: list[Rollout]) -> Rollout:
     for r in rollouts:
         for e, ts in r.transitions.items():
             out.transitions[e].extend(ts)
+        for e, hs in r.handovers.items():
+            out.handovers[e].extend(hs)
         out.episodes.extend(r.episodes)
         out.env_steps += r.env_steps
     return out

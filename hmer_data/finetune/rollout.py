@@ -12,7 +12,16 @@ A transition is one step on which an expert's policy chose the action. Its rewar
 own reward of the step (``info["rewards"][expert]``, scaled by that expert's :class:`ReturnScaler`).
 An expert's segment ends when the next action in that env is not its policy's (a hand-over, a
 recovery, its sub-goal reached, the episode over) and at the end of every rollout; see
-``finetune.gae`` for how each end is bootstrapped. The env is stepped without autoreset:
+``finetune.gae`` for how each end is bootstrapped.
+
+An expert's reward ends where its segment does, so nothing in it sees how well the next expert can
+start from where it stopped (the navigator's stop before the pallet and before the slot). With a
+``handover`` reward, the last transition of a trained expert that reaches its sub-goal and hands
+over to another expert under the planner is paid ``+handover`` when the next expert's phase
+completes (the planner moves on; for the placer, the episode succeeds) and ``-handover`` when the
+planner recovers from it or the episode fails in it. It is paid when that outcome is known; a
+hand-over still open when the rollout ends is paid nothing (its transition is already in the
+update). The env is stepped without autoreset:
 the controller, not only the env, decides when an episode is over, and it resets the env with the
 next seed of its seed stream.
 """
@@ -33,7 +42,7 @@ from hmer_data.eval.subtasks import MAX_STEPS, subtask_goal, subtask_outcome
 from hmer_data.finetune.gae import gae
 from hmer_data.finetune.ppo import ReturnScaler
 from hmer_data.keys import NO_MANOEUVRE, Expert
-from hmer_data.planner.fsm import PlannerConfig, SemanticTaskPlanner
+from hmer_data.planner.fsm import EXPERT_OF_STATE, SEQUENCE, FsmState, PlannerConfig, SemanticTaskPlanner
 from hmer_data.planner.runner import skill_obs
 from hmer_data.planner.skill import SkillStatus
 from hmer_data.policies.learned import LearnedSkill, LearnedSkillConfig
@@ -207,6 +216,8 @@ class Rollout:
     transitions: dict[str, list[Transition]] = field(default_factory=lambda: defaultdict(list))
     episodes: list[EpisodeStats] = field(default_factory=list)
     env_steps: int = 0
+    handovers: dict[str, list[bool]] = field(default_factory=lambda: defaultdict(list))
+    """Per expert, the outcome of each hand-over paid in this rollout (True: the next phase completed)."""
 
     def batch(self, expert: str, policy: ExpertPolicy, gamma: float, lam: float, device: torch.device) -> dict[str, Any] | None:
         """The expert's transitions as tensors with GAE advantages and returns (None if it never acted)."""
@@ -259,8 +270,11 @@ class RolloutRunner:
         broker: tuple[DecisionBroker, int] | None = None,
         demonstrator: bool = False,
         sample_continuous: bool = True,
+        handover: float = 0.0,
     ):
         self.env, self.task, self.trained = env, task, trained
+        self.handover_reward = handover
+        self.handover: tuple[Transition, str, int] | None = None  # (transition, expert, planner events before the hand-over)
         self.base = env.unwrapped
         self.controller = make_controller(task, policies, trained, env_cfg, keep_features, broker, demonstrator, sample_continuous)
         self.seeds = seeds  # an iterator of scenario seeds, drawn in the order episodes start
@@ -293,6 +307,41 @@ class RolloutRunner:
         t.terminal, t.segment_end = terminal, True
         t.next_value = 0.0 if terminal else t.decision.value  # V of the last state it acted in (see gae)
         self.scalers[expert].ret[0] = 0.0
+        if terminal and self.handover_reward and isinstance(self.controller, SemanticTaskPlanner):
+            self.handover = (t, expert, len(self.controller.log.events))  # its sub-goal reached: the planner hands over next
+
+    def _pay_handover(self, rollout: Rollout, ended: bool = False, success: bool = False) -> None:
+        """Pay the open hand-over once the next phase's outcome is known (see the module docstring)."""
+        if self.handover is None:
+            return
+        t, expert, seen = self.handover
+        handed: FsmState | None = None  # the next expert's phase, once the planner has entered it
+        outcome = None
+        for _, event in self.controller.log.events[seen:]:
+            kind, _, what = event.partition(":")
+            if handed is None:
+                if kind == "enter" and EXPERT_OF_STATE.get(FsmState(what)) not in (None, Expert(expert)):
+                    handed = FsmState(what)
+                continue
+            i = SEQUENCE.index(handed)
+            if i + 1 < len(SEQUENCE) and event == f"enter:{SEQUENCE[i + 1].value}":  # the placer's phase: success ends it
+                outcome = True
+            elif kind in ("retry", FsmState.ABANDONED.value):
+                outcome = False
+            if outcome is not None:
+                break
+        if handed is None:
+            return
+        if outcome is None and ended:
+            outcome = success
+        if outcome is None:
+            return
+        self.handover = None
+        bonus = self.handover_reward if outcome else -self.handover_reward
+        t.raw_reward += bonus
+        t.reward += bonus / max(self.scalers[expert].std, self.scalers[expert].eps)
+        self.ep["returns"][expert] += bonus
+        rollout.handovers[expert].append(outcome)
 
     def _skill_done(self, expert: str) -> bool:
         skill = self.controller.skills.get(Expert(expert))
@@ -317,8 +366,10 @@ class RolloutRunner:
         return expert is not None
 
     def _end_episode(self, rollout: Rollout, terminated: bool) -> None:
+        self._pay_handover(rollout, ended=True, success=bool(self.info.get("is_success", False)))
         for e in list(self.last):
             self._close(e, terminal=terminated or self._skill_done(e))
+        self.handover = None  # a sub-goal reached as the episode ends hands over to nothing
         info = self.info
         if self.task == "full":
             success, collision, why = (
@@ -354,6 +405,9 @@ class RolloutRunner:
                 self._end_episode(r, terminated=bool(term))
             elif not self._decide():
                 self._end_episode(r, terminated=False)
+            else:
+                self._pay_handover(r)
+        self.handover = None  # its transition is in this rollout's update: paid nothing
         for ts in r.transitions.values():  # the rollout's end cuts every segment (its next value is already known)
             if ts:
                 ts[-1].segment_end = True

@@ -107,6 +107,11 @@ class FinetuneConfig:
     """The reward coefficients of the env the experts train in (each expert's own reward, paper Sec. III;
     ``envs.task.RewardConfig``). The evaluations measure success, collisions, cycle time and placement,
     not reward, so they do not depend on these."""
+    handover_reward: float = 0.0
+    """Paid to a trained expert's last step before it hands over to another expert under the planner:
+    + when the next expert's phase completes (for the placer's phase, the episode succeeds), - when
+    the planner recovers from it or the episode fails in it (``finetune.rollout``). 0: none, each
+    expert's reward as the paper's. updates.csv's ``EXPERT_handover`` is the share that completed."""
     eval_every: int = 20_480
     """Environment steps between evaluations (and checkpoints; rounded up to whole updates)."""
     eval_episodes: int = 100
@@ -146,6 +151,8 @@ class FinetuneConfig:
             raise FinetuneError(f"--checkpoints is needed for {why}")
         if self.from_scratch and self.checkpoints is None and self.stats_from is None:
             raise FinetuneError("--from-scratch without --checkpoints needs --stats-from RUN (the inputs' normalisation)")
+        if self.handover_reward < 0:
+            raise FinetuneError(f"--handover-reward must be >= 0 (it is paid + or - by the outcome), got {self.handover_reward}")
         if self.update_threads < 0:
             raise FinetuneError("--update-threads must be 0 (one per sub-environment) or positive")
         if min(self.steps, self.envs, self.rollout_steps, self.eval_every, self.eval_episodes) <= 0:
@@ -464,6 +471,7 @@ def _start_actors(cfg: FinetuneConfig, policies: dict[str, ExpertPolicy]) -> Act
             k,
             rewards=cfg.rewards,
             sample_continuous=cfg.ppo.learn == "all",
+            handover=cfg.handover_reward,
         )  # fmt: skip
         for p in range(cfg.envs // k)
     ]
@@ -484,6 +492,9 @@ def _update_experts(rollout: Rollout, cfg: FinetuneConfig, run: Learners, device
         row.update({f"{e}_{k}": v for k, v in stats.items()})
         rets = [ep.returns[e] for ep in rollout.episodes if e in ep.returns]
         row[f"{e}_episode_return"] = float(np.mean(rets)) if rets else float("nan")
+        if cfg.handover_reward:
+            outcomes = rollout.handovers.get(e, [])
+            row[f"{e}_handover"] = float(np.mean(outcomes)) if outcomes else float("nan")
     return row
 
 
